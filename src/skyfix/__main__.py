@@ -1,0 +1,5 @@
+import sys
+
+from skyfix.cli import main
+
+sys.exit(main())
