@@ -1,0 +1,24 @@
+"""``skyfix evaluate detect|classify``: measure a stage against ground truth.
+
+The subcommands live in ``_evaluate_detect.py`` (detect stage) and ``_evaluate_classify.py``
+(identify stage); each defines ``register(subparsers)`` like a top-level command module.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+
+def register(sub) -> None:
+    p = sub.add_parser("evaluate", help="measure a stage against ground truth",
+                       description=__doc__)
+    inner = p.add_subparsers(dest="evaluate_command", metavar="STAGE")
+    for name in ("_evaluate_detect", "_evaluate_classify"):
+        try:
+            module = importlib.import_module(f"skyfix.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"skyfix.cli.{name}":
+                raise
+            continue
+        module.register(inner)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
