@@ -30,9 +30,10 @@ class ConfigError(SkyfixError, ValueError):
         self.key = key
         self.expected = expected
         self.got = got
-        where = self.file or "<config>"
-        if key:
-            where += f": key '{key}'"
+        if self.file is None:
+            where = f"'{key}'" if key else "configuration"
+        else:
+            where = self.file + (f": key '{key}'" if key else "")
         msg = f"{where}: expected {expected}"
         if got is not ...:
             msg += f", got {got!r}"

@@ -96,7 +96,15 @@ def write_trajectory_csv(df: pd.DataFrame, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    df[cols].to_csv(tmp, index=False, float_format="%.6f")
+    out = df[cols].copy()
+    for c in cols:  # per-column precision: 0.1 mm in metres and in lat/lon, 1 us in time
+        if c in ("lat_deg", "lon_deg"):
+            out[c] = out[c].round(10)
+        elif c == "t_unix_s":
+            out[c] = out[c].round(6)
+        elif out[c].dtype.kind == "f":
+            out[c] = out[c].round(4)
+    out.to_csv(tmp, index=False)
     tmp.replace(path)
     return path
 

@@ -85,15 +85,31 @@ def inv3_sym(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return inv, det
 
 
-def _perp_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors (..., 3) orthogonal to unit d and to each other."""
-    helper = np.where((np.abs(d[..., 2:3]) < 0.9), [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
-    b1 = np.cross(d, helper)
-    b1 /= np.linalg.norm(b1, axis=-1, keepdims=True)
-    return b1, np.cross(d, b1)
+def _sym3_solve(a, b, c, d, e, f, g0, g1, g2):
+    """Solve [[a b c] [b d e] [c e f]] x = g for component arrays; returns x and the inverse."""
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    c11 = a * f - c * c
+    c12 = b * c - a * e
+    c22 = a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = 1.0 / det
+    inv = (c00 * k, c01 * k, c02 * k, c11 * k, c12 * k, c22 * k)
+    x0 = inv[0] * g0 + inv[1] * g1 + inv[2] * g2
+    x1 = inv[1] * g0 + inv[3] * g1 + inv[4] * g2
+    x2 = inv[2] * g0 + inv[4] * g1 + inv[5] * g2
+    return (x0, x1, x2), inv, det
 
 
-def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations: int = 3,
+def _normal_matrix(w, dx, dy, dz):
+    """Entries of sum_n w (I - d d^T) over the ray axis (first)."""
+    return ((w * (1 - dx * dx)).sum(0), (-w * dx * dy).sum(0), (-w * dx * dz).sum(0),
+            (w * (1 - dy * dy)).sum(0), (-w * dy * dz).sum(0), (w * (1 - dz * dz)).sum(0))
+
+
+def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations: int = 2,
                 min_convergence_deg: float = 2.0, ground_up_m: float | None = None
                 ) -> Triangulation:
     """Intersect N >= 2 rays per epoch.
@@ -101,10 +117,10 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
     Parameters
     ----------
     origins_enu : array (..., N, 3) or (N, 3), site positions, ENU metres
-    rays_enu : array (..., N, 3), unit directions from each site, ENU
+    rays_enu : array (..., N, 3), directions from each site, ENU (normalized here)
     sigma_rad : scalar or array broadcastable to (..., N), 1-sigma angular error per ray
     valid : bool array (..., N) or None; False rays are ignored (a site that did not see it)
-    iterations : Gauss-Newton iterations after the linear solution
+    iterations : Gauss-Newton iterations after the (range-reweighted) linear solution
     min_convergence_deg : below this largest convergence angle, flag ILL_CONDITIONED
     ground_up_m : flag BELOW_GROUND under this height; default 5 m below the lowest site
 
@@ -116,67 +132,98 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
     o = np.broadcast_to(as_vectors(origins_enu, "origins_enu"), d.shape)
     if d.ndim < 2 or d.shape[-2] < 2:
         raise GeometryError(f"need at least 2 rays per epoch, got shape {d.shape}")
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    sig = np.broadcast_to(np.asarray(sigma_rad, float), d.shape[:-1])
-    ok = np.isfinite(d).all(-1) & np.isfinite(o).all(-1) & np.isfinite(sig) & (sig > 0)
+    # component arrays of shape (N, ...): the ray axis first, so that sums over rays are
+    # adds of long contiguous rows (a reduction over a short last axis is slow in numpy)
+    D = np.ascontiguousarray(np.moveaxis(d, (-1, -2), (0, 1)))
+    O = np.ascontiguousarray(np.moveaxis(o, (-1, -2), (0, 1)))
+    norm = np.sqrt(D[0] ** 2 + D[1] ** 2 + D[2] ** 2)
+    dx, dy, dz = D[0] / norm, D[1] / norm, D[2] / norm
+    ox, oy, oz = O[0], O[1], O[2]
+    sig = np.moveaxis(np.broadcast_to(np.asarray(sigma_rad, float), d.shape[:-1]), -1, 0)
+    ok = np.isfinite(dx + dy + dz + ox + oy + oz + sig) & (sig > 0)
     if valid is not None:
-        ok &= np.broadcast_to(np.asarray(valid, bool), ok.shape)
+        ok &= np.moveaxis(np.broadcast_to(np.asarray(valid, bool), d.shape[:-1]), -1, 0)
+    if not ok.all():
+        dx, dy, dz = np.where(ok, dx, 0.0), np.where(ok, dy, 0.0), np.where(ok, dz, 1.0)
+        ox, oy, oz = np.where(ok, ox, 0.0), np.where(ok, oy, 0.0), np.where(ok, oz, 0.0)
     w = np.where(ok, 1.0 / np.where(ok, sig, 1.0) ** 2, 0.0)
-    d0 = np.where(ok[..., None], d, 0.0)
-    o0 = np.where(ok[..., None], o, 0.0)
-    eye = np.eye(3)
 
-    # linear closest point: sum_i w_i (I - d d^T)(X - o_i) = 0
-    P = eye - d0[..., :, None] * d0[..., None, :]
-    Pw = P * w[..., None, None]
-    A = Pw.sum(-3)
-    b = np.einsum("...nij,...nj->...i", Pw, o0)
-    Ainv, det = inv3_sym(A)
-    X = np.einsum("...ij,...j->...i", Ainv, b)
+    # linear closest point: sum_i w_i (I - d d^T)(X - o_i) = 0, then reweighted by 1/range^2
+    for reweight in (False, True):
+        if reweight:
+            vx, vy, vz = X[0] - ox, X[1] - oy, X[2] - oz
+            r2 = vx * vx + vy * vy + vz * vz
+            w_lin = w / np.where(ok & (r2 > 0), r2, 1.0)
+        else:
+            w_lin = w
+        a, b, c, dd, e, f = _normal_matrix(w_lin, dx, dy, dz)
+        po = dx * ox + dy * oy + dz * oz
+        g0 = (w_lin * (ox - dx * po)).sum(0)
+        g1 = (w_lin * (oy - dy * po)).sum(0)
+        g2 = (w_lin * (oz - dz * po)).sum(0)
+        X, inv, det = _sym3_solve(a, b, c, dd, e, f, g0, g1, g2)
 
-    # Gauss-Newton on angular residuals (tangent-plane components, radians)
-    b1, b2 = _perp_basis(np.where(ok[..., None], d, [0.0, 0.0, 1.0]))
-    H = A
-    for _ in range(iterations + 1):
-        v = X[..., None, :] - o0
-        rho = np.linalg.norm(v, axis=-1)
+    # Gauss-Newton on angular residuals. With the tangent basis b1, b2 of each ray, the
+    # residual Jacobians satisfy J1 J1^T + J2 J2^T = P_u (I - d d^T) P_u / rho^2.
+    for it in range(iterations + 1):
+        vx, vy, vz = X[0] - ox, X[1] - oy, X[2] - oz
+        rho = np.sqrt(vx * vx + vy * vy + vz * vz)
         rho = np.where(ok & (rho > 0), rho, 1.0)
-        uvec = v / rho[..., None]
-        r1 = np.einsum("...i,...i->...", b1, uvec)
-        r2 = np.einsum("...i,...i->...", b2, uvec)
-        Pu = (eye - uvec[..., :, None] * uvec[..., None, :]) / rho[..., None, None]
-        J1 = np.einsum("...i,...ij->...j", b1, Pu)
-        J2 = np.einsum("...i,...ij->...j", b2, Pu)
-        wk = w[..., None]
-        H = np.einsum("...ni,...nj->...ij", J1 * wk, J1) + np.einsum("...ni,...nj->...ij", J2 * wk, J2)
-        g = (J1 * (w * r1)[..., None] + J2 * (w * r2)[..., None]).sum(-2)
-        Hinv, det = inv3_sym(H)
-        if _ == iterations:
+        ux, uy, uz = vx / rho, vy / rho, vz / rho
+        # q = (I - d d^T) u : the residual direction, |q| ~ angle
+        du = dx * ux + dy * uy + dz * uz
+        qx, qy, qz = ux - dx * du, uy - dy * du, uz - dz * du
+        # gradient of 0.5 |q|^2 w.r.t. X is P_u q / rho (q is orthogonal to d)
+        uq = ux * qx + uy * qy + uz * qz
+        sx, sy, sz = (qx - ux * uq) / rho, (qy - uy * uq) / rho, (qz - uz * uq) / rho
+        # Hessian: P_u (I - d d^T) P_u / rho^2 = (P_u - (P_u d)(P_u d)^T) / rho^2
+        pdx, pdy, pdz = dx - ux * du, dy - uy * du, dz - uz * du
+        wr = w / (rho * rho)
+        a = (wr * (1 - ux * ux - pdx * pdx)).sum(0)
+        b = (wr * (-ux * uy - pdx * pdy)).sum(0)
+        c = (wr * (-ux * uz - pdx * pdz)).sum(0)
+        dd = (wr * (1 - uy * uy - pdy * pdy)).sum(0)
+        e = (wr * (-uy * uz - pdy * pdz)).sum(0)
+        f = (wr * (1 - uz * uz - pdz * pdz)).sum(0)
+        if it == iterations:
+            step, inv, det = _sym3_solve(a, b, c, dd, e, f, 0.0, 0.0, 0.0)
             break
-        X = X - np.einsum("...ij,...j->...i", Hinv, g)
+        step, inv, det = _sym3_solve(a, b, c, dd, e, f, (w * sx).sum(0), (w * sy).sum(0),
+                                     (w * sz).sum(0))
+        X = (X[0] - step[0], X[1] - step[1], X[2] - step[2])
 
-    n = ok.sum(-1)
-    few = (n < 2) | ~np.isfinite(det) | (np.abs(det) == 0)
-    v = X[..., None, :] - o
-    cosang = np.einsum("...i,...i->...", v, d) / np.linalg.norm(v, axis=-1)
-    resid = np.where(ok, np.arccos(np.clip(cosang, -1.0, 1.0)), np.nan)
-    behind = np.any(ok & (np.einsum("...i,...i->...", v, d) < 0), axis=-1)
-    dots = np.einsum("...ni,...mi->...nm", d0, d0)
-    pair_ok = ok[..., :, None] & ok[..., None, :]
-    conv = np.degrees(np.arccos(np.clip(np.where(pair_ok, dots, 1.0), -1.0, 1.0))).max(axis=(-2, -1))
+    Xa = np.stack(X, -1)
+    cov = np.stack([np.stack([inv[0], inv[1], inv[2]], -1),
+                    np.stack([inv[1], inv[3], inv[4]], -1),
+                    np.stack([inv[2], inv[4], inv[5]], -1)], -2)
+    n = ok.sum(0)
+    few = (n < 2) | ~np.isfinite(det) | (det == 0)
+    # residual angle of each ray and the point-behind test, from the final point
+    vx, vy, vz = X[0] - O[0], X[1] - O[1], X[2] - O[2]
+    along = vx * dx + vy * dy + vz * dz
+    cross = np.sqrt((vy * dz - vz * dy) ** 2 + (vz * dx - vx * dz) ** 2 + (vx * dy - vy * dx) ** 2)
+    resid = np.moveaxis(np.where(ok, np.arctan2(cross, along), np.nan), 0, -1)
+    behind = np.any(ok & (along < 0), axis=0)
+    # largest convergence angle between two valid rays
+    N = dx.shape[0]
+    best = np.ones(n.shape)
+    for i in range(N):
+        for j in range(i + 1, N):
+            dot = dx[i] * dx[j] + dy[i] * dy[j] + dz[i] * dz[j]
+            best = np.minimum(best, np.where(ok[i] & ok[j], dot, 1.0))
+    conv = np.degrees(np.arccos(np.clip(best, -1.0, 1.0)))
     if ground_up_m is None:
-        lowest = np.where(ok, o[..., 2], np.inf).min(-1)
-        ground = lowest - 5.0
+        ground = np.where(ok, O[2], np.inf).min(0) - 5.0
     else:
         ground = ground_up_m
     flags = np.zeros(n.shape, dtype=np.int64)
     flags |= np.where(few, int(TriangulationFlag.FEW_RAYS), 0)
     flags |= np.where(conv < min_convergence_deg, int(TriangulationFlag.ILL_CONDITIONED), 0)
     flags |= np.where(behind, int(TriangulationFlag.BEHIND_CAMERA), 0)
-    flags |= np.where(X[..., 2] < ground, int(TriangulationFlag.BELOW_GROUND), 0)
-    X = np.where(few[..., None], np.nan, X)
-    cov = np.where(few[..., None, None], np.nan, Hinv)
-    return Triangulation(point_enu=X, cov_enu=cov, residuals_rad=resid, convergence_deg=conv,
+    flags |= np.where(Xa[..., 2] < ground, int(TriangulationFlag.BELOW_GROUND), 0)
+    Xa = np.where(few[..., None], np.nan, Xa)
+    cov = np.where(few[..., None, None], np.nan, cov)
+    return Triangulation(point_enu=Xa, cov_enu=cov, residuals_rad=resid, convergence_deg=conv,
                          flags=flags, n_rays=n)
 
 

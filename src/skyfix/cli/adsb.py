@@ -1,0 +1,76 @@
+"""``skyfix adsb FILE -o adsb.csv``: normalize an ADS-B recording into one table."""
+
+from __future__ import annotations
+
+import math
+
+
+def parse_time(value: str | None, what: str) -> float | None:
+    """UTC POSIX seconds from a number or an ISO-8601 time (UTC unless it has an offset)."""
+    if value is None:
+        return None
+    from skyfix.errors import ConfigError
+
+    try:
+        x = float(value)
+        if math.isfinite(x):
+            return x
+    except ValueError:
+        pass
+    import pandas as pd
+
+    try:
+        ts = pd.Timestamp(value)
+    except (ValueError, TypeError):
+        raise ConfigError(None, what, "UTC POSIX seconds or an ISO-8601 time", value) from None
+    if ts.tzinfo is None:
+        ts = ts.tz_localize("UTC")
+    return ts.timestamp()
+
+
+def register(sub) -> None:
+    from skyfix.adsb import FORMATS  # light: no pyModeS, no pandas work
+
+    p = sub.add_parser("adsb", help="normalize an ADS-B recording (SBS, readsb, OpenSky, "
+                                    "hex, Beast) into one CSV table",
+                       description=__doc__)
+    p.add_argument("file", help="ADS-B file, or a folder of aircraft.json history files")
+    p.add_argument("-o", "--output", default="adsb.csv", help="output CSV (default adsb.csv)")
+    p.add_argument("--format", default="auto", choices=FORMATS)
+    p.add_argument("--icao", help="ICAO address(es) to keep, comma separated")
+    p.add_argument("--callsign", help="callsign(s) to keep, comma separated")
+    p.add_argument("--from", dest="t_from", help="start time: POSIX s or ISO-8601 (UTC)")
+    p.add_argument("--to", dest="t_to", help="end time: POSIX s or ISO-8601 (UTC)")
+    p.add_argument("--qnh", type=float, help="QNH in hPa: convert barometric altitudes")
+    p.add_argument("--alt-source", default="auto", choices=("auto", "geometric", "barometric"),
+                   help="altitude kind for alt_m (default: geometric where known)")
+    p.add_argument("--sbs-utc-offset", type=float, default=0.0, metavar="HOURS",
+                   help="SBS times are local time this many hours ahead of UTC")
+    p.add_argument("--receiver", help="receiver LAT,LON in degrees (local CPR decoding)")
+    p.add_argument("--t0", type=float, help="UTC POSIX time of a Beast/AVR counter's zero")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from skyfix.adsb import read_adsb, write_adsb_csv
+    from skyfix.errors import ConfigError
+
+    receiver = None
+    if args.receiver:
+        try:
+            lat, lon = (float(x) for x in args.receiver.split(","))
+        except ValueError:
+            raise ConfigError(None, "--receiver", "LAT,LON in degrees", args.receiver) from None
+        receiver = (lat, lon)
+    df, report = read_adsb(args.file, format=args.format, icao=args.icao,
+                           callsign=args.callsign, t_from=parse_time(args.t_from, "--from"),
+                           t_to=parse_time(args.t_to, "--to"), qnh_hpa=args.qnh,
+                           sbs_utc_offset_h=args.sbs_utc_offset, alt_source=args.alt_source,
+                           receiver=receiver, counter_t0_unix_s=args.t0)
+    write_adsb_csv(df, args.output)
+    print(report.summary())
+    print(f"wrote {len(df)} rows to {args.output}")
+    if df.empty:
+        print("warning: no positions kept (check the selection and the bad-record counts)")
+        return 1
+    return 0

@@ -1,0 +1,176 @@
+"""Detection settings: one validated dataclass, loadable from TOML.
+
+A ``detect.toml`` holds the keys of :class:`DetectConfig` at top level (or under a
+``[detect]`` table), plus optional per-site exclusion polygons::
+
+    mode = "diff"            # "diff" | "lag" | "background"
+    k_sigma = 5.0
+    min_threshold = 6
+    elevation_min_deg = 0.0
+
+    [masks]                  # per site: polygons in pixels [[u, v], ...] that are ignored
+    A = [[[0, 700], [300, 700], [300, 960], [0, 960]]]
+
+Thresholds adapt to the video: the binarization threshold of the difference image is
+``max(min_threshold, k_sigma * sigma)``, where ``sigma`` is the robust (MAD) noise sigma of
+the difference image inside the mask, re-estimated every ``noise_update_frames`` frames.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from skyfix.errors import ConfigError
+
+__all__ = ["DetectConfig", "MODES"]
+
+MODES = ("diff", "lag", "background")
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """Settings of the moving-object detector (defaults work on the simulator and real skies).
+
+    Attributes
+    ----------
+    mode : "diff" (paper: consecutive frames), "lag" (difference against the frame
+        ``lag_frames`` back: catches sub-pixel-per-frame motion of distant aircraft at the
+        same cost), or "background" (running-average background, ``background_alpha``).
+    lag_frames : frames back for mode "lag" (>= 1; 1 equals "diff").
+    background_alpha : weight of the newest frame in the running average (0-1).
+    k_sigma : threshold in robust noise sigmas of the difference image.
+    min_threshold : lowest binarization threshold, grey levels (H.264 removes most noise, so
+        the MAD sigma is often ~0 on a clear sky).
+    noise_update_frames : re-estimate the noise sigma every this many frames.
+    object_k_sigma : a pixel belongs to the object in the current frame when it differs from
+        the local sky (fitted on the box border) by more than this many local noise sigmas
+        (and at least ``min_threshold / 2`` grey levels); the barycentre is weighted by that
+        contrast, which removes the ghost of the previous position from the centroid.
+    join_px : changed pixels in the same or touching cells of this size form one blob (the
+        paper's dilation joining fragments; pixels up to ~2 join_px apart are joined).
+    min_diff_px : a blob needs at least this many above-threshold difference pixels (drops
+        isolated compression-noise pixels before any per-blob work).
+    min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
+    elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
+    lens_margin_px : ignore a band this wide inside the lens circle's rim.
+    max_blobs_per_frame : a frame with more blobs (exposure jump, rain) is skipped and counted.
+    crop_margin : crops are the bbox grown by this fraction on each side...
+    crop_min_px : ...and at least this many pixels on a side.
+    png_compression : PNG compression level of the crops (0-9).
+    chunk_frames : rows are written to Parquet every this many frames (constant memory).
+    masks : per site, a tuple of exclusion polygons, each a tuple of (u_px, v_px).
+    """
+
+    mode: str = "diff"
+    lag_frames: int = 3
+    background_alpha: float = 0.05
+    k_sigma: float = 5.0
+    min_threshold: float = 6.0
+    noise_update_frames: int = 30
+    object_k_sigma: float = 3.0
+    join_px: int = 6
+    min_diff_px: int = 2
+    min_area_px: float = 2.0
+    max_area_px: float = 40000.0
+    elevation_min_deg: float = 0.0
+    lens_margin_px: float = 4.0
+    max_blobs_per_frame: int = 300
+    crop_margin: float = 0.5
+    crop_min_px: int = 16
+    png_compression: int = 1
+    chunk_frames: int = 300
+    masks: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    # validation in one place ------------------------------------------------------------
+    def validate(self, file: str | Path | None = None) -> None:
+        def num(key, lo=-math.inf, hi=math.inf, integer=False, lo_open=False):
+            v = getattr(self, key)
+            ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+            if isinstance(v, bool) or not ok_type or not math.isfinite(v):
+                raise ConfigError(file, key, "an integer" if integer else "a finite number", v)
+            if v < lo or v > hi or (lo_open and v == lo):
+                lo_s = f"({lo}" if lo_open else f"[{lo}"
+                raise ConfigError(file, key, f"a number in {lo_s}, {hi}]", v)
+
+        if self.mode not in MODES:
+            raise ConfigError(file, "mode", f"one of {list(MODES)}", self.mode)
+        num("lag_frames", 1, 300, integer=True)
+        num("background_alpha", 0.0, 1.0, lo_open=True)
+        num("k_sigma", 0.0, 100.0, lo_open=True)
+        num("min_threshold", 1.0, 254.0)
+        num("noise_update_frames", 1, 10**6, integer=True)
+        num("object_k_sigma", 0.0, 100.0, lo_open=True)
+        num("join_px", 1, 256, integer=True)
+        num("min_diff_px", 1, 10**6, integer=True)
+        num("min_area_px", 0.0)
+        num("max_area_px", 1.0)
+        if self.max_area_px < self.min_area_px:
+            raise ConfigError(file, "max_area_px", f"a number >= min_area_px ({self.min_area_px})",
+                              self.max_area_px)
+        num("elevation_min_deg", -90.0, 90.0)
+        num("lens_margin_px", 0.0, 1000.0)
+        num("max_blobs_per_frame", 1, 10**6, integer=True)
+        num("crop_margin", 0.0, 10.0)
+        num("crop_min_px", 1, 4096, integer=True)
+        num("png_compression", 0, 9, integer=True)
+        num("chunk_frames", 1, 10**6, integer=True)
+        if not isinstance(self.masks, dict):
+            raise ConfigError(file, "masks", "a table of site = [polygons]", self.masks)
+        clean = {}
+        for site, polys in self.masks.items():
+            key = f"masks.{site}"
+            if not isinstance(polys, (list, tuple)):
+                raise ConfigError(file, key, "a list of polygons [[[u, v], ...], ...]", polys)
+            out = []
+            for i, poly in enumerate(polys):
+                if (not isinstance(poly, (list, tuple)) or len(poly) < 3 or not all(
+                        isinstance(p, (list, tuple)) and len(p) == 2
+                        and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                and math.isfinite(x) for x in p) for p in poly)):
+                    raise ConfigError(file, f"{key}[{i}]",
+                                      "a polygon of at least 3 [u_px, v_px] points", poly)
+                out.append(tuple((float(p[0]), float(p[1])) for p in poly))
+            clean[str(site)] = tuple(out)
+        object.__setattr__(self, "masks", clean)
+
+    # TOML -------------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, d: dict, file: str | Path | None = None) -> "DetectConfig":
+        """Build from TOML keys; unknown keys are errors (typos must not pass silently)."""
+        if "detect" in d and isinstance(d["detect"], dict):
+            d = {**d["detect"], **{k: v for k, v in d.items() if k != "detect"}}
+        names = {f.name for f in fields(cls)}
+        for k in d:
+            if k not in names:
+                raise ConfigError(file, k, f"a known key (one of {sorted(names)})", k)
+        cfg = cls.__new__(cls)
+        for f in fields(cls):
+            default = {} if f.name == "masks" else f.default
+            object.__setattr__(cfg, f.name, d.get(f.name, default))
+        cfg.validate(file)
+        return cfg
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "DetectConfig":
+        """Load a detect.toml (see module docstring); errors name the file and key."""
+        path = Path(path)
+        try:
+            with path.open("rb") as fh:
+                d = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(path, None, f"valid TOML ({exc})") from None
+        except OSError as exc:
+            raise ConfigError(path, None, f"a readable file ({exc.strerror})") from None
+        return cls.from_dict(d, path)
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["masks"] = {s: [[list(p) for p in poly] for poly in polys]
+                      for s, polys in self.masks.items()}
+        return d

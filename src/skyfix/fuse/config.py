@@ -1,0 +1,120 @@
+"""Configuration of the fuse stage (time sync, association, triangulation, smoothing).
+
+Loaded from the optional ``[fuse]`` table of survey.toml, a dict, or built directly. Every
+value is validated here, in one place; errors name the file and key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+from skyfix.errors import ConfigError
+
+__all__ = ["FuseConfig"]
+
+
+@dataclass(frozen=True)
+class FuseConfig:
+    """Parameters of :func:`skyfix.fuse.fuse_run`. Units are in the names.
+
+    Most values are gates and limits, not tuned weights: the per-ray noise is measured from
+    each track, the clock offsets from the data, the smoother's process noise by maximum
+    likelihood over ``process_noise_grid``.
+    """
+
+    # which identify rows become ray tracks
+    aircraft_class: str = "aircraft"
+    min_confidence: float = 0.5
+    min_track_detections: int = 5
+    # per-ray noise: measured per track from second differences of the pixel track
+    sigma_px_floor: float = 0.1
+    sigma_px_default: float = 1.0
+    noise_window: int = 31
+    # interpolation of ray tracks onto common epochs
+    max_gap_s: float = 0.35
+    epoch_step_s: float | None = None
+    # association
+    assoc_step_s: float = 0.2
+    assoc_clock_tolerance_s: float = 0.1
+    assoc_gate_sigma: float = 4.0
+    assoc_min_fraction: float = 0.7
+    assoc_min_overlap_s: float = 1.0
+    max_range_m: float = 30000.0
+    # clock offsets (stamp = reference time + offset_s)
+    estimate_clock_offsets: bool = True
+    reference_site: str | None = None
+    clock_offsets_s: dict = field(default_factory=dict)
+    max_clock_offset_s: float = 0.5
+    clock_max_sigma_s: float = 0.05
+    clock_blocks: int = 10
+    clock_max_epochs: int = 4000
+    # triangulation and outliers
+    outlier_p: float = 1e-3
+    min_convergence_deg: float = 1.0
+    inflate_from_residuals: bool = True
+    # smoothing
+    smoother: str = "rts"
+    process_noise_grid: tuple = (0.003, 0.03, 0.3, 3.0, 30.0)
+    split_gap_s: float = 5.0
+    min_fused_epochs: int = 10
+
+    @classmethod
+    def from_dict(cls, d: dict, file: str | Path | None = None, where: str = "fuse"
+                  ) -> "FuseConfig":
+        """Validate ``d`` (e.g. survey.toml's ``[fuse]`` table) and build a config."""
+        if not isinstance(d, dict):
+            raise ConfigError(file, where, "a table of fuse settings", d)
+        known = {f.name: f for f in fields(cls)}
+        default = cls()
+        kw = {}
+        for key, value in d.items():
+            full = f"{where}.{key}"
+            if key not in known:
+                raise ConfigError(file, full, f"one of {sorted(known)}", key)
+            ref = getattr(default, key)
+            if key == "reference_site":
+                if value is not None and not isinstance(value, str):
+                    raise ConfigError(file, full, "a site name or 'mean'", value)
+            elif key == "epoch_step_s":
+                if not _is_num(value) or value <= 0:
+                    raise ConfigError(file, full, "a positive number of seconds", value)
+                value = float(value)
+            elif key == "clock_offsets_s":
+                if not isinstance(value, dict) or not all(_is_num(v) for v in value.values()):
+                    raise ConfigError(file, full, "a table site = offset_s", value)
+                value = {str(k): float(v) for k, v in value.items()}
+            elif key == "process_noise_grid":
+                if (not isinstance(value, (list, tuple)) or not value
+                        or not all(_is_num(v) and v > 0 for v in value)):
+                    raise ConfigError(file, full, "a list of positive numbers (m^2/s^3)", value)
+                value = tuple(float(v) for v in value)
+            elif key == "smoother":
+                if value not in ("rts", "none"):
+                    raise ConfigError(file, full, "'rts' or 'none'", value)
+            elif isinstance(ref, bool):
+                if not isinstance(value, bool):
+                    raise ConfigError(file, full, "true or false", value)
+            elif isinstance(ref, int):
+                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                    raise ConfigError(file, full, "a positive integer", value)
+            elif isinstance(ref, float):
+                if not _is_num(value) or value < 0:
+                    raise ConfigError(file, full, "a non-negative number", value)
+                value = float(value)
+            elif isinstance(ref, str):
+                if not isinstance(value, str):
+                    raise ConfigError(file, full, "a string", value)
+            kw[key] = value
+        cfg = replace(default, **kw)
+        if not 0 < cfg.outlier_p < 1:
+            raise ConfigError(file, f"{where}.outlier_p", "a probability in (0, 1)", cfg.outlier_p)
+        if not 0 < cfg.assoc_min_fraction <= 1:
+            raise ConfigError(file, f"{where}.assoc_min_fraction", "a fraction in (0, 1]",
+                              cfg.assoc_min_fraction)
+        return cfg
+
+
+def _is_num(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)

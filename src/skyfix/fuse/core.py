@@ -1,0 +1,184 @@
+"""Fusion of per-site ray tracks into 3D trajectories (no file I/O here).
+
+:func:`fuse_tracks` runs: association -> clock offsets -> per-epoch N-view triangulation
+(:func:`skyfix.triangulate.triangulate`) with outlier rejection -> RTS smoothing.
+
+Outliers: with three or more rays, a ray whose normalized residual squared exceeds the
+chi-square(2) quantile ``1 - outlier_p`` is dropped (worst first) and the point re-solved;
+an epoch whose total chi-square (``2 n - 3`` degrees of freedom) still fails is dropped
+(with two rays this is the only test possible: which ray is wrong cannot be told).
+
+Honest sigmas: each ray's sigma comes from its track's measured pixel noise through the lens
+model. Per track, the median of the epochs' chi-square over its median under the model is a
+variance factor; when it exceeds 1 (errors beyond the white pixel noise: calibration,
+orientation, clock) all that track's ray sigmas are scaled up by its square root.
+Interpolated rays keep the sigma of a raw sample although their variance is lower: that
+compensates the correlation between neighbouring epochs that share raw samples, which a
+smoother assuming independent measurements would otherwise turn into overconfidence.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy.stats import chi2 as chi2_dist
+
+from skyfix.fuse.associate import associate
+from skyfix.fuse.config import FuseConfig
+from skyfix.fuse.smooth import rts_smooth
+from skyfix.fuse.sync import estimate_clock_offsets, group_epochs, sample_group
+from skyfix.fuse.tracks import RayTrack, merge_tracks
+from skyfix.triangulate import Triangulation, TriangulationFlag, triangulate
+
+__all__ = ["FusedTrack", "FuseResult", "fuse_tracks", "triangulate_robust"]
+
+log = logging.getLogger("skyfix.fuse")
+
+
+@dataclass
+class FusedTrack:
+    """One located object. Arrays are over its kept epochs (reference clock)."""
+
+    track_id: int
+    members: dict[str, RayTrack]
+    t_s: np.ndarray
+    point_enu: np.ndarray          # per-epoch triangulation (E, 3)
+    cov_enu: np.ndarray            # (E, 3, 3), with the variance factor applied
+    n_rays: np.ndarray
+    residual_deg: np.ndarray       # RMS ray residual of the epoch
+    convergence_deg: np.ndarray
+    p_enu: np.ndarray              # smoothed (or = point_enu without smoother)
+    v_enu: np.ndarray
+    cov_p: np.ndarray              # (E, 3, 3)
+    cov_v: np.ndarray
+    variance_factor: float
+    q: float
+    n_outlier_rays: int
+    n_outlier_epochs: int
+
+
+@dataclass
+class FuseResult:
+    tracks: list[FusedTrack]
+    offsets: pd.DataFrame
+    pairs: pd.DataFrame
+    association: pd.DataFrame
+    site_names: list[str]
+    sites_enu: np.ndarray
+    n_site_tracks: dict = field(default_factory=dict)
+
+
+def triangulate_robust(origins, rays, sigma, valid, config: FuseConfig
+                       ) -> tuple[Triangulation, np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate epochs (E, N) dropping outlier rays; returns (tri, valid, chi2, epoch_ok)."""
+    valid = valid.copy()
+    rays = np.where(valid[..., None], rays, [0.0, 0.0, 1.0])
+    sigma = np.where(valid, sigma, 1.0)
+    ray_gate = chi2_dist.ppf(1 - config.outlier_p, 2)
+    for _ in range(valid.shape[-1]):
+        tri = triangulate(origins, rays, sigma, valid, min_convergence_deg=config.min_convergence_deg)
+        c = np.where(valid, (tri.residuals_rad / sigma) ** 2, -1.0)
+        c = np.nan_to_num(c, nan=-1.0)
+        worst = np.argmax(c, axis=-1)
+        cmax = np.take_along_axis(c, worst[:, None], -1)[:, 0]
+        drop = (valid.sum(-1) >= 3) & (cmax > ray_gate)
+        if not drop.any():
+            break
+        valid[np.flatnonzero(drop), worst[drop]] = False
+    c = np.where(valid, (tri.residuals_rad / sigma) ** 2, 0.0)
+    total = np.nan_to_num(c, nan=0.0).sum(-1)
+    dof = np.maximum(2 * valid.sum(-1) - 3, 1)
+    bad_flags = (TriangulationFlag.FEW_RAYS | TriangulationFlag.BEHIND_CAMERA
+                 | TriangulationFlag.BELOW_GROUND | TriangulationFlag.ILL_CONDITIONED)
+    ok = ((tri.flags & int(bad_flags)) == 0) & (valid.sum(-1) >= 2)
+    ok &= chi2_dist.sf(total, dof) >= config.outlier_p
+    return tri, valid, total, ok
+
+
+def _segments(t: np.ndarray, gap_s: float):
+    cuts = np.flatnonzero(np.diff(t) > gap_s) + 1
+    return list(zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(t)]])))
+
+
+def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
+                config: FuseConfig | None = None) -> FuseResult:
+    """Associate, synchronize, triangulate and smooth per-site ray tracks.
+
+    Parameters
+    ----------
+    tracks : ray tracks of all sites (site clock stamps)
+    site_names : the survey's site names, in order; ``sites_enu`` (N, 3) their ENU positions
+    config : FuseConfig (defaults if None)
+    """
+    cfg = config or FuseConfig()
+    o = np.asarray(sites_enu, float)
+    site_pos = {n: o[k] for k, n in enumerate(site_names)}
+    groups, pairs = associate(tracks, site_pos, cfg)
+    members = []
+    for g in groups:
+        by_site: dict[str, list[RayTrack]] = {}
+        for k in g:
+            by_site.setdefault(tracks[k].site, []).append(tracks[k])
+        members.append({s: merge_tracks(sorted(p, key=lambda r: r.t_start_s))
+                        for s, p in by_site.items()})
+    offsets_df = estimate_clock_offsets(members, site_names, o, cfg)
+    offsets = offsets_df["offset_s"].to_numpy(float)
+
+    fused: list[FusedTrack] = []
+    assoc_rows = []
+    for m in members:
+        step = cfg.epoch_step_s or float(np.median(np.concatenate(
+            [np.diff(tr.t_s) for tr in m.values() if len(tr) > 1])))
+        t = group_epochs(m, site_names, offsets, step, cfg.max_gap_s)
+        if len(t) < cfg.min_fused_epochs:
+            continue
+        rays, sig, valid = sample_group(m, site_names, t, offsets, cfg.max_gap_s)
+        tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
+        F = 1.0
+        if cfg.inflate_from_residuals:
+            n = vout.sum(-1)
+            sel = ok & (n >= 2)
+            if sel.sum() >= 5:
+                F = max(float(np.median(total[sel] / chi2_dist.ppf(0.5, 2 * n[sel] - 3))), 1.0)
+            if F > 1.0:
+                sig = sig * np.sqrt(F)
+                tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
+        n_out_rays = int((valid & ~vout).sum())
+        tri_valid = vout
+        n_out_epochs = int((~ok).sum())
+        keep = ok
+        if keep.sum() < cfg.min_fused_epochs:
+            continue
+        tk = t[keep]
+        X = tri.point_enu[keep]
+        C = tri.cov_enu[keep]
+        res = tri.residuals_rad[keep]
+        nr = tri_valid[keep].sum(-1)
+        rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
+        P = np.empty((len(tk), 6, 6))
+        pos, vel = X.copy(), np.full_like(X, np.nan)
+        q_used = float("nan")
+        if cfg.smoother == "rts":
+            for a, b in _segments(tk, cfg.split_gap_s):
+                sm = rts_smooth(tk[a:b], X[a:b], C[a:b], cfg.process_noise_grid)
+                pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
+                q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
+        else:
+            P[:] = np.nan
+            P[:, :3, :3] = C
+        tid = len(fused) + 1
+        fused.append(FusedTrack(tid, m, tk, X, C, nr, rms, tri.convergence_deg[keep], pos, vel,
+                                P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs))
+        for s, tr in m.items():
+            ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)
+            for i in ids:
+                assoc_rows.append({"track_id": tid, "site": s, "site_track_id": int(i),
+                                   "t_start_unix_s": tr.t_start_s, "t_end_unix_s": tr.t_end_s,
+                                   "n_detections": len(tr)})
+    assoc = pd.DataFrame(assoc_rows, columns=["track_id", "site", "site_track_id",
+                                              "t_start_unix_s", "t_end_unix_s", "n_detections"])
+    counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
+    return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts)

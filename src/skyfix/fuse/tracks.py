@@ -1,0 +1,208 @@
+"""Per-site ray tracks: one identified aircraft track at one site, as unit ENU rays in time.
+
+A :class:`RayTrack` holds the site-clock stamps, the unit rays and each ray's 1-sigma angular
+error. It interpolates onto arbitrary times with a C1 (Akima) interpolant of the ray's
+Cartesian components, renormalized: no azimuth wrap, no pole at the zenith. Dropped frames
+are bridged; gaps longer than ``max_gap_s`` give invalid samples.
+
+Per-ray noise is measured from the track itself: the robust scatter of each pixel sample
+about the line through its two neighbours (second differences; the aircraft's own motion
+curves a 30 fps track by hundredths of a pixel), in a sliding window, so a ray's sigma
+follows the detection quality along the track (small far blobs, clouds, large near blobs).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.interpolate import Akima1DInterpolator
+
+from skyfix.camera import Camera
+from skyfix.errors import DataError
+from skyfix.fuse.config import FuseConfig
+
+__all__ = ["RayTrack", "pixel_noise_px", "tracks_from_table", "merge_tracks"]
+
+
+@dataclass
+class RayTrack:
+    """One site's track of one object.
+
+    Attributes
+    ----------
+    site : site name
+    track_id : the identify stage's track id at that site (a list for merged fragments)
+    t_s : (n,) site-clock stamps, strictly increasing, UTC POSIX seconds
+    rays_enu : (n, 3) unit ENU rays
+    sigma_rad : (n,) 1-sigma angular error of each ray
+    """
+
+    site: str
+    track_id: int | tuple
+    t_s: np.ndarray
+    rays_enu: np.ndarray
+    sigma_rad: np.ndarray
+
+    def __post_init__(self) -> None:
+        order = np.argsort(self.t_s, kind="stable")
+        t = np.asarray(self.t_s, float)[order]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        self.t_s = t[keep]
+        r = np.asarray(self.rays_enu, float)[order][keep]
+        self.rays_enu = r / np.linalg.norm(r, axis=-1, keepdims=True)
+        self.sigma_rad = np.broadcast_to(np.asarray(self.sigma_rad, float),
+                                         (len(order),))[order][keep].copy()
+        self._segments = None
+        self._seg_gap = None
+
+    @property
+    def t_start_s(self) -> float:
+        return float(self.t_s[0])
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self.t_s[-1])
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def _build(self, max_gap_s: float):
+        if self._segments is not None and self._seg_gap == max_gap_s:
+            return self._segments
+        t = self.t_s
+        cuts = np.flatnonzero(np.diff(t) > max_gap_s) + 1
+        segs = []
+        for a, b in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(t)]])):
+            if b - a >= 3:
+                f = Akima1DInterpolator(t[a:b], self.rays_enu[a:b], axis=0)
+            elif b - a == 2:
+                f = None  # linear
+            else:
+                continue
+            segs.append((a, b, f))
+        self._segments, self._seg_gap = segs, max_gap_s
+        return segs
+
+    def sample(self, t_query_s, max_gap_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rays (m, 3), sigma_rad (m,) and valid (m,) at site-clock times ``t_query_s`` (m,).
+
+        Invalid (NaN rays) outside the track and inside gaps longer than ``max_gap_s``.
+        """
+        tq = np.asarray(t_query_s, float)
+        rays = np.full(tq.shape + (3,), np.nan)
+        valid = np.zeros(tq.shape, bool)
+        t = self.t_s
+        for a, b, f in self._build(max_gap_s):
+            m = (tq >= t[a]) & (tq <= t[b - 1])
+            if not m.any():
+                continue
+            if f is None:
+                w = ((tq[m] - t[a]) / (t[a + 1] - t[a]))[:, None]
+                rays[m] = (1 - w) * self.rays_enu[a] + w * self.rays_enu[a + 1]
+            else:
+                rays[m] = f(tq[m])
+            valid |= m
+        n = np.linalg.norm(rays, axis=-1, keepdims=True)
+        rays = rays / np.where(valid[..., None], n, 1.0)
+        sigma = np.interp(tq, t, self.sigma_rad)
+        return rays, np.where(valid, sigma, np.nan), valid
+
+    def angular_rate_rad_s(self, t_query_s, max_gap_s: float) -> np.ndarray:
+        """|d ray / dt| (rad/s) at ``t_query_s`` by central differences (NaN where invalid)."""
+        tq = np.asarray(t_query_s, float)
+        h = 0.05
+        r0, _, v0 = self.sample(tq - h, max_gap_s)
+        r1, _, v1 = self.sample(tq + h, max_gap_s)
+        rate = np.linalg.norm(r1 - r0, axis=-1) / (2 * h)
+        return np.where(v0 & v1, rate, np.nan)
+
+
+def pixel_noise_px(t_s: np.ndarray, u_px: np.ndarray, v_px: np.ndarray, window: int,
+                   floor_px: float, default_px: float) -> np.ndarray:
+    """Per-sample 1-sigma pixel noise (isotropic, px) measured from the track itself.
+
+    Each interior sample's deviation from the straight line through its neighbours has
+    variance ``sigma^2 (1 + a^2 + (1 - a)^2)`` (``a`` its time fraction between them, 1/2
+    for a uniform track); the robust (MAD) scale over a sliding window of ``window`` samples
+    gives a local sigma. Tracks shorter than 5 samples get ``default_px``.
+    """
+    t = np.asarray(t_s, float)
+    n = len(t)
+    if n < 5:
+        return np.full(n, float(default_px))
+    a = (t[1:-1] - t[:-2]) / (t[2:] - t[:-2])
+    scale = np.sqrt(1 + a ** 2 + (1 - a) ** 2)
+    du = (u_px[1:-1] - ((1 - a) * u_px[:-2] + a * u_px[2:])) / scale
+    dv = (v_px[1:-1] - ((1 - a) * v_px[:-2] + a * v_px[2:])) / scale
+    dev = np.concatenate([np.abs(du), np.abs(dv)])
+    # |N(0, s)| has median 0.6745 s; per sample, pool u and v in the window
+    s = pd.Series(np.abs(du) + np.abs(dv))
+    w = max(5, min(window, n - 2))
+    med = s.rolling(w, center=True, min_periods=3).median().to_numpy()
+    med_global = np.median(dev) / 0.6745
+    # median of |X| + |Y| for independent X, Y ~ N(0, 1) is 1.4863 (computed numerically)
+    local = med / 1.4863
+    local = np.where(np.isfinite(local), local, med_global)
+    out = np.concatenate([[local[0]], local, [local[-1]]])
+    return np.maximum(out, floor_px)
+
+
+def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
+                      config: FuseConfig, file=None) -> list[RayTrack]:
+    """Ray tracks of one site from an identify table (detection columns + track_id, class).
+
+    Keeps rows with ``class == config.aircraft_class``, ``confidence >= min_confidence`` and
+    ``track_id >= 0``; tracks with fewer than ``min_track_detections`` rows are dropped.
+    ``camera`` converts the measured pixel noise to angles (``Camera.angular_sigma_rad``);
+    without one, 1 px is taken as 1/275 rad (a 960 px, 200 degree fish-eye).
+    """
+    need = {"t_unix_s", "track_id", "class", "u_px", "v_px"}
+    missing = need - set(df.columns)
+    if missing:
+        raise DataError(file, f"identify table is missing columns {sorted(missing)}")
+    if not {"ray_e", "ray_n", "ray_u"} <= set(df.columns):
+        if not {"azimuth_deg", "elevation_deg"} <= set(df.columns):
+            raise DataError(file, "identify table has neither ray_e/ray_n/ray_u nor "
+                                  "azimuth_deg/elevation_deg columns")
+    sel = (df["class"] == config.aircraft_class) & (df["track_id"] >= 0)
+    if "confidence" in df.columns:
+        sel &= df["confidence"].fillna(0) >= config.min_confidence
+    d = df.loc[sel]
+    out = []
+    for tid, g in d.groupby("track_id", sort=True):
+        g = g.sort_values("t_unix_s")
+        g = g.groupby("t_unix_s", sort=True).mean(numeric_only=True).reset_index()
+        if len(g) < config.min_track_detections:
+            continue
+        if {"ray_e", "ray_n", "ray_u"} <= set(g.columns):
+            rays = g[["ray_e", "ray_n", "ray_u"]].to_numpy(float)
+        else:
+            az = np.radians(g["azimuth_deg"].to_numpy(float))
+            el = np.radians(g["elevation_deg"].to_numpy(float))
+            rays = np.column_stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)])
+        t = g["t_unix_s"].to_numpy(float)
+        u = g["u_px"].to_numpy(float)
+        v = g["v_px"].to_numpy(float)
+        if not (np.isfinite(rays).all() and np.isfinite(t).all()):
+            raise DataError(file, f"track {tid} has non-finite rays or times")
+        spx = pixel_noise_px(t, u, v, config.noise_window, config.sigma_px_floor,
+                             config.sigma_px_default)
+        if camera is not None:
+            sig = camera.angular_sigma_rad(u, v, 1.0) * spx
+        else:
+            sig = spx / 275.0
+        out.append(RayTrack(site, int(tid), t, rays, sig))
+    return out
+
+
+def merge_tracks(parts: list[RayTrack]) -> RayTrack:
+    """One RayTrack from fragments of the same object at one site (by time)."""
+    if len(parts) == 1:
+        return parts[0]
+    return RayTrack(parts[0].site, tuple(int(p.track_id) if not isinstance(p.track_id, tuple)
+                                         else p.track_id for p in parts),
+                    np.concatenate([p.t_s for p in parts]),
+                    np.concatenate([p.rays_enu for p in parts]),
+                    np.concatenate([p.sigma_rad for p in parts]))

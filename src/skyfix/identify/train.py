@@ -1,0 +1,258 @@
+"""Training the crop classifier (PyTorch, ``train`` extra) and export to one ONNX file.
+
+``train(crops_dir, out_onnx, epochs=..., seed=...)`` reads CROPS_DIR/aircraft/*.png and
+CROPS_DIR/other/*.png (the paper's layout), trains the compact CNN from scratch with
+augmentation (any rotation, flips, scale, colour gain, noise), picks the aircraft threshold on a
+held-out validation split (highest recall at precision >= ``target_precision``), and exports a
+single self-contained ONNX file whose metadata carries classes, input size and threshold.
+
+Only this module imports torch, and only inside its functions.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from skyfix.errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["train", "load_crop_dir", "build_model", "export_onnx", "IMAGE_SUFFIXES"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+CLASSES = ("other", "aircraft")
+
+
+def load_crop_dir(crops_dir: str | Path, size: int = 32) -> tuple[np.ndarray, np.ndarray, list]:
+    """Load CROPS_DIR/aircraft and CROPS_DIR/other as preprocessed arrays.
+
+    Returns x float32 (N, 3, S, S), y int64 (N,) (1 = aircraft), file paths.
+    """
+    import cv2
+
+    from skyfix.identify.classify import preprocess_crops
+
+    root = Path(crops_dir)
+    if not root.is_dir():
+        raise ConfigError(None, "CROPS_DIR", "a folder with aircraft/ and other/ subfolders",
+                          str(root))
+    files, labels = [], []
+    for label, cls in enumerate(CLASSES):
+        d = root / cls
+        if not d.is_dir():
+            raise DataError(root, f"has no '{cls}/' subfolder (expected {root}/aircraft/*.png "
+                            f"and {root}/other/*.png)")
+        fs = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not fs:
+            raise DataError(d, f"has no images (expected *.png crops of class '{cls}')")
+        files += fs
+        labels += [label] * len(fs)
+    imgs = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DataError(f, "not a readable image")
+        imgs.append(img)
+    x, _ = preprocess_crops(imgs, size)
+    return x, np.asarray(labels, np.int64), files
+
+
+def build_model(width: int = 16):
+    """The compact CNN (torch.nn.Module): 4 conv stages, global pooling, linear head.
+
+    Input (N, 3, S, S) in [0, 1]; each crop is standardized inside the network; output
+    softmax probabilities (N, 2) [other, aircraft]. About 50 k parameters at width 16.
+    """
+    import torch
+    from torch import nn
+
+    def block(cin, cout):
+        return [nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
+                nn.ReLU(inplace=True)]
+
+    class CropNet(nn.Module):
+        def __init__(self, c: int):
+            super().__init__()
+            self.features = nn.Sequential(
+                *block(3, c), *block(c, c), nn.MaxPool2d(2),
+                *block(c, 2 * c), nn.MaxPool2d(2),
+                *block(2 * c, 4 * c), nn.MaxPool2d(2),
+                *block(4 * c, 4 * c),
+            )
+            self.head = nn.Sequential(nn.Flatten(), nn.Dropout(0.2), nn.Linear(8 * c, 2))
+
+        def logits(self, x):
+            m = x.mean(dim=(1, 2, 3), keepdim=True)
+            s = x.std(dim=(1, 2, 3), keepdim=True)
+            x = (x - m) / (s + 0.02)
+            f = self.features(x)
+            f = torch.cat([f.mean(dim=(2, 3)), f.amax(dim=(2, 3))], dim=1)
+            return self.head(f)
+
+        def forward(self, x):
+            return torch.softmax(self.logits(x), dim=1)
+
+    return CropNet(width)
+
+
+def _augment(xb, gen):
+    """Random rotation (any angle), flip, scale, shift, per-channel gain, blur-free noise."""
+    import torch
+    import torch.nn.functional as F
+
+    n = xb.shape[0]
+    ang = torch.rand(n, generator=gen) * 2 * np.pi
+    scale = torch.exp((torch.rand(n, generator=gen) - 0.5) * 0.5)  # 0.78-1.28
+    flip = torch.where(torch.rand(n, generator=gen) < 0.5, -1.0, 1.0)
+    cos, sin = torch.cos(ang) / scale, torch.sin(ang) / scale
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, 0] = cos * flip
+    theta[:, 0, 1] = -sin
+    theta[:, 1, 0] = sin * flip
+    theta[:, 1, 1] = cos
+    theta[:, :, 2] = (torch.rand(n, 2, generator=gen) - 0.5) * 0.2
+    grid = F.affine_grid(theta, list(xb.shape), align_corners=False)
+    xb = F.grid_sample(xb, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    gain = 1 + (torch.rand(n, 3, 1, 1, generator=gen) - 0.5) * 0.3
+    bright = (torch.rand(n, 1, 1, 1, generator=gen) - 0.5) * 0.3
+    contrast = torch.exp((torch.rand(n, 1, 1, 1, generator=gen) - 0.5) * 0.8)
+    m = xb.mean(dim=(1, 2, 3), keepdim=True)
+    xb = (xb - m) * contrast + m + bright
+    xb = xb * gain + torch.randn(xb.shape, generator=gen) * (torch.rand(n, 1, 1, 1, generator=gen) * 0.03)
+    return xb.clamp(0, 1)
+
+
+def _pick_threshold(p: np.ndarray, y: np.ndarray, target_precision: float) -> float:
+    """Lowest threshold whose precision on (p, y) is >= target_precision; 0.5 if none."""
+    order = np.argsort(-p)
+    ps, ys = p[order], y[order]
+    tp = np.cumsum(ys == 1)
+    fp = np.cumsum(ys == 0)
+    prec = tp / np.maximum(tp + fp, 1)
+    ok = np.nonzero(prec >= target_precision)[0]
+    if len(ok) == 0:
+        return 0.5
+    k = ok[-1]
+    # threshold between the last accepted and the next score, at least a little above 0
+    nxt = ps[k + 1] if k + 1 < len(ps) else 0.0
+    return float(min(0.5, max(1e-3, 0.5 * (ps[k] + nxt))))
+
+
+def export_onnx(model, out_onnx: str | Path, size: int, metadata: dict) -> Path:
+    """Export to ONE self-contained ONNX file (weights inside, no side file) with metadata."""
+    import onnx
+    import torch
+
+    out = Path(out_onnx)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    dummy = torch.zeros(2, 3, size, size)
+    tmp = out.with_name(out.name + ".tmp")
+    torch.onnx.export(model, (dummy,), str(tmp), input_names=["crop"], output_names=["prob"],
+                      dynamic_axes={"crop": {0: "n"}, "prob": {0: "n"}}, opset_version=17,
+                      dynamo=False)
+    m = onnx.load(str(tmp))
+    for k, v in metadata.items():
+        entry = m.metadata_props.add()
+        entry.key, entry.value = str(k), str(v)
+    onnx.checker.check_model(m)
+    onnx.save(m, str(tmp), save_as_external_data=False)
+    tmp.replace(out)
+    return out
+
+
+def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed: int = 0,
+          batch_size: int = 128, size: int = 32, width: int = 16, lr: float = 3e-3,
+          val_fraction: float = 0.1, target_precision: float = 0.995,
+          threads: int | None = None, max_steps: int | None = None,
+          progress: bool = True, trained_on: str = "") -> dict:
+    """Train the crop classifier from CROPS_DIR and write a single-file ONNX model.
+
+    Parameters
+    ----------
+    crops_dir : folder with ``aircraft/`` and ``other/`` image subfolders
+    out_onnx : output .onnx path
+    epochs : passes over the training split
+    seed : seeds the split, initialization, batches and augmentation
+    max_steps : stop after this many optimizer steps (quick tests)
+    threads : torch CPU threads (default: all cores, at most 8)
+
+    Returns
+    -------
+    dict: n_train, n_val, val accuracy / recall / precision at the chosen threshold,
+    threshold, train_time_s, out_onnx.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads or min(8, os.cpu_count() or 1))
+    x, y, _ = load_crop_dir(crops_dir, size)
+    rng = np.random.default_rng(seed)
+    idx = rng.permutation(len(y))
+    n_val = int(round(len(y) * val_fraction)) if len(y) >= 20 else 0
+    val, tr = idx[:n_val], idx[n_val:]
+    xt, yt = torch.from_numpy(x[tr]), torch.from_numpy(y[tr])
+    model = build_model(width)
+    steps_per_epoch = max(1, int(np.ceil(len(tr) / batch_size)))
+    total = epochs * steps_per_epoch if max_steps is None else min(max_steps, epochs * steps_per_epoch)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(total, 1),
+                                                pct_start=0.15)
+    # class balance: weight classes inversely to their counts
+    counts = np.bincount(y[tr], minlength=2).astype(float)
+    w = torch.tensor(counts.sum() / (2 * np.maximum(counts, 1)), dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+    step = 0
+    model.train()
+    for ep in range(epochs):
+        perm = torch.randperm(len(tr), generator=gen)
+        run_loss = 0.0
+        for b in range(steps_per_epoch):
+            if step >= total:
+                break
+            j = perm[b * batch_size:(b + 1) * batch_size]
+            xb = _augment(xt[j], gen)
+            loss = F.cross_entropy(model.logits(xb), yt[j], weight=w, label_smoothing=0.02)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            run_loss += float(loss.detach())
+        if progress:
+            log.warning("epoch %d/%d loss %.4f (%.0f s)", ep + 1, epochs,
+                        run_loss / steps_per_epoch, time.perf_counter() - t0)
+        if step >= total:
+            break
+    model.eval()
+    report = {"n_train": int(len(tr)), "n_val": int(n_val), "epochs": epochs, "steps": step,
+              "seed": seed, "size": size, "width": width}
+    threshold = 0.5
+    if n_val:
+        with torch.no_grad():
+            pv = model(torch.from_numpy(x[val]))[:, 1].numpy()
+        yv = y[val]
+        threshold = _pick_threshold(pv, yv, target_precision)
+        pred = pv >= threshold
+        tp = int(np.sum(pred & (yv == 1)))
+        fp = int(np.sum(pred & (yv == 0)))
+        fn = int(np.sum(~pred & (yv == 1)))
+        report.update(val_accuracy=float(np.mean(pred == (yv == 1))),
+                      val_recall=tp / max(tp + fn, 1), val_precision=tp / max(tp + fp, 1))
+    report["threshold"] = threshold
+    meta = {"skyfix:classes": ",".join(CLASSES), "skyfix:input_size": size,
+            "skyfix:threshold": f"{threshold:.6g}", "skyfix:input": "BGR float [0,1] NCHW",
+            "skyfix:trained_on": trained_on or str(Path(crops_dir).name),
+            "skyfix:train_report": json.dumps(report)}
+    export_onnx(model, out_onnx, size, meta)
+    report["train_time_s"] = time.perf_counter() - t0
+    report["out_onnx"] = str(out_onnx)
+    return report

@@ -1,0 +1,156 @@
+"""3D silhouettes of aircraft and birds: planar polygons in the body frame.
+
+Body frame: x forward, y left, z up, metres, origin at the reference point (the point the
+truth trajectory gives). A solid is approximated by a few planar polygons (planform of wings
+and tail, top and side outlines of the fuselage, fin); the union of their projections is
+its silhouette from any aspect. Edges are subdivided so that projecting them point by point
+through a fish-eye lens bends them correctly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Silhouette", "aircraft_silhouette", "subdivide", "bird_points"]
+
+
+@dataclass(frozen=True)
+class Silhouette:
+    """Polygons (list of (n_i, 3) arrays, body frame, metres) and their opacities (0-1)."""
+
+    polygons: tuple[np.ndarray, ...]
+    alphas: tuple[float, ...]
+
+    @property
+    def points(self) -> np.ndarray:
+        """All vertices stacked (N, 3)."""
+        return np.concatenate(self.polygons)
+
+    @property
+    def splits(self) -> np.ndarray:
+        """Cumulative vertex counts, to split :attr:`points` back into polygons."""
+        return np.cumsum([len(p) for p in self.polygons])[:-1]
+
+
+def subdivide(poly: np.ndarray, max_seg: float) -> np.ndarray:
+    """Insert points so that no edge of the closed polygon (n, 3) is longer than max_seg."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        k = max(1, int(math.ceil(np.linalg.norm(b - a) / max_seg)))
+        f = np.arange(k)[:, None] / k
+        out.append(a + f * (b - a))
+    return np.concatenate(out)
+
+
+def _outline(xs, half_widths):
+    """Symmetric outline through (x, +w) forward then (x, -w) back: (n, 2)."""
+    xs, w = np.asarray(xs, float), np.asarray(half_widths, float)
+    return np.concatenate([np.column_stack([xs, w]), np.column_stack([xs[::-1], -w[::-1]])])
+
+
+def _xy(p2, z=0.0):
+    return np.column_stack([p2[:, 0], p2[:, 1], np.full(len(p2), z)])
+
+
+def _xz(p2, y=0.0):
+    return np.column_stack([p2[:, 0], np.full(len(p2), y), p2[:, 1]])
+
+
+def _ellipse(a, b, n=24):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([a * np.cos(t), b * np.sin(t)])
+
+
+def _fuselage(L, R, nose=0.12, tail=0.3, x_c=0.0):
+    xs = x_c + L * np.array([0.5, 0.5 - nose * 0.4, 0.5 - nose, 0.0, -0.5 + tail, -0.5])
+    w = R * np.array([0.05, 0.7, 1.0, 1.0, 0.6, 0.2])
+    return _outline(xs, w)
+
+
+def _wing(span, root, tip, sweep_m, x_root):
+    """Planform of both wings: (n, 2) in (x, y)."""
+    hs = span / 2
+    right = [(x_root + root / 2, 0.0), (x_root + root / 2 - sweep_m, -hs),
+             (x_root + root / 2 - sweep_m - tip, -hs), (x_root - root / 2, 0.0)]
+    left = [(x, -y) for x, y in right[::-1]]
+    return np.array(right + left[1:-1], float)
+
+
+def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhouette:
+    """A jet, propeller aircraft or helicopter of real dimensions (see module docstring)."""
+    b, L = float(wingspan_m), float(length_m)
+    polys, alphas = [], []
+    if kind == "jet":
+        R = 0.055 * L
+        fus = _fuselage(L, R, nose=0.1, tail=0.3)
+        polys += [_xy(fus), _xz(fus)]
+        polys.append(_xy(_wing(b, 0.2 * L, 0.05 * L, 0.45 * b * math.tan(math.radians(27)),
+                               0.02 * L), -0.3 * R))
+        polys.append(_xy(_wing(0.34 * b, 0.1 * L, 0.04 * L, 0.17 * b * 0.6, -0.42 * L)))
+        fin = np.array([[-0.33 * L, 0], [-0.5 * L, 0.17 * L], [-0.56 * L, 0.17 * L],
+                        [-0.5 * L, 0]])
+        polys.append(_xz(fin))
+        for y in (-0.17 * b, 0.17 * b):  # engine nacelles under the wing
+            e = _outline([0.1 * L, 0.08 * L, -0.02 * L], [0.02 * L, 0.025 * L, 0.02 * L])
+            polys.append(_xz(np.column_stack([e[:, 0], e[:, 1] - 0.06 * L]), y))
+        alphas += [1.0] * len(polys)
+    elif kind == "prop":
+        R = 0.06 * L
+        fus = _fuselage(L, R, nose=0.08, tail=0.35)
+        polys += [_xy(fus), _xz(fus)]
+        polys.append(_xy(_wing(b, 0.16 * L, 0.1 * L, 0.02 * b, 0.12 * L), 0.5 * R))
+        polys.append(_xy(_wing(0.33 * b, 0.12 * L, 0.08 * L, 0.01 * b, -0.42 * L)))
+        fin = np.array([[-0.32 * L, 0], [-0.46 * L, 0.16 * L], [-0.52 * L, 0.16 * L],
+                        [-0.5 * L, 0]])
+        polys.append(_xz(fin))
+        alphas += [1.0] * len(polys)
+        disk = _ellipse(0.16 * b, 0.16 * b)  # propeller disk (blurred by its motion)
+        polys.append(np.column_stack([np.full(len(disk), 0.5 * L), disk[:, 0], disk[:, 1]]))
+        alphas.append(0.25)
+    elif kind == "helicopter":
+        D = b  # rotor diameter
+        pod = _outline(np.array([0.3, 0.25, 0.1, -0.1, -0.15]) * D,
+                       np.array([0.02, 0.07, 0.09, 0.08, 0.04]) * D)
+        boom = _outline(np.array([-0.12, -0.62]) * D, np.array([0.025, 0.012]) * D)
+        polys += [_xy(pod), _xz(pod), _xy(boom), _xz(boom)]
+        fin = np.array([[-0.56 * D, 0], [-0.63 * D, 0.12 * D], [-0.66 * D, 0.12 * D],
+                        [-0.64 * D, 0]])
+        polys.append(_xz(fin))
+        skid = _outline(np.array([0.22, -0.12]) * D, np.array([0.01, 0.01]) * D)
+        for y in (-0.07 * D, 0.07 * D):
+            polys.append(_xz(np.column_stack([skid[:, 0], skid[:, 1] - 0.1 * D]), y))
+        alphas += [1.0] * len(polys)
+        polys.append(_xy(_ellipse(D / 2, D / 2, 36), 0.1 * D))  # main rotor disk
+        alphas.append(0.3)
+        tr = _ellipse(0.09 * D, 0.09 * D, 16)
+        polys.append(_xz(tr + np.array([-0.63 * D, 0.05 * D]), 0.02 * D))
+        alphas.append(0.3)
+    else:
+        raise ValueError(f"unknown aircraft kind {kind!r}")
+    seg = max(b, L) / 24
+    polys = tuple(subdivide(np.asarray(p, float), seg) for p in polys)
+    return Silhouette(polys, tuple(alphas))
+
+
+def bird_points(span_m: float, flap: np.ndarray) -> np.ndarray:
+    """Bird outline (T, 10, 3) body frame for flap phase values in [-1, 1] (T,)."""
+    s = span_m / 2
+    f = np.asarray(flap, float)[:, None]
+    T = len(f)
+    pts = np.zeros((T, 10, 3))
+    base = np.array([[0.45, 0, 0], [0.1, 0.06, 0], [0.05, 0.5, 0], [-0.1, 1.0, 0],
+                     [-0.12, 0.45, 0], [-0.45, 0.05, 0], [-0.12, -0.45, 0], [-0.1, -1.0, 0],
+                     [0.05, -0.5, 0], [0.1, -0.06, 0]]) * [0.6 * s, s, 0]
+    pts[:] = base
+    # wing points move up and inward as the wing beats (cos of the beat angle)
+    for i, w in ((2, 0.5), (3, 1.0), (4, 0.45), (6, 0.45), (7, 1.0), (8, 0.5)):
+        ang = np.arcsin(np.clip(f[:, 0] * 0.55, -0.99, 0.99)) * w
+        r = abs(base[i, 1])
+        pts[:, i, 1] = np.sign(base[i, 1]) * r * np.cos(ang)
+        pts[:, i, 2] = r * np.sin(ang)
+    return pts
