@@ -346,7 +346,7 @@ def plot_figure11(cal: PaperCalibration, path: str | Path, title: str | None = N
     path = Path(path)
     fig = Figure(figsize=(8, 4.5), dpi=110)
     ax = fig.add_subplot(1, 1, 1)
-    labels = [f"{s['from_deg']:g}-{s['to_deg']:g}" for s in cal.steps]
+    labels = [f"{s['from_deg']:g}\u2192{s['to_deg']:g}" for s in cal.steps]
     x = np.arange(len(labels))
     y = np.array([s["pixel_distance_px"] for s in cal.steps])
     err = np.array([s["std_px"] for s in cal.steps])

@@ -137,12 +137,16 @@ def fit_frame_times(t_host_unix_s, nominal_fps: float, sensor_t_s=None,
     k = np.maximum(1, np.rint(np.diff(t) / period)).astype(np.int64)
     num = np.concatenate([[0], np.cumsum(k)])
     a, b = quantile_line(num, t, quantile)
-    for _ in range(2):
-        guess = np.rint((t - a) / b - 0.5 * 0).astype(np.int64)
+    for _ in range(3):
+        # delays are >= 0 above the lower envelope: a frame up to 0.8 periods late keeps
+        # its number, one 0.2 periods early (below the quantile line) too
+        guess = np.floor((t - a) / b + 0.2).astype(np.int64)
+        # a collision means the earlier frame was late (delays only make frames look later):
+        # walk backwards and push it down, keeping numbers strictly increasing
+        for i in range(n - 2, -1, -1):
+            if guess[i] >= guess[i + 1]:
+                guess[i] = guess[i + 1] - 1
         guess -= guess[0]
-        for i in range(1, n):  # keep frame numbers strictly increasing
-            if guess[i] <= guess[i - 1]:
-                guess[i] = guess[i - 1] + 1
         if np.array_equal(guess, num):
             break
         num = guess
