@@ -209,7 +209,7 @@ class KannalaBrandt(LensModel):
         for _ in range(_NEWTON_ITERS):
             step = (self._dist(th) - rd) / self._ddist(th)
             th = th - step
-            if np.all(np.abs(step) < 1e-15):
+            if np.all(np.abs(step) < 1e-13):
                 break
         safe = np.where(rd > 0, rd, 1.0)
         return _ray_from_theta(th, np.where(rd > 0, a / safe, 1.0), np.where(rd > 0, b / safe, 0.0))

@@ -85,6 +85,9 @@ def inv3_sym(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return inv, det
 
 
+_CHUNK = 4096  # epochs per chunk (measured: 4096 fastest of 4096..all at once)
+
+
 def _sym3_solve(a, b, c, d, e, f, g0, g1, g2):
     """Solve [[a b c] [b d e] [c e f]] x = g for component arrays; returns x and the inverse."""
     c00 = d * f - e * e
@@ -109,7 +112,7 @@ def _normal_matrix(w, dx, dy, dz):
             (w * (1 - dy * dy)).sum(0), (-w * dy * dz).sum(0), (w * (1 - dz * dz)).sum(0))
 
 
-def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations: int = 2,
+def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations: int = 1,
                 min_convergence_deg: float = 2.0, ground_up_m: float | None = None
                 ) -> Triangulation:
     """Intersect N >= 2 rays per epoch.
@@ -132,6 +135,25 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
     o = np.broadcast_to(as_vectors(origins_enu, "origins_enu"), d.shape)
     if d.ndim < 2 or d.shape[-2] < 2:
         raise GeometryError(f"need at least 2 rays per epoch, got shape {d.shape}")
+    lead, n_rays = d.shape[:-2], d.shape[-2]
+    sig = np.broadcast_to(np.asarray(sigma_rad, float), d.shape[:-1])
+    val = None if valid is None else np.broadcast_to(np.asarray(valid, bool), d.shape[:-1])
+    m = int(np.prod(lead))
+    if m > _CHUNK:
+        # work in cache-sized chunks: the maths is memory-bound, temporaries stay in cache
+        d, o = d.reshape(m, n_rays, 3), o.reshape(m, n_rays, 3)
+        sig = sig.reshape(m, n_rays)
+        val = None if val is None else val.reshape(m, n_rays)
+        parts = [triangulate(o[i:i + _CHUNK], d[i:i + _CHUNK], sig[i:i + _CHUNK],
+                             None if val is None else val[i:i + _CHUNK], iterations=iterations,
+                             min_convergence_deg=min_convergence_deg, ground_up_m=ground_up_m)
+                 for i in range(0, m, _CHUNK)]
+        cat = lambda name, tail: np.concatenate([getattr(p, name) for p in parts]).reshape(lead + tail)
+        return Triangulation(point_enu=cat("point_enu", (3,)), cov_enu=cat("cov_enu", (3, 3)),
+                             residuals_rad=cat("residuals_rad", (n_rays,)),
+                             convergence_deg=cat("convergence_deg", ()), flags=cat("flags", ()),
+                             n_rays=cat("n_rays", ()))
+    sigma_rad, valid = sig, val
     # component arrays of shape (N, ...): the ray axis first, so that sums over rays are
     # adds of long contiguous rows (a reduction over a short last axis is slow in numpy)
     D = np.ascontiguousarray(np.moveaxis(d, (-1, -2), (0, 1)))
@@ -139,10 +161,10 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
     norm = np.sqrt(D[0] ** 2 + D[1] ** 2 + D[2] ** 2)
     dx, dy, dz = D[0] / norm, D[1] / norm, D[2] / norm
     ox, oy, oz = O[0], O[1], O[2]
-    sig = np.moveaxis(np.broadcast_to(np.asarray(sigma_rad, float), d.shape[:-1]), -1, 0)
+    sig = np.moveaxis(sigma_rad, -1, 0)
     ok = np.isfinite(dx + dy + dz + ox + oy + oz + sig) & (sig > 0)
     if valid is not None:
-        ok &= np.moveaxis(np.broadcast_to(np.asarray(valid, bool), d.shape[:-1]), -1, 0)
+        ok &= np.moveaxis(valid, -1, 0)
     if not ok.all():
         dx, dy, dz = np.where(ok, dx, 0.0), np.where(ok, dy, 0.0), np.where(ok, dz, 1.0)
         ox, oy, oz = np.where(ok, ox, 0.0), np.where(ok, oy, 0.0), np.where(ok, oz, 0.0)
