@@ -31,8 +31,8 @@ from skyfix.noise.acoustics import (
 from skyfix.noise.levels import LevelSeries, energy_sum_db
 from skyfix.noise.metrics import event_metrics
 from skyfix.noise.propagation import (
-    GROUND_MODELS, Path3D, emission_geometry, ground_correction_db, solve_emission_time,
-    spreading_db,
+    GROUND_MODELS, Path3D, emission_geometry, ground_correction_db, sideline_angle,
+    solve_emission_time, spreading_db,
 )
 
 __all__ = ["Atmosphere", "Receiver", "NoiseOptions", "NoiseResult", "analyse_noise"]
@@ -87,7 +87,8 @@ class NoiseOptions:
     angle_bin_deg: float = 10.0
     la_absorption_hz: float = 1000.0
     solve_delay: bool = True
-    velocity_window_s: float = 1.0
+    subtract_background: bool = True
+    velocity_window_s: float = 2.0
 
     def __post_init__(self) -> None:
         if self.ground not in GROUND_MODELS:
@@ -112,6 +113,15 @@ def _local_points(traj: pd.DataFrame, rcv: Receiver) -> np.ndarray:
         return geodetic_to_enu(traj.lat_deg.to_numpy(), traj.lon_deg.to_numpy(),
                                traj.alt_m.to_numpy(), rcv.geodetic)
     return traj[["east_m", "north_m", "up_m"]].to_numpy(float) - np.asarray(rcv.enu_m, float)
+
+
+def _minus_background(l_db: np.ndarray, bg_db, on: bool) -> np.ndarray:
+    """Energetic subtraction of the background level (NaN where the level is not above it)."""
+    if not on:
+        return l_db
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = 10.0 ** (l_db / 10.0) - 10.0 ** (np.asarray(bg_db) / 10.0)
+        return np.where(d > 0, 10.0 * np.log10(np.where(d > 0, d, 1.0)), np.nan)
 
 
 def _background_db(x: np.ndarray) -> np.ndarray:
@@ -152,15 +162,21 @@ def analyse_noise(trajectory: pd.DataFrame, receivers: list[Receiver], atmospher
             path_enu = Path3D.from_samples(
                 t, g[["east_m", "north_m", "up_m"]].to_numpy(float)[order], v)
             origin = np.zeros(3)
+            # only reception times that can hear this track: [t_start, t_end + r_max / c]
+            r_max = float(np.max(np.linalg.norm(path.p_m, axis=1)))
+            cand = np.flatnonzero((lv.t_unix_s >= path.t_start)
+                                  & (lv.t_unix_s <= path.t_end + r_max / c + 1.0))
+            if len(cand) == 0:
+                continue
             if options.solve_delay:
-                te, inside = solve_emission_time(path, lv.t_unix_s, origin, c)
+                te, inside = solve_emission_time(path, lv.t_unix_s[cand], origin, c)
             else:
-                te = lv.t_unix_s.copy()
+                te = lv.t_unix_s[cand].copy()
                 inside = (te >= path.t_start) & (te <= path.t_end)
             if not np.any(inside):
                 continue
-            j = np.flatnonzero(inside)
-            te = te[j]
+            j = cand[inside]
+            te = te[inside]
             p, r, ang, el, speed = emission_geometry(path, te, origin)
             u = -p / np.maximum(r, 1e-9)[:, None]  # unit source -> receiver
             sig_m = np.interp(te, t, g.sigma_m.to_numpy(float)[order])
@@ -168,6 +184,7 @@ def analyse_noise(trajectory: pd.DataFrame, receivers: list[Receiver], atmospher
                 s_axes = np.column_stack([np.interp(te, t, g[k].to_numpy(float)[order]) for k in
                                           ("sigma_east_m", "sigma_north_m", "sigma_up_m")])
                 sig_r = np.sqrt(np.sum((u * s_axes) ** 2, axis=1))
+                sig_r = np.where(np.isfinite(sig_r), sig_r, sig_m / np.sqrt(3.0))
             else:
                 sig_r = sig_m / np.sqrt(3.0)
             sig_perp = np.sqrt(np.maximum(sig_m ** 2 - sig_r ** 2, 0.0) / 2.0)
@@ -186,6 +203,7 @@ def analyse_noise(trajectory: pd.DataFrame, receivers: list[Receiver], atmospher
                         "slant_range_m": r, "sigma_range_m": sig_r,
                         "emission_angle_deg": np.degrees(ang),
                         "sigma_emission_angle_deg": np.degrees(sig_ang),
+                        "sideline_angle_deg": np.degrees(sideline_angle(path, te, origin)),
                         "elevation_deg": np.degrees(el), "speed_mps": speed})
             la = lv.la_db[j]
             snr_a = la - bg_la
@@ -196,9 +214,11 @@ def analyse_noise(trajectory: pd.DataFrame, receivers: list[Receiver], atmospher
             lw_cols = {}
             if bands:
                 lp = lv.band_db[j]
-                lw = lp + spread[:, None] + alpha_b[None, :] * r[:, None] - gb
+                lpc = _minus_background(lp, bg_band[None, :], options.subtract_background)
+                lw = lpc + spread[:, None] + alpha_b[None, :] * r[:, None] - gb
                 ok_b = np.ones_like(lw, bool) if options.min_snr_db is None else \
                     (lp - bg_band[None, :]) >= options.min_snr_db
+                ok_b &= np.isfinite(lw)
                 sens = 20.0 / (_LN10 * r[:, None]) + alpha_b[None, :]
                 sig_lw = np.sqrt((sens * sig_r[:, None]) ** 2 + rcv.level_sigma_db ** 2)
                 lw_ok = np.where(ok_b, lw, np.nan)
@@ -214,7 +234,8 @@ def analyse_noise(trajectory: pd.DataFrame, receivers: list[Receiver], atmospher
                     lw_cols[f"sigma_LW_{lab}_dB"] = sig_lw[:, b]
                     lw_cols[f"Lref_{lab}_dB"] = lw_ok[:, b] - ref
             else:
-                lwa = la + spread + alpha_a * r - ga
+                lac = _minus_background(la, bg_la, options.subtract_background)
+                lwa = lac + spread + alpha_a * r - ga
                 lwa = np.where(ok_a, lwa, np.nan)
                 sig_lwa = np.sqrt(((20.0 / (_LN10 * r) + alpha_a) * sig_r) ** 2
                                   + rcv.level_sigma_db ** 2)
@@ -269,26 +290,29 @@ def directivity_table(emission: pd.DataFrame, bands: list[int], options: NoiseOp
     w = options.angle_bin_deg
     quantities = [("A", "LWA_dB", "sigma_LWA_dB")] + [
         (band_label(k), f"LW_{band_label(k)}_dB", f"sigma_LW_{band_label(k)}_dB") for k in bands]
-    out = []
     valid = emission[emission["valid"]]
-    for (tid, rname), g in valid.groupby(["track_id", "receiver"], sort=True):
-        ang = g.emission_angle_deg.to_numpy()
-        b = np.floor(ang / w).astype(int)
-        for name, col, scol in quantities:
-            if col not in g.columns:
-                continue
-            vals = g[col].to_numpy(float)
-            sig = g[scol].to_numpy(float)
-            for bi in np.unique(b):
-                m = (b == bi) & np.isfinite(vals)
-                if not np.any(m):
-                    continue
-                n = int(m.sum())
-                mean = float(np.mean(vals[m]))
-                out.append({"track_id": int(tid), "receiver": rname, "band": name,
-                            "angle_lo_deg": bi * w, "angle_hi_deg": (bi + 1) * w,
-                            "angle_deg": float(np.mean(ang[m])), "n": n, "LW_dB": mean,
-                            "std_dB": float(np.std(vals[m], ddof=1)) if n > 1 else np.nan,
-                            "sigma_dB": float(np.sqrt(np.mean(sig[m] ** 2))),
-                            "Lref_dB": mean - ref})
-    return pd.DataFrame(out, columns=cols)
+    parts = []
+    for name, col, scol in quantities:
+        if col not in valid.columns:
+            continue
+        d = pd.DataFrame({"track_id": valid.track_id.to_numpy(),
+                          "receiver": valid.receiver.to_numpy(),
+                          "bin": np.floor(valid.emission_angle_deg.to_numpy() / w).astype(int),
+                          "angle": valid.emission_angle_deg.to_numpy(),
+                          "v": valid[col].to_numpy(float), "s2": valid[scol].to_numpy(float) ** 2})
+        d = d[np.isfinite(d.v)]
+        if d.empty:
+            continue
+        g = d.groupby(["track_id", "receiver", "bin"], sort=True).agg(
+            angle_deg=("angle", "mean"), n=("v", "size"), LW_dB=("v", "mean"),
+            std_dB=("v", "std"), s2=("s2", "mean")).reset_index()
+        g["band"] = name
+        parts.append(g)
+    if not parts:
+        return pd.DataFrame(columns=cols)
+    out = pd.concat(parts, ignore_index=True)
+    out["angle_lo_deg"] = out["bin"] * w
+    out["angle_hi_deg"] = (out["bin"] + 1) * w
+    out["sigma_dB"] = np.sqrt(out.pop("s2"))
+    out["Lref_dB"] = out.LW_dB - ref
+    return out[cols]

@@ -7,7 +7,7 @@ Filters are scipy.signal designs in second-order sections:
   table; the bilinear transform's warping limits it near Nyquist (use fs >= 44.1 kHz).
 - Bands: order-3 Butterworth band-pass filters (6 poles) with -3 dB points at the
   IEC 61260-1 band edges fm * G^(+-1/(2b)), tested against the class 1 attenuation limits.
-  Low bands are filtered after decimation (factors of 2, anti-alias filtered) so that every
+  Low bands are filtered after decimation (factors of 2, FIR anti-alias filter) so that every
   band is designed at a sample rate of at least 16 times its upper edge where possible.
 """
 
@@ -21,7 +21,7 @@ from scipy.io import wavfile
 
 from skyfix.errors import DataError
 from skyfix.noise.acoustics import (
-    G_BASE10, P_REF_PA, a_weighting_zpk, band_edges_hz, band_label, exact_midband_hz,
+    a_weighting_zpk, band_edges_hz, band_index, band_label, exact_midband_hz,
 )
 
 __all__ = ["a_weighting_sos", "band_sos", "band_indices", "read_wav", "calibration_from_wav",
@@ -63,8 +63,8 @@ def band_indices(fraction: int, f_lo_hz: float = 50.0, f_hi_hz: float = 10000.0)
     return [k for k in ks if fraction == 3 or k % 3 == 0]
 
 
-def read_wav(path: str | Path) -> tuple[float, np.ndarray]:
-    """Read a WAV file; returns (fs_hz, samples normalized to full scale +-1, first channel)."""
+def read_wav(path: str | Path, channel: int = 0) -> tuple[float, np.ndarray]:
+    """Read a WAV file; returns (fs_hz, samples of ``channel`` normalized to full scale +-1)."""
     path = Path(path)
     try:
         fs, x = wavfile.read(path)
@@ -73,7 +73,11 @@ def read_wav(path: str | Path) -> tuple[float, np.ndarray]:
     except Exception as exc:
         raise DataError(path, f"not a readable WAV file: {exc}") from None
     if x.ndim == 2:
-        x = x[:, 0]
+        if not 0 <= channel < x.shape[1]:
+            raise DataError(path, f"has {x.shape[1]} channels; channel {channel} asked for")
+        x = x[:, channel]
+    elif channel != 0:
+        raise DataError(path, f"is mono; channel {channel} asked for")
     if x.dtype == np.uint8:
         y = (x.astype(float) - 128.0) / 128.0
     elif np.issubdtype(x.dtype, np.integer):
@@ -93,7 +97,6 @@ def calibration_from_wav(path: str | Path, calibrator_db: float, calibrator_hz: 
     calibrator tone is isolated with the one-third-octave band filter around ``calibrator_hz``.
     """
     fs, x = read_wav(path)
-    from skyfix.noise.acoustics import band_index
     y = signal.sosfilt(band_sos(int(band_index(calibrator_hz)), 3, fs), x)
     y = y[int(0.5 * fs):] if len(y) > fs else y  # drop the filter's start transient
     ms = float(np.mean(y ** 2))
@@ -107,7 +110,7 @@ def _decimated(x: np.ndarray, fs: float, q: int, cache: dict) -> tuple[np.ndarra
         return x, fs
     if q not in cache:
         prev, _ = _decimated(x, fs, q // 2, cache)
-        cache[q] = signal.decimate(prev, 2, ftype="iir", zero_phase=True)
+        cache[q] = signal.resample_poly(prev, 1, 2)  # Kaiser FIR, flat pass band
     return cache[q], fs / q
 
 
@@ -174,14 +177,13 @@ def analyse_signal(x: np.ndarray, fs_hz: float, calibration_db: float, *, fracti
 
 
 def analyse_wav(path: str | Path, calibration_db: float, *, t0_unix_s: float, fraction: int = 1,
-                interval_s: float = 0.125, f_lo_hz: float = 50.0, f_hi_hz: float = 10000.0):
+                interval_s: float = 0.125, f_lo_hz: float = 50.0, f_hi_hz: float = 10000.0,
+                channel: int = 0):
     """Read a calibrated WAV file and analyse it with :func:`analyse_signal`."""
-    fs, x = read_wav(path)
+    fs, x = read_wav(path, channel)
     try:
         return analyse_signal(x, fs, calibration_db, fraction=fraction, interval_s=interval_s,
                               f_lo_hz=f_lo_hz, f_hi_hz=f_hi_hz, t0_unix_s=t0_unix_s)
     except ValueError as exc:
         raise DataError(path, str(exc)) from None
 
-
-_ = (G_BASE10, P_REF_PA)

@@ -5,7 +5,8 @@ A level table has one row per short averaging interval at one receiver:
 ==============  =====  ==============================================================
 column          unit   meaning
 ==============  =====  ==============================================================
-t_unix_s        s      UTC POSIX time of the interval (centre, unless told otherwise)
+t_unix_s        s      UTC POSIX time of the interval (centre, unless told otherwise);
+                       or ``time_utc``, ISO 8601 (no offset = UTC)
 dt_s            s      interval length (from the time step when the file has none)
 LA_dB           dB     A-weighted Leq of the interval (``LAeq``, ``LAeq_dB`` accepted)
 LAFmax_dB       dB     optional: maximum fast A-weighted level in the interval
@@ -71,12 +72,21 @@ def levels_from_frame(df: pd.DataFrame, file=None, stamp: str = "centre") -> Lev
 
     ``stamp`` says what ``t_unix_s`` marks: the interval's ``centre``, ``start`` or ``end``.
     """
-    if "t_unix_s" not in df.columns:
-        raise DataError(file, f"level table needs a 't_unix_s' column; has {list(df.columns)}")
-    t = pd.to_numeric(df["t_unix_s"], errors="coerce").to_numpy(float)
-    bad = np.flatnonzero(~np.isfinite(t))
-    if len(bad):
-        raise DataError(file, "t_unix_s must be a number", line=int(bad[0]) + 2)
+    if "t_unix_s" in df.columns:
+        t = pd.to_numeric(df["t_unix_s"], errors="coerce").to_numpy(float)
+        bad = np.flatnonzero(~np.isfinite(t))
+        if len(bad):
+            raise DataError(file, "t_unix_s must be a number", line=int(bad[0]) + 2)
+    elif "time_utc" in df.columns:
+        ts = pd.to_datetime(df["time_utc"], errors="coerce", utc=True, format="ISO8601")
+        bad = np.flatnonzero(ts.isna().to_numpy())
+        if len(bad):
+            raise DataError(file, f"time_utc must be an ISO 8601 time, got "
+                                  f"{df['time_utc'].iloc[bad[0]]!r}", line=int(bad[0]) + 2)
+        t = (ts - pd.Timestamp(0, tz="UTC")).dt.total_seconds().to_numpy(float)
+    else:
+        raise DataError(file, "level table needs a 't_unix_s' (or ISO 8601 'time_utc', "
+                              f"naive = UTC) column; has {list(df.columns)}")
     if len(t) < 2:
         raise DataError(file, "level table needs at least two rows")
     d = np.diff(t)

@@ -45,14 +45,15 @@ class Path3D:
         t, p = t[keep], p[keep]
         if len(t) < 2:
             raise ValueError("a path needs at least two distinct times")
-        if v_mps is not None:
-            v = np.asarray(v_mps, float).reshape(-1, 3)[order][keep]
-        else:
-            lo = np.searchsorted(t, t - window_s / 2, side="left")
-            hi = np.searchsorted(t, t + window_s / 2, side="right") - 1
-            lo = np.minimum(lo, np.maximum(hi - 1, 0))
-            hi = np.maximum(hi, np.minimum(lo + 1, len(t) - 1))
-            v = (p[hi] - p[lo]) / (t[hi] - t[lo])[:, None]
+        lo = np.searchsorted(t, t - window_s / 2, side="left")
+        hi = np.searchsorted(t, t + window_s / 2, side="right") - 1
+        lo = np.minimum(lo, np.maximum(hi - 1, 0))
+        hi = np.maximum(hi, np.minimum(lo + 1, len(t) - 1))
+        v = (p[hi] - p[lo]) / (t[hi] - t[lo])[:, None]
+        if v_mps is not None:  # given velocities where finite, differences elsewhere
+            vg = np.asarray(v_mps, float).reshape(-1, 3)[order][keep]
+            ok = np.all(np.isfinite(vg), axis=1)
+            v[ok] = vg[ok]
         return cls(t, p, v)
 
     @property
@@ -77,7 +78,7 @@ class Path3D:
 
 
 def solve_emission_time(path: Path3D, t_reception_s, receiver_m, c_mps: float,
-                        tol_s: float = 1e-7, max_iter: int = 50) -> tuple[np.ndarray, np.ndarray]:
+                        tol_s: float = 1e-8, max_iter: int = 50) -> tuple[np.ndarray, np.ndarray]:
     """Emission times t_e with t_r - t_e = |p(t_e) - receiver| / c, vectorized.
 
     Newton iterations on f(t_e) = t_r - t_e - r(t_e)/c, whose derivative -1 - (v . u)/c is
@@ -88,21 +89,30 @@ def solve_emission_time(path: Path3D, t_reception_s, receiver_m, c_mps: float,
     t_e : (N,) emission times, s
     inside : (N,) bool, the emission time lies within the path's time span
     """
-    tr = np.atleast_1d(np.asarray(t_reception_s, float))
+    t_ref = path.t_start  # work in seconds since the path start: 1e-9 s resolution, not 2e-7
+    ts = path.t_s - t_ref
+    tr = np.atleast_1d(np.asarray(t_reception_s, float)) - t_ref
     rcv = np.asarray(receiver_m, float)
-    te = tr - np.linalg.norm(path.position(tr) - rcv, axis=-1) / c_mps
+
+    def pos(t):
+        i = np.clip(np.searchsorted(ts, t) - 1, 0, len(ts) - 2)
+        w = (t - ts[i]) / (ts[i + 1] - ts[i])
+        return i, path.p_m[i] + w[:, None] * (path.p_m[i + 1] - path.p_m[i])
+
+    te = tr - np.linalg.norm(pos(tr)[1] - rcv, axis=-1) / c_mps
     for _ in range(max_iter):
-        d = path.position(te) - rcv
+        i, p = pos(te)
+        d = p - rcv
         r = np.linalg.norm(d, axis=-1)
         f = tr - te - r / c_mps
-        # secant-consistent slope of the piecewise-linear path
-        i = np.clip(np.searchsorted(path.t_s, te) - 1, 0, len(path.t_s) - 2)
-        vseg = (path.p_m[i + 1] - path.p_m[i]) / (path.t_s[i + 1] - path.t_s[i])[:, None]
+        # slope of the piecewise-linear path on the current segment
+        vseg = (path.p_m[i + 1] - path.p_m[i]) / (ts[i + 1] - ts[i])[:, None]
         dfdt = -1.0 - np.sum(vseg * d, axis=-1) / (np.maximum(r, 1e-9) * c_mps)
         step = f / np.minimum(dfdt, -1e-3)
         te = te - step
         if np.all(np.abs(step) < tol_s):
             break
+    te = te + t_ref
     inside = (te >= path.t_start) & (te <= path.t_end)
     return te, inside
 
@@ -129,6 +139,20 @@ def emission_geometry(path: Path3D, t_emission_s, receiver_m):
     ang = np.where(speed > 1e-6, ang, np.nan)
     el = np.arctan2(-d[..., 2], np.hypot(d[..., 0], d[..., 1]))
     return p, r, ang, el, speed
+
+
+def sideline_angle(path: Path3D, t_emission_s, receiver_m) -> np.ndarray:
+    """Angle of the receiver around the flight axis, radians: 0 straight below the path,
+    positive to the left of the flight direction, +-pi above (the azimuthal directivity
+    angle that goes with the polar emission angle)."""
+    p = path.position(t_emission_s)
+    d = np.asarray(receiver_m, float) - p
+    v = path.velocity(t_emission_s)
+    vh = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    left = np.cross(np.array([0.0, 0.0, 1.0]), vh)
+    left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-12)
+    down = np.cross(left, vh)
+    return np.arctan2(np.sum(d * left, axis=-1), np.sum(d * down, axis=-1))
 
 
 def spreading_db(range_m) -> np.ndarray:
