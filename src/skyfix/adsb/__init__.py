@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import gzip
 import json
-import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +48,7 @@ __all__ = ["read_adsb", "ReadReport", "ADSB_COLUMNS", "ALT_KINDS", "FORMATS", "d
 FORMATS = ("auto", "sbs", "aircraft_json", "trace", "opensky_csv", "opensky_json", "skyfix",
            "hex", "beast")
 _DECODING = ("hex", "beast")
+_ICAO_RE = re.compile(r"[0-9a-f]{6}")
 
 
 def _load_bytes(path: Path) -> bytes:
@@ -103,8 +104,11 @@ def detect_format(path: str | Path, data: bytes | None = None) -> str:
         if '"aircraft"' in text and '"now"' in text:
             return "aircraft_json"
         return "opensky_json"
-    first = s.splitlines()[0].strip().lower() if s else ""
-    if first.split(",", 1)[0] in ("msg", "mlat", "sel", "id", "air", "sta", "clk"):
+    lines = [ln.strip().lower() for ln in s.splitlines()[:40] if ln.strip()]
+    first = lines[0] if lines else ""
+    sbs_kinds = ("msg", "mlat", "sel", "id", "air", "sta", "clk")
+    n_sbs = sum(ln.split(",", 1)[0] in sbs_kinds and "," in ln for ln in lines)
+    if lines and n_sbs >= max(1, len(lines) // 2):
         return "sbs"
     cols = {c.strip() for c in first.split(",")}
     if {"t_unix_s", "icao", "alt_kind"} <= cols:
@@ -115,7 +119,7 @@ def detect_format(path: str | Path, data: bytes | None = None) -> str:
 
 
 def _read_raw(path: Path, fmt: str, report: ReadReport, *, sbs_utc_offset_h, receiver,
-              counter_t0_unix_s) -> pd.DataFrame:
+              counter_t0_unix_s, guessed: bool = False) -> pd.DataFrame:
     from skyfix.adsb import jsonfmt, modes, sbs
 
     if fmt == "aircraft_json":
@@ -131,14 +135,15 @@ def _read_raw(path: Path, fmt: str, report: ReadReport, *, sbs_utc_offset_h, rec
         return jsonfmt.read_aircraft_json(docs, report)
     data = _load_bytes(path)
     if fmt == "beast":
-        msgs, t, _ = modes.parse_beast(data, report)
+        msgs, t, _, where = modes.parse_beast(data, report)
         if counter_t0_unix_s is None:
             report.time_reference = "relative"
             report.notes.append("Beast counter times are receiver-relative seconds; pass "
                                 "counter_t0_unix_s (--t0) for UTC")
         else:
             t = t + float(counter_t0_unix_s)
-        return modes.decode_messages(msgs, t, report, path, fmt, receiver=receiver)
+        return modes.decode_messages(msgs, t, report, path, fmt, receiver=receiver,
+                                     where=where)
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
@@ -146,13 +151,18 @@ def _read_raw(path: Path, fmt: str, report: ReadReport, *, sbs_utc_offset_h, rec
         report.notes.append("file is not UTF-8; read as Latin-1")
     if fmt == "hex":
         modes.require_pymodes(path, fmt)
-        msgs, t, relative = modes.parse_hex_lines(text, report)
+        msgs, t, relative, where = modes.parse_hex_lines(text, report)
+        if not msgs and report.n_bad and guessed:
+            raise DataError(path, "not a recognised ADS-B format: no line holds a Mode-S hex "
+                                  f"message, and it is none of {FORMATS[1:]} "
+                                  f"(first problem: {report.bad_examples[0][1]})")
         if relative:
             if counter_t0_unix_s is None:
                 report.time_reference = "relative"
             else:
                 t = t + float(counter_t0_unix_s)
-        return modes.decode_messages(msgs, t, report, path, fmt, receiver=receiver)
+        return modes.decode_messages(msgs, t, report, path, fmt, receiver=receiver,
+                                     where=where)
     if fmt == "sbs":
         return sbs.read_sbs(text, report, path.name, utc_offset_h=sbs_utc_offset_h)
     if fmt == "opensky_csv":
@@ -243,16 +253,18 @@ def read_adsb(path: str | Path, *, format: str = "auto", icao=None, callsign=Non
     fmt = detect_format(path) if format == "auto" else format
     report = ReadReport(str(path), fmt)
     raw = _read_raw(path, fmt, report, sbs_utc_offset_h=sbs_utc_offset_h, receiver=receiver,
-                    counter_t0_unix_s=counter_t0_unix_s)
+                    counter_t0_unix_s=counter_t0_unix_s, guessed=format == "auto")
     is_skyfix = bool(raw.attrs.get("skyfix_alt"))
     on_ground = raw["on_ground"].fillna(False).astype(bool).to_numpy() \
         if "on_ground" in raw.columns else np.zeros(len(raw), bool)
     df = finalize_columns(raw)
-    # callsigns: carry each aircraft's known callsign to all its rows
+    order = np.argsort(df["t_unix_s"].to_numpy(), kind="stable")
+    df, on_ground = df.iloc[order].reset_index(drop=True), on_ground[order]
+    # callsigns: carry each aircraft's known callsign to its later (then earlier) rows
     if len(df):
         cs = df["callsign"].where(df["callsign"] != "")
-        df["callsign"] = cs.groupby(df["icao"]).transform(
-            lambda s: s.ffill().bfill()).fillna("").to_numpy(object)
+        cs = cs.groupby(df["icao"]).ffill()
+        df["callsign"] = cs.groupby(df["icao"]).bfill().fillna("").to_numpy(object)
     has_pos = np.isfinite(df["lat_deg"].to_numpy()) & np.isfinite(df["lon_deg"].to_numpy())
     df, on_ground = df[has_pos].reset_index(drop=True), on_ground[has_pos]
     if fmt not in _DECODING:
@@ -260,7 +272,7 @@ def read_adsb(path: str | Path, *, format: str = "auto", icao=None, callsign=Non
     lat, lon = df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy()
     okrange = (np.abs(lat) <= 90) & (lon >= -180) & (lon <= 360) & ~((lat == 0) & (lon == 0))
     oktime = np.isfinite(df["t_unix_s"].to_numpy())
-    okicao = df["icao"].str.fullmatch(r"[0-9a-f]{6}").to_numpy(bool)
+    okicao = np.array([bool(_ICAO_RE.fullmatch(s)) for s in df["icao"]], dtype=bool)
     for j in np.flatnonzero(~(okrange & oktime & okicao)):
         why = ("position out of range" if not okrange[j] else
                "no usable time" if not oktime[j] else "bad ICAO address")

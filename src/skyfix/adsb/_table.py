@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -129,15 +128,19 @@ def finalize_columns(df: pd.DataFrame) -> pd.DataFrame:
     out = pd.DataFrame(index=range(len(df)))
     for c in ADSB_COLUMNS:
         if c in ("icao", "callsign", "alt_kind"):
-            v = df[c] if c in df.columns else pd.Series([""] * len(df))
-            v = pd.Series(v).reset_index(drop=True).astype(object).where(pd.notna(v.values), "")
-            out[c] = v.astype(str).to_numpy(dtype=object)
+            if c in df.columns:
+                v = pd.Series(df[c].to_numpy(object)).fillna("").astype(str)
+            else:
+                v = pd.Series([""] * len(df), dtype=object)
+            if c == "icao":
+                v = v.str.strip().str.lower()
+            elif c == "callsign":
+                v = v.str.strip().str.upper()
+            out[c] = pd.Series(v.to_numpy(object), dtype=object)
         else:
             v = df[c] if c in df.columns else pd.Series(np.full(len(df), np.nan))
             out[c] = pd.to_numeric(pd.Series(v).reset_index(drop=True),
                                    errors="coerce").to_numpy(float)
-    out["icao"] = [s.strip().lower() for s in out["icao"]]
-    out["callsign"] = [s.strip().upper() for s in out["callsign"]]
     out["track_deg"] = np.mod(out["track_deg"].to_numpy(float), 360.0)
     return out
 

@@ -7,11 +7,10 @@ None of these needs pyModeS. Each reader takes the file's text (or parsed JSON) 
 
 from __future__ import annotations
 
+import csv
 import io
 import math
-from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from skyfix.adsb._table import FPM_MPS, FT_M, KT_MPS, ReadReport
@@ -71,8 +70,9 @@ def read_aircraft_json(docs: list[tuple[str, object]], report: ReadReport) -> pd
             if not (math.isfinite(lat) and math.isfinite(lon)):
                 continue  # no position in this snapshot: normal, not bad
             seen_pos = _num(ac.get("seen_pos", ac.get("seen", 0.0)))
-            if not math.isfinite(seen_pos):
-                seen_pos = 0.0
+            if not (math.isfinite(seen_pos) and seen_pos >= 0):
+                report.add_bad(where, "seen_pos is not a number of seconds >= 0", ac)
+                continue
             if seen_pos > 60.0:
                 report.n_stale += 1
                 continue
@@ -99,8 +99,8 @@ def read_trace(doc: dict, report: ReadReport, name: str) -> pd.DataFrame:
 
     Rows ``[dt, lat, lon, alt, gs, track, flags, vrate, details, source, alt_geom,
     geom_rate, ias, roll]`` after ``timestamp``; ft, kt, ft/min. ``flags``: 1 first
-    position after a gap, 2 new leg, 4 vertical rate geometric, 8 altitude geometric. The callsign comes from the
-    ``details`` objects (``flight``), carried forward.
+    position after a gap, 2 new leg, 4 vertical rate geometric, 8 altitude geometric.
+    The callsign comes from the ``details`` objects (``flight``), carried forward.
     """
     icao = doc.get("icao")
     t0 = _num(doc.get("timestamp"))
@@ -123,7 +123,8 @@ def read_trace(doc: dict, report: ReadReport, name: str) -> pd.DataFrame:
         if not (math.isfinite(dt) and math.isfinite(lat) and math.isfinite(lon)):
             report.add_bad(where, "trace row without numeric dt, lat, lon", r)
             continue
-        flags = int(r[6]) if len(r) > 6 and isinstance(r[6], (int, float)) else 0
+        fl = _num(r[6]) if len(r) > 6 else math.nan
+        flags = int(fl) if math.isfinite(fl) and 0 <= fl < 2 ** 31 else 0
         # flags & 1 marks the first position after a gap of > 20 s: valid, kept
         alt, gnd = _alt_ft(r[3])
         geom = _num(r[10], FT_M) if len(r) > 10 else math.nan
@@ -245,21 +246,26 @@ def read_opensky_csv(text: str, report: ReadReport, name: str) -> pd.DataFrame:
     onground,...,baroaltitude,geoaltitude,lastposupdate,lastcontact``; SI units), or the
     same data with traffic's names and aviation units (``timestamp,icao24,latitude,...``).
     Unparseable lines are counted, not fatal."""
-    bad_lines: list[int] = []
-
-    def on_bad(line):
-        bad_lines.append(1)
-        return None
-
+    lines = text.splitlines()
+    if not lines:
+        report.add_bad(name, "empty CSV")
+        return _frame([])
+    n_cols = len(next(csv.reader([lines[0]])))
+    good = [lines[0]]
+    for i, ln in enumerate(lines[1:], start=2):
+        if not ln.strip():
+            continue
+        n = len(next(csv.reader([ln])))
+        if n != n_cols:
+            report.n_records += 1
+            report.add_bad(f"line {i}", f"CSV line with {n} fields (header has {n_cols})", ln)
+            continue
+        good.append(ln)
     try:
-        df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False,
-                         on_bad_lines=on_bad, engine="python")
+        df = pd.read_csv(io.StringIO("\n".join(good)), dtype=str, keep_default_na=False)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as exc:
         report.add_bad(name, f"not a readable CSV ({exc})")
         return _frame([])
-    for _ in bad_lines:
-        report.n_records += 1
-        report.add_bad(name, "CSV line with the wrong number of fields")
     cols = {c.strip().lower() for c in df.columns}
     df.columns = [c.strip().lower() for c in df.columns]
     si = "lat" in cols and "latitude" not in cols

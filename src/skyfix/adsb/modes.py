@@ -51,9 +51,13 @@ def require_pymodes(path, fmt: str):
     return pyModeS
 
 
-def parse_hex_lines(text: str, report: ReadReport) -> tuple[list[str], np.ndarray, bool]:
-    """Messages and receive times from hex text; returns (msgs, t_s, relative_counter)."""
-    msgs, ts = [], []
+def parse_hex_lines(text: str, report: ReadReport
+                    ) -> tuple[list[str], np.ndarray, bool, list[str]]:
+    """Messages and receive times from hex text.
+
+    Returns (msgs, t_s, relative_counter, where) with ``where`` the line of each message.
+    """
+    msgs, ts, where = [], [], []
     relative = False
     for i, ln in enumerate(text.splitlines(), start=1):
         s = ln.strip()
@@ -86,16 +90,18 @@ def parse_hex_lines(text: str, report: ReadReport) -> tuple[list[str], np.ndarra
             continue
         msgs.append(msg.upper())
         ts.append(t)
-    return msgs, np.asarray(ts, float), relative
+        where.append(f"line {i}")
+    return msgs, np.asarray(ts, float), relative, where
 
 
-def parse_beast(data: bytes, report: ReadReport) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Beast binary frames -> (Mode-S hex messages, counter seconds, signal bytes).
+def parse_beast(data: bytes, report: ReadReport
+                ) -> tuple[list[str], np.ndarray, np.ndarray, list[str]]:
+    """Beast binary frames -> (Mode-S hex messages, counter seconds, signal bytes, where).
 
     Mode A/C and status frames are skipped; garbage between frames is counted once per
     resynchronization.
     """
-    msgs, ts, sig = [], [], []
+    msgs, ts, sig, where = [], [], [], []
     i, n = 0, len(data)
     in_garbage = False
     while i < n:
@@ -131,99 +137,125 @@ def parse_beast(data: bytes, report: ReadReport) -> tuple[list[str], np.ndarray,
             report.add_bad(f"byte {i}", f"truncated Beast frame ({len(body)} of {need} bytes)")
             i = j
             continue
-        i = j
+        start, i = i, j
         if kind not in (0x32, 0x33):
             continue
+        where.append(f"byte {start}")
         ts.append(int.from_bytes(body[:6], "big") / COUNTER_HZ)
         sig.append(body[6])
         msgs.append(body[7:].hex().upper())
-    return msgs, np.asarray(ts, float), np.asarray(sig, float)
+    return msgs, np.asarray(ts, float), np.asarray(sig, float), where
 
 
-def decode_messages(msgs: list[str], t_s: np.ndarray, report: ReadReport, path, fmt: str,
-                    *, receiver: tuple[float, float] | None = None) -> pd.DataFrame:
-    """Decode Mode-S messages (hex) received at ``t_s`` into the raw position table.
+FRAME_COLUMNS = ("where", "t_unix_s", "icao", "kind", "lat_deg", "lon_deg", "alt_baro_m",
+                 "alt_geom_m", "groundspeed_mps", "track_deg", "vertical_rate_mps",
+                 "geo_minus_baro_m", "callsign")
 
-    Airborne positions (BDS 0,5; barometric for type codes 9-18, GNSS height for 20-22),
-    surface positions (BDS 0,6, need ``receiver``), velocity (BDS 0,9: ground speed,
-    track, vertical rate and the GNSS-minus-baro difference, attached to positions within
-    10 s) and identification (BDS 0,8: callsign). Messages failing CRC are counted bad.
+
+def decode_frames(msgs: list[str], t_s, *, receiver: tuple[float, float] | None = None,
+                  where: list[str] | None = None, report: ReadReport | None = None,
+                  path=None, fmt: str = "hex") -> pd.DataFrame:
+    """Decode ADS-B frames (DF17/18) with pyModeS; one row per frame, SI units.
+
+    ``kind`` is "position" (BDS 0,5 airborne: barometric altitude for type codes 9-18,
+    GNSS height for 20-22; BDS 0,6 surface), "velocity" (BDS 0,9: ground speed, track,
+    vertical rate, GNSS-minus-baro difference) or "ident" (BDS 0,8: callsign). Positions
+    that cannot be placed have NaN lat/lon. Other downlink formats are skipped; frames that
+    fail the CRC or do not parse are counted bad in ``report``. Rows follow time order.
     """
     pms = require_pymodes(path, fmt)
-    empty = pd.DataFrame({c: [] for c in RAW_COLUMNS})
+    report = report if report is not None else ReadReport(str(path), fmt)
     if not msgs:
-        return empty
+        return pd.DataFrame({c: [] for c in FRAME_COLUMNS})
+    t_s = np.asarray(t_s, float)
     order = np.argsort(t_s, kind="stable")
     msgs = [msgs[k] for k in order]
-    t_s = np.asarray(t_s, float)[order]
+    where = [where[k] for k in order] if where else [f"message {k}" for k in order]
+    t_s = t_s[order]
     sref = tuple(receiver) if receiver is not None else None
     decoded = pms.decode(msgs, timestamps=[float(x) for x in t_s], surface_ref=sref)
-    pos, vel, ident = [], [], []
-    unresolved = 0
-    for k, (m, t, d) in enumerate(zip(msgs, t_s, decoded)):
+    nan = math.nan
+    rows = []
+    for w, m, t, d in zip(where, msgs, t_s, decoded):
         if "error" in d:
-            report.add_bad(f"message {k}", f"undecodable ({d['error']})", m)
+            report.add_bad(w, f"undecodable ({d['error']})", m)
             continue
-        df_ = d.get("df")
-        if df_ not in (17, 18):
-            continue  # Mode-S replies: no position, altitude without time-stable pairing
+        if d.get("df") not in (17, 18):
+            continue  # Mode-S replies: no position
         if d.get("crc_valid") is False:
-            report.add_bad(f"message {k}", "CRC check failed", m)
+            report.add_bad(w, "CRC check failed", m)
             continue
         bds = d.get("bds")
-        icao = str(d.get("icao", "")).lower()
+        row = dict.fromkeys(FRAME_COLUMNS, nan)
+        row.update(where=w, t_unix_s=float(t), icao=str(d.get("icao", "")).lower(),
+                   callsign="")
         if bds in ("0,5", "0,6"):
-            report.n_positions += 1
             lat, lon = d.get("latitude"), d.get("longitude")
-            if (lat is None or lon is None) and receiver is not None and bds == "0,5":
+            if (lat is None or lon is None) and sref is not None and bds == "0,5":
                 try:
                     r = pms.decode(m, reference=sref)
                     lat, lon = r.get("latitude"), r.get("longitude")
                 except Exception:  # noqa: BLE001 - pyModeS raises several kinds
                     lat = lon = None
-            if lat is None or lon is None:
-                unresolved += 1
-                continue
             tc = d.get("typecode") or 0
             alt_ft = d.get("altitude")
-            alt = float(alt_ft) * FT_M if alt_ft is not None else math.nan
+            alt = float(alt_ft) * FT_M if alt_ft is not None else nan
             geometric = 20 <= tc <= 22
-            pos.append({"t_unix_s": t, "icao": icao, "callsign": "", "lat_deg": lat,
-                        "lon_deg": lon, "alt_baro_m": math.nan if geometric else alt,
-                        "alt_geom_m": alt if geometric else math.nan,
-                        "groundspeed_mps": (d.get("groundspeed") or math.nan) * KT_MPS
-                        if bds == "0,6" else math.nan,
-                        "track_deg": (d.get("track") or math.nan) if bds == "0,6"
-                        else math.nan,
-                        "vertical_rate_mps": math.nan, "on_ground": bds == "0,6"})
+            row.update(kind="position", lat_deg=nan if lat is None else float(lat),
+                       lon_deg=nan if lon is None else float(lon),
+                       alt_baro_m=nan if geometric else alt, alt_geom_m=alt if geometric
+                       else nan)
+            if bds == "0,6":
+                gs, trk = d.get("groundspeed"), d.get("track")
+                row.update(kind="surface", groundspeed_mps=nan if gs is None else gs * KT_MPS,
+                           track_deg=nan if trk is None else float(trk))
         elif bds == "0,9":
             gs, trk, vr = d.get("groundspeed"), d.get("track"), d.get("vertical_rate")
             gmb = d.get("geo_minus_baro")
-            vel.append({"t_unix_s": t, "icao": icao,
-                        "groundspeed_mps": gs * KT_MPS if gs is not None else math.nan,
-                        "track_deg": trk if trk is not None else math.nan,
-                        "vertical_rate_mps": vr * FPM_MPS if vr is not None else math.nan,
-                        "geo_minus_baro_m": gmb * FT_M if gmb is not None else math.nan})
+            row.update(kind="velocity", groundspeed_mps=nan if gs is None else gs * KT_MPS,
+                       track_deg=nan if trk is None else float(trk),
+                       vertical_rate_mps=nan if vr is None else vr * FPM_MPS,
+                       geo_minus_baro_m=nan if gmb is None else gmb * FT_M)
         elif bds == "0,8" and d.get("callsign"):
-            ident.append({"t_unix_s": t, "icao": icao,
-                          "callsign": str(d["callsign"]).strip("_ #")})
+            row.update(kind="ident", callsign=str(d["callsign"]).strip("_ #"))
+        else:
+            continue
+        rows.append(row)
+    return pd.DataFrame(rows, columns=list(FRAME_COLUMNS))
+
+
+def decode_messages(msgs: list[str], t_s: np.ndarray, report: ReadReport, path, fmt: str,
+                    *, receiver: tuple[float, float] | None = None,
+                    where: list[str] | None = None) -> pd.DataFrame:
+    """Decode Mode-S messages received at ``t_s`` into the raw position table: one row per
+    placed position, with the nearest velocity (within 10 s) attached, and identification
+    rows (no position) carrying callsigns. A barometric position plus the GNSS-minus-baro
+    difference of a velocity message gives ``alt_geom_m`` (as dump1090 / readsb do)."""
+    fr = decode_frames(msgs, t_s, receiver=receiver, where=where, report=report, path=path,
+                       fmt=fmt)
+    empty = pd.DataFrame({c: [] for c in RAW_COLUMNS})
+    if fr.empty:
+        return empty
+    is_pos = fr["kind"].isin(["position", "surface"]).to_numpy()
+    report.n_positions += int(np.count_nonzero(is_pos))
+    pos = fr[is_pos & fr["lat_deg"].notna().to_numpy()].copy()
+    unresolved = int(np.count_nonzero(is_pos)) - len(pos)
     if unresolved:
         report.notes.append(f"{unresolved} position messages could not be placed (no even/odd "
                             "pair within 10 s and no receiver position to decode locally)")
-    out = pd.DataFrame(pos, columns=list(RAW_COLUMNS)) if pos else empty
+    pos["on_ground"] = (pos["kind"] == "surface").to_numpy()
     # pyModeS gives both frames of an even/odd pair the position of the newer one: keep it
     # at the newer frame's time only
-    if len(out):
-        out = out.drop_duplicates(["icao", "lat_deg", "lon_deg"], keep="last")
-    if len(out) and vel:
-        v = pd.DataFrame(vel)
-        out["geo_minus_baro_m"] = np.nan
-        out = attach_nearest(out, v, ["groundspeed_mps", "track_deg", "vertical_rate_mps",
-                                      "geo_minus_baro_m"])
-        derived = out["alt_baro_m"] + out["geo_minus_baro_m"]
-        out["alt_geom_m"] = out["alt_geom_m"].where(out["alt_geom_m"].notna(), derived)
-        out = out.drop(columns=["geo_minus_baro_m"])
-    if ident:
-        ids = pd.DataFrame(ident).assign(lat_deg=np.nan, lon_deg=np.nan)
+    pos = pos.drop_duplicates(["icao", "lat_deg", "lon_deg"], keep="last")
+    vel = fr[fr["kind"] == "velocity"]
+    if len(pos) and len(vel):
+        pos = attach_nearest(pos, vel, ["groundspeed_mps", "track_deg", "vertical_rate_mps",
+                                        "geo_minus_baro_m"])
+        derived = pos["alt_baro_m"] + pos["geo_minus_baro_m"]
+        pos["alt_geom_m"] = pos["alt_geom_m"].where(pos["alt_geom_m"].notna(), derived)
+    out = pos[list(RAW_COLUMNS)] if len(pos) else empty
+    ident = fr[fr["kind"] == "ident"]
+    if len(ident):
+        ids = ident[["t_unix_s", "icao", "callsign"]].assign(lat_deg=np.nan, lon_deg=np.nan)
         out = pd.concat([out, ids], ignore_index=True) if len(out) else ids
     return out

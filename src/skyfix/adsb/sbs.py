@@ -10,6 +10,7 @@ speed kt, vertical rate ft/min. Times are the receiver's clock, often local time
 
 from __future__ import annotations
 
+import csv
 import io
 
 import numpy as np
@@ -41,8 +42,13 @@ def read_sbs(text: str, report: ReadReport, name: str, *, utc_offset_h: float = 
     """Parse SBS-1 text; returns one raw row per position message (types 2 and 3) with the
     nearest velocity (type 4, within 10 s) attached."""
     lines = text.splitlines()
-    good = []
+    good: list[str] = []
+    lineno: list[int] = []
     for i, ln in enumerate(lines, start=1):
+        if ln.startswith("MSG,") and ln.count(",") == 21:  # the common case, fast
+            good.append(ln)
+            lineno.append(i)
+            continue
         if not ln.strip():
             continue
         kind = ln.split(",", 1)[0].strip().upper()
@@ -52,24 +58,38 @@ def read_sbs(text: str, report: ReadReport, name: str, *, utc_offset_h: float = 
             continue
         if kind not in ("MSG", "MLAT"):
             continue  # session / aircraft / clock records carry no data for us
-        report.n_records += 1
         n = ln.count(",") + 1
         if n < 16:
+            report.n_records += 1
             report.add_bad(f"line {i}", f"SBS-1 line with {n} fields (expected 22)", ln)
             continue
         if n < 22:
             ln = ln + "," * (22 - n)
         elif n > 22:
             ln = ",".join(ln.split(",")[:22])
-        good.append((i, ln))
+        good.append(ln)
+        lineno.append(i)
+    report.n_records += len(good)
     if not good:
         return pd.DataFrame({c: [] for c in RAW_COLUMNS})
-    df = pd.read_csv(io.StringIO("\n".join(ln for _, ln in good)), header=None, names=_NAMES,
-                     dtype=str, keep_default_na=False)
-    lineno = np.array([i for i, _ in good])
-    num = {c: pd.to_numeric(df[c].str.strip(), errors="coerce").to_numpy(float)
-           for c in ("ttype", "altitude", "groundspeed", "track", "lat", "lon",
-                     "vertical_rate")}
+    body = "\n".join(good)
+    numeric = ("ttype", "altitude", "groundspeed", "track", "lat", "lon", "vertical_rate")
+    strings = {c: str for c in ("hex", "date_gen", "time_gen", "date_log", "time_log",
+                                "callsign", "on_ground")}
+    use = list(strings) + list(numeric)
+    try:  # fast path: every numeric field parses (empty -> NaN)
+        df = pd.read_csv(io.StringIO(body), header=None, names=_NAMES, usecols=use,
+                         keep_default_na=False, na_values=[""], quoting=csv.QUOTE_NONE,
+                         dtype={**strings, **dict.fromkeys(numeric, float)})
+        num = {c: df[c].to_numpy(float) for c in numeric}
+    except ValueError:
+        df = pd.read_csv(io.StringIO(body), header=None, names=_NAMES, usecols=use,
+                         dtype=str, keep_default_na=False, quoting=csv.QUOTE_NONE)
+        num = {c: pd.to_numeric(df[c].str.strip(), errors="coerce").to_numpy(float)
+               for c in numeric}
+    for c in strings:
+        df[c] = df[c].fillna("")
+    lineno = np.asarray(lineno)
     t = _times(df["date_gen"], df["time_gen"])
     miss = ~np.isfinite(t)
     if miss.any():
@@ -80,7 +100,7 @@ def read_sbs(text: str, report: ReadReport, name: str, *, utc_offset_h: float = 
     bad = ~okhex | ~np.isfinite(t)
     for j in np.flatnonzero(bad):
         why = "bad ICAO hex address" if not okhex[j] else "unparseable date/time"
-        report.add_bad(f"line {lineno[j]}", why, good[j][1])
+        report.add_bad(f"line {lineno[j]}", why, good[j])
     ttype = num["ttype"]
     raw = pd.DataFrame({
         "t_unix_s": t, "icao": hexid.str.lstrip("~").to_numpy(object),

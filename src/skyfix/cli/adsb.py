@@ -48,6 +48,9 @@ def register(sub) -> None:
                    help="SBS times are local time this many hours ahead of UTC")
     p.add_argument("--receiver", help="receiver LAT,LON in degrees (local CPR decoding)")
     p.add_argument("--t0", type=float, help="UTC POSIX time of a Beast/AVR counter's zero")
+    p.add_argument("--trajectory", metavar="CSV",
+                   help="also write one aircraft's path (t_unix_s, lat_deg, lon_deg, alt_m; "
+                        "--icao or the most seen) for skyfix simulate")
     p.set_defaults(func=run)
 
 
@@ -73,4 +76,15 @@ def run(args) -> int:
     if df.empty:
         print("warning: no positions kept (check the selection and the bad-record counts)")
         return 1
+    if args.trajectory:
+        from skyfix.adsb import to_trajectory_table
+
+        first = args.icao.split(",")[0] if args.icao else None
+        tr = to_trajectory_table(df, icao=first)
+        tr.to_csv(args.trajectory, index=False, float_format="%.7f")
+        print(f"wrote the path of {tr.attrs['icao']} ({len(tr)} points, altitude "
+              f"{tr.attrs['alt_kind']}) to {args.trajectory}")
+        if tr.attrs["alt_kind"] != "geometric":
+            print("warning: these altitudes are not ellipsoidal heights; the simulator "
+                  "takes alt_m as WGS84 height (give --qnh, or use geometric altitudes)")
     return 0
