@@ -11,6 +11,7 @@ import json
 import logging
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from skyfix.node.clock import clock_sync_state
@@ -63,6 +64,8 @@ class NodeAgent:
         self.recording = False
         self.last_error: str | None = None
         self.started_unix_s = time.time()
+        self._closed = 0
+        self._finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="skyfix-close")
         self._segment_bytes_estimate = int(config.segment.bitrate_bps / 8
                                            * config.segment.duration_s * 1.5) + (1 << 16)
 
@@ -84,7 +87,7 @@ class NodeAgent:
             while not self.stop_event.is_set():
                 if deadline is not None and time.monotonic() > deadline:
                     break
-                if max_segments is not None and self.stats.segments_recorded >= max_segments:
+                if max_segments is not None and self._closed >= max_segments:
                     break
                 frame = source.read()
                 if frame is None:
@@ -94,7 +97,7 @@ class NodeAgent:
                                            >= cfg.segment.duration_s):
                     self._finish(writer)
                     writer = None
-                    if max_segments is not None and self.stats.segments_recorded >= max_segments:
+                    if max_segments is not None and self._closed >= max_segments:
                         break
                 if writer is None:
                     res = enforce_budget(self.spool, cfg.disk.budget_bytes,
@@ -118,6 +121,7 @@ class NodeAgent:
         finally:
             if writer is not None:
                 self._finish(writer)
+            self._finisher.shutdown(wait=True)
             self.recording = False
             try:
                 source.close()
@@ -127,7 +131,18 @@ class NodeAgent:
             self._new_segment.set()
 
     def _finish(self, writer: SegmentWriter) -> None:
-        seg = writer.close(self._probe_clock())
+        """Close a segment in the background: the encoder flush, timing fit, hashes and
+        fsyncs take a while (SD cards), and the camera must not wait for them."""
+        self._closed += 1
+        self._finisher.submit(self._close_segment, writer)
+
+    def _close_segment(self, writer: SegmentWriter) -> None:
+        try:
+            seg = writer.close(self._probe_clock())
+        except Exception as exc:  # noqa: BLE001 - the files stay in incoming/ -> partial/
+            self.last_error = f"closing segment {writer.name} failed: {exc}"
+            log.exception("closing segment %s failed", writer.name)
+            return
         if seg is not None:
             self.stats.segments_recorded += 1
             log.info("segment %s: %d frames", seg.name, writer.n_frames)
@@ -226,6 +241,13 @@ class NodeAgent:
     def run(self, *, max_segments: int | None = None, max_runtime_s: float | None = None,
             exit_when_uploaded: bool = False) -> AgentStats:
         """Recover the spool, then capture and upload until stopped or a limit is reached."""
+        if self.cfg.upload.enabled:
+            try:
+                import httpx  # noqa: F401
+            except ImportError:
+                from skyfix.errors import ConfigError
+                raise ConfigError(self.cfg.path, "upload.url", "httpx installed for uploads "
+                                  "(pip install httpx), or no upload.url") from None
         self.stats.recovered_partial = self.spool.recover()
         self._probe_clock()
         t = threading.Thread(target=self.upload_loop, name="skyfix-upload",

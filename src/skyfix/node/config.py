@@ -13,7 +13,8 @@
     height_px = 960
     fps = 30.0
     realtime = true                     # file/synthetic: pace at fps (false: simulated clock)
-    seed = 0                            # synthetic
+    seed = 0                            # synthetic: random seed
+    noise_sigma = 0.0                   # synthetic: sensor noise, grey levels
 
     [segment]
     duration_s = 60.0
@@ -74,6 +75,7 @@ class CameraConfig:
     fps: float = 30.0
     realtime: bool = True
     seed: int = 0
+    noise_sigma: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -215,7 +217,8 @@ def node_config_from_dict(doc: dict, file: str | Path | None = None) -> NodeConf
         raise ConfigError(file, "data_dir", "a folder for the spool (missing key)")
 
     c = _Table(doc.get("camera", {}), file, "camera",
-               {"source", "device", "path", "width_px", "height_px", "fps", "realtime", "seed"})
+               {"source", "device", "path", "width_px", "height_px", "fps", "realtime", "seed",
+                "noise_sigma"})
     camera = CameraConfig(
         source=c.string("source", "picamera2", choices=SOURCES),
         device=c.string("device", "0"),
@@ -224,7 +227,8 @@ def node_config_from_dict(doc: dict, file: str | Path | None = None) -> NodeConf
         height_px=c.number("height_px", 960, lo=16, hi=8192, integer=True),
         fps=c.number("fps", 30.0, lo=0, hi=1000, strict_lo=True),
         realtime=c.boolean("realtime", True),
-        seed=c.number("seed", 0, lo=0, integer=True))
+        seed=c.number("seed", 0, lo=0, integer=True),
+        noise_sigma=c.number("noise_sigma", 0.0, lo=0, hi=100))
     if camera.source == "file" and camera.path is None:
         raise ConfigError(file, "camera.path", "a video file for source = \"file\" (missing key)")
     if camera.source == "file" and not camera.path.is_file():

@@ -1,7 +1,7 @@
 """Disk budget of the node's spool.
 
 Before each new segment :func:`enforce_budget` makes room for one more segment: it deletes
-uploaded segments, oldest first; when that is not enough and nothing uploaded is left, the
+partial leftovers (``partial/``), then uploaded segments, oldest first; when that is not enough and nothing uploaded is left, the
 ``full_policy`` decides: ``stop`` (recording pauses until the uploader frees space; logged as
 an error each time) or ``overwrite_oldest`` (the oldest *not uploaded* segment is deleted and
 named in an error log line: data is lost, on purpose).
@@ -23,6 +23,7 @@ __all__ = ["BudgetResult", "enforce_budget"]
 @dataclass
 class BudgetResult:
     ok: bool                               # room for the next segment
+    deleted_partial: list[str] = field(default_factory=list)
     deleted_uploaded: list[str] = field(default_factory=list)
     deleted_not_uploaded: list[str] = field(default_factory=list)
     usage_bytes: int = 0
@@ -53,6 +54,13 @@ def enforce_budget(spool: Spool, budget_bytes: int, min_free_bytes: int, policy:
 
     if fits():
         return res
+    if spool.partial_dir.exists():  # interrupted/refused leftovers go first, oldest first
+        for d in sorted(p for p in spool.partial_dir.iterdir() if p.is_dir()):
+            shutil.rmtree(d, ignore_errors=True)
+            res.deleted_partial.append(d.name)
+            log.warning("disk budget: deleted partial segment %s", d.name)
+            if fits():
+                return res
     for seg in [s for s in spool.segments() if s.uploaded]:
         spool.delete(seg)
         res.deleted_uploaded.append(seg.name)

@@ -276,7 +276,12 @@ class Spool:
         total = 0
         for root in (self.dir, self.partial_dir):
             if root.exists():
-                total += sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+                for p in root.rglob("*"):
+                    try:
+                        if p.is_file():
+                            total += p.stat().st_size
+                    except FileNotFoundError:  # renamed or deleted meanwhile
+                        pass
         return total
 
     def recover(self) -> list[str]:
@@ -300,6 +305,9 @@ class Spool:
                 stem = p.name.split(".")[0]
                 if stem not in complete:
                     loose.setdefault(stem, []).append(p)
+        for p in self.dir.glob("*.uploaded"):  # marker of a segment deleted before a crash
+            if p.name[: -len(".uploaded")] not in complete:
+                p.unlink()
         for name, paths in sorted(loose.items()):
             self.move_to_partial(name, paths, "files without the segment JSON (interrupted "
                                  "while finishing)")

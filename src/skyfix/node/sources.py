@@ -99,17 +99,20 @@ class SyntheticSource:
     delay_scale_s : mean of the exponential host delay (seconds)
     drop_probability : probability that a frame is lost
     max_frames : stop after this many frames (None: endless)
+    noise_sigma : Gaussian sensor noise, grey levels (makes the video realistically large)
     """
 
     def __init__(self, width_px=960, height_px=960, fps=30.0, *, realtime=True, seed=0,
                  start_unix_s: float | None = None, delay_scale_s=0.003,
-                 drop_probability=0.0, max_frames: int | None = None):
+                 drop_probability=0.0, max_frames: int | None = None,
+                 noise_sigma: float = 0.0):
         self.w, self.h, self.fps = int(width_px), int(height_px), float(fps)
         self.realtime = realtime
         self.rng = np.random.default_rng(seed)
         self.delay_scale_s = delay_scale_s
         self.drop_probability = drop_probability
         self.max_frames = max_frames
+        self.noise_sigma = float(noise_sigma)
         self.start_unix_s = time.time() if start_unix_s is None else float(start_unix_s)
         self._t0_mono = None
         self.k = 0          # true frame number (counting dropped)
@@ -128,6 +131,9 @@ class SyntheticSource:
         y0, y1 = int(max(0, cy - r)), int(min(self.h, cy + r + 1))
         img[y0:y1, x0:x1] = 20
         img[0, 0] = k % 256  # a frame counter pixel
+        if self.noise_sigma > 0:
+            img = np.clip(img + self.rng.normal(0, self.noise_sigma, img.shape), 0,
+                          255).astype(np.uint8)
         return img
 
     def read(self) -> CapturedFrame | None:
@@ -251,7 +257,7 @@ class Picamera2Source:
         self._cam.configure(cfg)
         self._cam.start()
         self.fps = float(fps)
-        self.h = height_px
+        self.h, self.w = height_px, width_px
 
     def read(self) -> CapturedFrame | None:
         request = self._cam.capture_request()
@@ -261,7 +267,7 @@ class Picamera2Source:
             meta = request.get_metadata()
         finally:
             request.release()
-        gray = np.ascontiguousarray(yuv[: self.h])
+        gray = np.ascontiguousarray(yuv[: self.h, : self.w])  # rows may be padded
         ts = meta.get("SensorTimestamp")
         return CapturedFrame(gray, t, ts / 1e9 if ts else None)
 
@@ -274,7 +280,7 @@ def open_source(cam) -> FrameSource:
     """The source a :class:`skyfix.node.config.CameraConfig` names."""
     if cam.source == "synthetic":
         return SyntheticSource(cam.width_px, cam.height_px, cam.fps, realtime=cam.realtime,
-                               seed=cam.seed)
+                               seed=cam.seed, noise_sigma=cam.noise_sigma)
     if cam.source == "file":
         return FileSource(cam.path, realtime=cam.realtime, fps=cam.fps)
     if cam.source == "opencv":

@@ -87,6 +87,21 @@ def _summary_delays(d: np.ndarray) -> tuple[float, float, float]:
     return float(np.median(d)), float(np.quantile(d, 0.95)), float(d.max())
 
 
+def _assign(t: np.ndarray, a: float, b: float) -> np.ndarray:
+    """Frame numbers of stamps ``t`` given the line ``t = a + b n``.
+
+    Delays are >= 0 above the lower envelope: a frame up to 0.8 periods late keeps its
+    number, one 0.2 periods early (below the quantile line) too. A collision means the
+    earlier frame was late (delays only make frames look later): walking backwards, it is
+    pushed down so numbers stay strictly increasing.
+    """
+    guess = np.floor((t - a) / b + 0.2).astype(np.int64)
+    for i in range(len(t) - 2, -1, -1):
+        if guess[i] >= guess[i + 1]:
+            guess[i] = guess[i + 1] - 1
+    return guess - guess[0]
+
+
 def fit_frame_times(t_host_unix_s, nominal_fps: float, sensor_t_s=None,
                     quantile: float = 0.05) -> TimingFit:
     """Fit the frame times of one segment.
@@ -133,20 +148,21 @@ def fit_frame_times(t_host_unix_s, nominal_fps: float, sensor_t_s=None,
         med, p95, mx = _summary_delays(d)
         return TimingFit("sensor", num, fitted, float(a), float(b), float(b * sensor_period),
                          int(num[-1] - (n - 1)), med, p95, mx, quantile)
-    # host stamps vs frame number: first guess from consecutive differences, then refine
-    k = np.maximum(1, np.rint(np.diff(t) / period)).astype(np.int64)
-    num = np.concatenate([[0], np.cumsum(k)])
-    a, b = quantile_line(num, t, quantile)
+    # host stamps vs frame number. Bootstrap over growing windows: number the frames with
+    # the current line, fit the line through the least-delayed ones, widen the window. A
+    # window is short enough that the nominal period's error cannot shift a frame number.
+    end = min(n, 32)
+    r = t[:end] - t[0]
+    b = period
+    a = float(t[0] + np.min(r - b * np.rint(r / b)))  # least-delayed phase of the first frames
+    while True:
+        num = _assign(t[:end], a, b)
+        a, b = quantile_line(num, t[:end], quantile)
+        if end == n:
+            break
+        end = min(n, end * 4)
     for _ in range(3):
-        # delays are >= 0 above the lower envelope: a frame up to 0.8 periods late keeps
-        # its number, one 0.2 periods early (below the quantile line) too
-        guess = np.floor((t - a) / b + 0.2).astype(np.int64)
-        # a collision means the earlier frame was late (delays only make frames look later):
-        # walk backwards and push it down, keeping numbers strictly increasing
-        for i in range(n - 2, -1, -1):
-            if guess[i] >= guess[i + 1]:
-                guess[i] = guess[i + 1] - 1
-        guess -= guess[0]
+        guess = _assign(t, a, b)
         if np.array_equal(guess, num):
             break
         num = guess

@@ -20,8 +20,6 @@ import random
 import time
 from dataclasses import dataclass
 
-import httpx
-
 from skyfix.node.segment import LocalSegment, sha256_file
 
 log = logging.getLogger(__name__)
@@ -71,7 +69,7 @@ class Backoff:
         self.attempt = 0
 
 
-def _detail(r: httpx.Response) -> str:
+def _detail(r) -> str:
     try:
         d = r.json()
         return str(d.get("detail", d))
@@ -95,6 +93,9 @@ class Uploader:
 
     def __init__(self, url: str, token: str, site: str, *, transport=None,
                  chunk_bytes: int = 1 << 20, timeout_s: float = 30.0, verify=True):
+        import httpx  # imported here: a node that only records needs no httpx
+
+        self._httpx = httpx
         self.site = site
         self.chunk_bytes = int(chunk_bytes)
         self.client = httpx.Client(base_url=url.rstrip("/"), transport=transport,
@@ -106,10 +107,10 @@ class Uploader:
     def close(self) -> None:
         self.client.close()
 
-    def _request(self, method: str, path: str, **kw) -> httpx.Response:
+    def _request(self, method: str, path: str, **kw):
         try:
             r = self.client.request(method, path, **kw)
-        except httpx.TransportError as exc:
+        except self._httpx.TransportError as exc:
             raise TransientError(f"{method} {path}: {type(exc).__name__}: {exc}") from None
         if r.status_code >= 500 or r.status_code == 429:
             raise TransientError(f"{method} {path}: HTTP {r.status_code}: {_detail(r)}")
@@ -146,6 +147,8 @@ class Uploader:
             r = self._request("POST", self._seg_path(seg.name) + "/complete")
             if r.status_code == 200:
                 return "complete"
+            if r.status_code == 422 and r.json().get("rejected"):
+                raise PermanentError(f"segment rejected by the server: {_detail(r)}")
             if r.status_code == 422:
                 # a full-file checksum failed on the server: are our own files still intact?
                 for f in meta["files"]:
