@@ -150,7 +150,8 @@ def test_tilt_leans_optical_axis_toward_tilt_azimuth():
 def test_camera_toml_round_trip(tmp_path):
     for cam in (Camera(Equidistant(4.807, 480.5, 479.0, PAPER_CORRECTION), heading_deg=12.5,
                        tilt_deg=1.5, tilt_azimuth_deg=200.0),
-                Camera(KannalaBrandt(290, 291, 480, 481, (0.01, -0.001, 0.0002, 0.0)), 1280, 960, 3.0)):
+                Camera(KannalaBrandt(290, 291, 480, 481, (0.01, -0.001, 0.0002, 0.0)), 1280, 960, 3.0),
+                Camera(KannalaBrandt(290, 291, 480, 481, (0.3, 0.0, 0.0, 0.0), max_theta_deg=75.0))):
         p = tmp_path / "camera.toml"
         p.write_text(camera_to_toml(cam))
         back = load_camera_toml(p)

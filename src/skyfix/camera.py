@@ -303,6 +303,8 @@ class Camera:
         d = self.lens.to_dict()
         d.update({"width_px": self.width_px, "height_px": self.height_px,
                   "heading_deg": self.heading_deg})
+        if self.lens.max_theta_deg != 110.0:
+            d["max_theta_deg"] = float(self.lens.max_theta_deg)
         if self.tilt_deg:
             d.update({"tilt_deg": self.tilt_deg, "tilt_azimuth_deg": self.tilt_azimuth_deg})
         return d

@@ -88,7 +88,8 @@ def read_numeric_csv(path: str | Path, required: tuple[str, ...],
 
 
 def read_table(path: str | Path, required: tuple[str, ...],
-               optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+               optional: tuple[str, ...] = (), text: tuple[str, ...] = ()
+               ) -> dict[str, np.ndarray]:
     """Read numeric columns from a Parquet or CSV table (by suffix) into ``{column: array}``.
 
     Parquet rows get ``_line`` = row index + 1 (there is no header line); CSV rows their
@@ -109,8 +110,11 @@ def read_table(path: str | Path, required: tuple[str, ...],
         if missing:
             raise DataError(path, f"missing column(s) {missing}: expected {', '.join(required)}")
         out = {}
-        for c in (*required, *optional):
+        for c in text:
             if c in names:
+                out[c] = np.asarray(table.column(c).to_numpy(zero_copy_only=False)).astype(str)
+        for c in (*required, *optional):
+            if c in names and c not in text:
                 a = table.column(c).to_numpy(zero_copy_only=False)
                 try:
                     out[c] = np.asarray(a, float)
@@ -123,7 +127,7 @@ def read_table(path: str | Path, required: tuple[str, ...],
                                 f"in row {bad[0]}")
         out["_line"] = np.arange(1, table.num_rows + 1)
         return out
-    return read_numeric_csv(path, required, optional)
+    return read_numeric_csv(path, required, optional, text)
 
 
 def write_json(path: str | Path, obj) -> Path:

@@ -33,7 +33,8 @@ from skyfix.camera import Equidistant, KannalaBrandt
 from skyfix.errors import DataError
 
 __all__ = ["Markers", "read_markers_csv", "PaperCalibration", "paper_calibration",
-           "MarkerFit", "fit_kannala_brandt_markers", "plot_figure11", "calibration_json"]
+           "MarkerFit", "fit_kannala_brandt_markers", "plot_figure11", "calibration_json",
+           "markers_from_image", "concat_markers"]
 
 
 @dataclass(frozen=True)
@@ -397,3 +398,35 @@ def calibration_json(cal: PaperCalibration, fit: MarkerFit | None, m: Markers) -
             for ln, r, e, (a, b), g in zip(m.line, m.rotation, m.elevation_deg,
                                           fit.residual_px, fit.residual_deg)]
     return d
+
+
+def markers_from_image(gray: np.ndarray, elevations_deg, rotation: str, *,
+                       center_px: tuple[float, float] | None = None,
+                       k_sigma: float = 6.0) -> Markers:
+    """Marker pixels from one image of the paper's set-up (one line of bright markers).
+
+    Point sources are found (:func:`skyfix.calibrate.orientation.detect_point_sources`),
+    the ``len(elevations_deg)`` brightest kept and ordered outward from the lens axis: the
+    axis marker is the one nearest ``center_px`` (default: the image centre); elevations are
+    assigned in decreasing order. Raises DataError when fewer markers are found.
+    """
+    from skyfix.calibrate.orientation import detect_point_sources
+
+    el = np.sort(np.asarray(elevations_deg, float))[::-1]
+    u, v, _ = detect_point_sources(gray, k_sigma=k_sigma, max_sources=len(el))
+    if u.size < el.size:
+        raise DataError(None, f"rotation {rotation!r}: found {u.size} markers in the image, "
+                        f"expected {el.size}")
+    H, W = np.asarray(gray).shape
+    c = center_px if center_px is not None else ((W - 1) / 2.0, (H - 1) / 2.0)
+    i0 = int(np.argmin(np.hypot(u - c[0], v - c[1])))
+    order = np.argsort(np.hypot(u - u[i0], v - v[i0]), kind="stable")
+    return Markers(u[order], v[order], el, np.full(el.size, np.nan),
+                   np.full(el.size, str(rotation)))
+
+
+def concat_markers(parts) -> Markers:
+    """One :class:`Markers` from several (e.g. one per camera rotation)."""
+    parts = list(parts)
+    return Markers(*(np.concatenate([getattr(p, f) for p in parts])
+                     for f in ("u_px", "v_px", "elevation_deg", "azimuth_deg", "rotation")))

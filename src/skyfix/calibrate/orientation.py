@@ -42,9 +42,9 @@ __all__ = [
     "landmark_observations", "sun_direction_enu", "sun_observations", "adsb_observations",
     "star_catalogue", "star_direction_enu", "star_observations", "match_stars",
     "find_sun_px", "detect_point_sources", "sun_track_from_video", "scale_lens",
+    "gate_observations",
 ]
 
-_RAD = math.pi / 180.0
 
 
 @dataclass
@@ -61,6 +61,10 @@ class ObservationSet:
     sigma_px : (N,) 1-sigma pixel error of the observation
     uses_offset : True when the direction depends on the site clock offset (ADS-B)
     labels : optional (N,) names (star names, landmark ids)
+    range_m : optional (N,) distance to the observed object (landmarks, aircraft)
+    group : optional (N,) ints; observations sharing a group have correlated errors (the
+        detections interpolated between the same two ADS-B positions): the covariance is
+        then the cluster-robust (sandwich) one instead of treating them as independent
     """
 
     source: str
@@ -71,6 +75,8 @@ class ObservationSet:
     sigma_px: np.ndarray
     uses_offset: bool = False
     labels: np.ndarray | None = None
+    range_m: np.ndarray | None = None
+    group: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.u_px = np.asarray(self.u_px, float).ravel()
@@ -90,7 +96,9 @@ class ObservationSet:
         return ObservationSet(self.source, self.u_px[keep], self.v_px[keep],
                               lambda off, fn=fn, keep=keep: fn(off)[keep],
                               self.sigma_dir_rad[keep], self.sigma_px[keep], self.uses_offset,
-                              None if self.labels is None else self.labels[keep])
+                              None if self.labels is None else self.labels[keep],
+                              None if self.range_m is None else self.range_m[keep],
+                              None if self.group is None else self.group[keep])
 
 
 def _fixed(d_enu: np.ndarray) -> Callable[[float], np.ndarray]:
@@ -205,6 +213,13 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
     u = np.concatenate([o.u_px for o in obs])
     v = np.concatenate([o.v_px for o in obs])
     src = np.concatenate([[o.source] * len(o) for o in obs])
+    groups, base = [], 0
+    for o in obs:
+        g = np.arange(len(o)) if o.group is None else np.unique(o.group, return_inverse=True)[1]
+        groups.append(g + base)
+        base += int(g.max()) + 1 if len(o) else 0
+    groups = np.concatenate(groups)
+    clustered = any(o.group is not None for o in obs)
     sig_px = np.concatenate([o.sigma_px for o in obs])
     sig_dir = np.concatenate([o.sigma_dir_rad for o in obs])
     # radial scale (px/rad) at each observation, from the initial lens: converts the
@@ -269,7 +284,21 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
     chi2_red = float(2 * r2.cost / dof)
     J = r2.jac
     try:
-        cov = np.linalg.inv(J.T @ J) * chi2_red
+        Hinv = np.linalg.inv(J.T @ J)
+        cov = Hinv * chi2_red
+        if clustered:
+            # sandwich: sum over groups of (J_g^T r_g)(J_g^T r_g)^T, rows 2 per observation
+            n_obs_rows = 2 * int(keep.sum())
+            g_rows = np.repeat(groups[keep], 2)
+            score = J[:n_obs_rows] * r2.fun[:n_obs_rows, None]
+            ng = int(groups.max()) + 1
+            S = np.zeros((ng, n_params))
+            np.add.at(S, g_rows, score)
+            if use_prior:
+                S = np.vstack([S, J[n_obs_rows:] * r2.fun[n_obs_rows:, None]])
+            n_g = np.unique(g_rows).size
+            meat = S.T @ S * (n_g / max(n_g - n_params, 1))
+            cov = Hinv @ meat @ Hinv
     except np.linalg.LinAlgError:
         cov = np.full((n_params, n_params), np.nan)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -341,7 +370,7 @@ def landmark_observations(u_px, v_px, lat_deg, lon_deg, alt_m, site: Geodetic, *
     if np.any(rng < 1.0):
         raise GeometryError("a landmark is within 1 m of the site; its direction is undefined")
     return ObservationSet("landmark", u_px, v_px, _fixed(p), sigma_m / rng, sigma_px,
-                          labels=None if labels is None else np.asarray(labels))
+                          labels=None if labels is None else np.asarray(labels), range_m=rng)
 
 
 # Sun and stars (PyEphem, offline) --------------------------------------------------------
@@ -412,11 +441,16 @@ def sun_observations(t_unix_s, u_px, v_px, site: Geodetic, *, sigma_px: float = 
 
 
 def star_catalogue() -> list[str]:
-    """Names of the bright stars in PyEphem's built-in catalogue."""
-    import ephem.stars  # noqa: F401  (raises a clear error through _ephem first)
-
+    """Names of the bright stars in PyEphem's built-in catalogue, one name per star (the
+    catalogue lists a few stars twice under other spellings: Sirrah/Alpheratz, Hadar/Agena)."""
     _ephem()
-    return sorted(ephem.stars.stars)
+    import ephem.stars
+
+    seen: dict[tuple[float, float], str] = {}
+    for name, body in sorted(ephem.stars.stars.items()):
+        key = (round(float(body._ra), 6), round(float(body._dec), 6))
+        seen.setdefault(key, name)
+    return sorted(seen.values())
 
 
 def star_direction_enu(names, t_unix_s, site: Geodetic, *, refraction: bool = True
@@ -510,7 +544,8 @@ def match_stars(u_px, v_px, t_unix_s: float, site: Geodetic, camera: Camera, *,
 def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg, alt_m,
                       site: Geodetic, *, sigma_px: float = 1.0, sigma_pos_m: float = 10.0,
                       sigma_alt_m: float = 10.0, sigma_t_s: float = 0.05,
-                      max_gap_s: float = 5.0, max_offset_s: float = 5.0) -> ObservationSet:
+                      max_gap_s: float = 5.0, max_offset_s: float = 5.0,
+                      smooth: bool = True) -> ObservationSet:
     """One site's detections of an aircraft against its ADS-B positions.
 
     Positions are interpolated linearly in time (in the site's ENU) at the detection's true
@@ -518,9 +553,14 @@ def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg,
     sigma is ADS-B's position error (horizontal ``sigma_pos_m``, vertical ``sigma_alt_m``,
     plus speed times ``sigma_t_s``) divided by the range, so close passes weigh little.
     Detections outside the ADS-B coverage (with a ``max_offset_s`` margin) or inside a gap
-    longer than ``max_gap_s`` are dropped.
+    longer than ``max_gap_s`` are dropped. With ``smooth`` the ADS-B positions are first
+    smoothed per ENU component by a cubic smoothing spline whose strength is chosen by
+    generalized cross-validation (``scipy.interpolate.make_smoothing_spline``): it averages
+    out position noise and the 25-ft altitude steps without assuming a straight path.
     """
     ta = np.asarray(t_adsb_unix_s, float).ravel()
+    t_ref = float(ta.min()) if ta.size else 0.0
+    ta = ta - t_ref  # relative times: offsets of microseconds stay resolvable in float64
     order = np.argsort(ta, kind="stable")
     ta = ta[order]
     if ta.size < 2:
@@ -531,7 +571,18 @@ def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg,
     p = geodetic_to_enu(np.asarray(lat_deg, float).ravel()[order],
                         np.asarray(lon_deg, float).ravel()[order],
                         np.asarray(alt_m, float).ravel()[order], site)
-    td = np.asarray(t_det_unix_s, float).ravel()
+    if smooth and ta.size >= 8:
+        from scipy.interpolate import make_smoothing_spline
+
+        # smooth each stretch without gaps on its own
+        cuts = np.flatnonzero(np.diff(ta) > max_gap_s) + 1
+        ps = p.copy()
+        for seg in np.split(np.arange(ta.size), cuts):
+            if seg.size >= 8:
+                for k in range(3):
+                    ps[seg, k] = make_smoothing_spline(ta[seg], p[seg, k])(ta[seg])
+        p = ps
+    td = np.asarray(t_det_unix_s, float).ravel() - t_ref
     u = np.asarray(u_px, float).ravel()
     v = np.asarray(v_px, float).ravel()
     # coverage and gaps, judged at zero offset with a margin
@@ -558,7 +609,8 @@ def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg,
     # times the cosine of the elevation; a horizontal one, conservatively, in full)
     cos_el = np.hypot(q0[:, 0], q0[:, 1]) / rng
     sig_m = np.sqrt(sigma_pos_m ** 2 + (sigma_alt_m * cos_el) ** 2 + (speed * sigma_t_s) ** 2)
-    return ObservationSet("adsb", u, v, direction, sig_m / rng, sigma_px, uses_offset=True)
+    return ObservationSet("adsb", u, v, direction, sig_m / rng, sigma_px, uses_offset=True,
+                          range_m=rng, group=jj[keep])
 
 
 # Finding the sun and stars in images -----------------------------------------------------
@@ -644,3 +696,13 @@ def sun_track_from_video(video, frames_csv, *, every_n: int = 30, min_level: int
                 us.append(c[0])
                 vs.append(c[1])
     return np.asarray(ts), np.asarray(us), np.asarray(vs)
+
+
+def gate_observations(obs: ObservationSet, camera: Camera, gate_px: float,
+                      offset_s: float = 0.0) -> ObservationSet:
+    """Keep the observations within ``gate_px`` of where ``camera`` predicts them (drops
+    detections of other objects before a fit; the gate must exceed the initial error)."""
+    d = obs.direction(offset_s)
+    pu, pv = camera.enu_to_pixel(d)
+    keep = np.flatnonzero(np.hypot(pu - obs.u_px, pv - obs.v_px) <= gate_px)
+    return obs.subset(keep)
