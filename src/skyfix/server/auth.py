@@ -63,7 +63,7 @@ def require_reader(request: Request, server=Depends(get_server)) -> TokenInfo | 
 
 
 def require_writer(info: TokenInfo = Depends(require_token)) -> TokenInfo:
-    """Any write (labels, uploads): a valid site or admin token."""
+    """Any write (labels, uploads): a valid site, user or admin token (uploads also check the site)."""
     return info
 
 

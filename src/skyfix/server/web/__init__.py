@@ -130,7 +130,8 @@ def runs(server=Depends(get_server), token=Depends(require_reader)):
 def run(run: str, server=Depends(get_server), token=Depends(require_reader)):
     _run(server, run)
     try:
-        return run_view(server.data_dir, run, server.catalogue)
+        # straight to JSON: FastAPI's encoder walks 20 000-point arrays slowly
+        return JSONResponse(run_view(server.data_dir, run, server.catalogue))
     except DataError as exc:
         raise _data_error(exc) from None
 
@@ -194,8 +195,8 @@ def crops(run: str, request: Request, offset: int = Query(0, ge=0),
         png = None
         if images:
             try:
-                png = web.crops.png(run, r["crop_id"])
-            except NotFound:
+                png = web.crops.png_at(r["source"], int(r["rg"]), int(r["row"]))
+            except (NotFound, OSError):
                 png = b""
         items.append(_crop_item(r, labels, png))
     total = len(web.crops.index(run))

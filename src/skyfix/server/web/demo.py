@@ -155,7 +155,7 @@ def make_run(run_dir: Path, *, n_points: int = 40, n_crops: int = 16, t0_unix_s:
         }).replace_schema_metadata({"skyfix:complete": "true"})
         d = run_dir / "detect" / site
         d.mkdir(parents=True, exist_ok=True)
-        pq.write_table(table, d / "seg0.parquet")
+        pq.write_table(table, d / "seg0.parquet", row_group_size=3)  # as detect: many groups
         ident = table.drop(["crop_png"]).to_pandas()
         ident["track_id"] = np.where(np.arange(n) % 4 == 3, -1, 1 + np.arange(n) % 2)
         ident["class"] = [kinds[k] for k in idx]

@@ -85,6 +85,17 @@ def _finite(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _clean(x):
+    """JSON-safe: non-finite floats to None, recursively."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def _r(a, nd: int = 3) -> list:
     """A float array as a JSON list (None for non-finite), rounded."""
     a = np.round(np.asarray(a, float), nd)
@@ -132,9 +143,9 @@ def list_runs(data_dir: Path) -> list[dict]:
         except DataError:
             pass
         if cmp:
-            item["compare"] = {k: cmp.get(k) for k in ("icao", "callsign", "n_matched",
-                                                        "vertical_profile_rms_m",
-                                                        "horizontal_plane_rms_m", "rms_3d_m")}
+            item["compare"] = _clean({k: cmp.get(k) for k in (
+                "icao", "callsign", "n_matched", "vertical_profile_rms_m",
+                "horizontal_plane_rms_m", "rms_3d_m")})
         out.append(item)
     out.sort(key=lambda r: r["modified_unix_s"], reverse=True)
     return out
@@ -265,7 +276,8 @@ def run_view(data_dir: Path, name: str, catalogue=None) -> dict:
     traj = read_trajectory_csv(d / "trajectory.csv") if (d / "trajectory.csv").is_file() \
         else None
     if traj is None or traj.empty:
-        out.update(n_points=0, tracks=[], sites=[], adsb=None, frame=None, compare=cmp)
+        out.update(n_points=0, tracks=[], sites=[], adsb=None, frame=None,
+                   compare=_clean(cmp) if cmp else None)
         if traj is None:
             out["notes"].append("no trajectory.csv in this run (run skyfix locate)")
         return out
@@ -358,10 +370,10 @@ def run_view(data_dir: Path, name: str, catalogue=None) -> dict:
 
     # ADS-B beside it
     out["adsb"] = _adsb_path(d, cmp, traj, origin, runway)
-    out["compare"] = None if not cmp else {k: cmp.get(k) for k in (
+    out["compare"] = None if not cmp else _clean({k: cmp.get(k) for k in (
         "icao", "callsign", "alt_kind", "n_matched", "offset_s", "offset_sigma_s",
         "vertical_profile_rms_m", "horizontal_plane_rms_m", "rms_3d_m", "rms_horizontal_m",
-        "rms_vertical_m", "vertical_offset_m", "vertical_offset_applied", "notes")}
+        "rms_vertical_m", "vertical_offset_m", "vertical_offset_applied", "notes")})
     return out
 
 
@@ -416,12 +428,13 @@ class CropIndex:
     columns are read per Parquet file and kept in a small LRU cache.
     """
 
-    def __init__(self, data_dir: Path, cache_files: int = 4):
+    def __init__(self, data_dir: Path, cache_bytes: int = 128 << 20):
         self.data_dir = Path(data_dir)
         self._lock = threading.Lock()
-        self._index: dict[str, tuple[tuple, pd.DataFrame]] = {}
-        self._crops: OrderedDict[tuple, list] = OrderedDict()
-        self._cache_files = cache_files
+        self._index: dict[str, tuple[tuple, pd.DataFrame, dict]] = {}
+        self._crops: OrderedDict[tuple, list] = OrderedDict()   # (file, mtime, rg) -> PNGs
+        self._cache_bytes = cache_bytes
+        self._cached = 0
 
     def _sources(self, d: Path) -> tuple[list[Path], list[Path]]:
         pq_files = sorted((d / "detect").glob("*/*.parquet")) if (d / "detect").is_dir() else []
@@ -437,14 +450,23 @@ class CropIndex:
         ident = sorted((d / "identify").glob("*.parquet")) if (d / "identify").is_dir() else []
         key = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size)
                     for p in pq_files + ident) + (len(pngs),)
+        return self._entry(run, d, pq_files, pngs, ident, key)[0]
+
+    def _entry(self, run, d, pq_files, pngs, ident, key):
         with self._lock:
             hit = self._index.get(run)
             if hit is not None and hit[0] == key:
-                return hit[1]
+                return hit[1], hit[2]
         df = self._build(d, pq_files, pngs, ident)
+        pos = dict(zip(df["crop_id"], range(len(df))))
         with self._lock:
-            self._index[run] = (key, df)
-        return df
+            self._index[run] = (key, df, pos)
+        return df, pos
+
+    def _positions(self, run: str) -> tuple[pd.DataFrame, dict]:
+        df = self.index(run)
+        with self._lock:
+            return df, self._index[run][2]
 
     def _build(self, d: Path, pq_files, pngs, ident) -> pd.DataFrame:
         import pyarrow.parquet as pq
@@ -463,7 +485,10 @@ class CropIndex:
             if "site" not in t.columns:
                 t["site"] = f.parent.name
             t["source"] = str(f)
-            t["row"] = np.arange(len(t))
+            sizes = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
+            t["rg"] = np.repeat(np.arange(len(sizes)), sizes).astype(np.int64)
+            t["row"] = np.concatenate([np.arange(n) for n in sizes]).astype(np.int64) \
+                if sizes else np.zeros(0, np.int64)
             parts.append(t)
         df = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
             {"site": pd.Series([], dtype=str), "det_id": pd.Series([], dtype=np.int64)})
@@ -494,7 +519,7 @@ class CropIndex:
         if pngs:
             extra = pd.DataFrame({"crop_id": ["png." + p.stem for p in pngs],
                                   "site": "", "det_id": -1, "source": [str(p) for p in pngs],
-                                  "row": -1})
+                                  "rg": -1, "row": -1})
             df = pd.concat([df, extra], ignore_index=True)
         if "track_id" in df.columns:
             df["track_id"] = df["track_id"].fillna(-1).astype(np.int64)
@@ -510,14 +535,19 @@ class CropIndex:
         if not CROP_ID_RE.match(crop_id or ""):
             raise ValueError(f"bad crop id {str(crop_id)[:80]!r}: expected SITE.DET_ID or "
                              "png.NAME")
-        df = self.index(run)
-        hit = df[df["crop_id"] == crop_id]
-        if hit.empty:
+        df, pos = self._positions(run)
+        i = pos.get(crop_id)
+        if i is None:
             raise NotFound(f"run {run!r} has no crop {crop_id!r}")
-        src, row = hit["source"].iloc[0], int(hit["row"].iloc[0])
+        return self.png_at(df["source"].iat[i], int(df["rg"].iat[i]), int(df["row"].iat[i]),
+                           run, crop_id)
+
+    def png_at(self, src: str, rg: int, row: int, run: str = "", crop_id: str = "") -> bytes:
+        """The PNG of row ``row`` of row group ``rg`` of Parquet file ``src`` (a loose PNG
+        file when ``row`` < 0); row groups are cached (LRU, bounded in bytes)."""
         if row < 0:
             return Path(src).read_bytes()
-        key = (src, Path(src).stat().st_mtime_ns)
+        key = (src, Path(src).stat().st_mtime_ns, rg)
         with self._lock:
             col = self._crops.get(key)
             if col is not None:
@@ -525,11 +555,16 @@ class CropIndex:
         if col is None:
             import pyarrow.parquet as pq
 
-            col = pq.read_table(src, columns=["crop_png"]).column("crop_png").to_pylist()
+            col = pq.ParquetFile(src).read_row_group(rg, columns=["crop_png"]) \
+                .column("crop_png").to_pylist()
+            size = sum(len(c or b"") for c in col)
             with self._lock:
-                self._crops[key] = col
-                while len(self._crops) > self._cache_files:
-                    self._crops.popitem(last=False)
+                if key not in self._crops:
+                    self._crops[key] = col
+                    self._cached += size
+                while self._cached > self._cache_bytes and len(self._crops) > 1:
+                    _, old = self._crops.popitem(last=False)
+                    self._cached -= sum(len(c or b"") for c in old)
         data = col[row]
         if not data:
             raise NotFound(f"crop {crop_id!r} of run {run!r} has no image")

@@ -74,7 +74,7 @@ function showError(err) {
 /* ---------- formatting ---------- */
 function iso(t) {
   if (t === null || t === undefined) return "-";
-  return new Date(t * 1000).toISOString().replace(".000Z", "Z").replace("T", " ");
+  return new Date(Math.round(t) * 1000).toISOString().slice(0, 19).replace("T", " ") + "Z";
 }
 function age(s) {
   if (s === null || s === undefined) return "never";
@@ -174,25 +174,25 @@ async function loadNodes() {
         ? el("span", { class: "badge stale", text: "STALE",
                        title: `no heartbeat for ${age(s.heartbeat_age_s)}` })
         : el("span", { class: "badge ok", text: s.recording === false ? "idle" : "OK" });
+      const sub = (text) => el("div", { class: "muted small", text });
       const row = el("tr", { class: "node" + (s.stale ? " stale" : ""), "data-site": s.site,
                              "data-stale": String(s.stale) },
         el("td", { class: "site", text: s.site }),
-        el("td", {}, stateBadge, " ", el("span", { class: "muted small",
-          text: `heartbeat ${age(s.heartbeat_age_s)}` })),
-        el("td", { title: s.last_segment || "" }, iso(s.last_segment_end_unix_s), " ",
-           el("span", { class: "muted small", text: `(${age(s.last_segment_age_s)})` })),
+        el("td", {}, stateBadge, sub(`heartbeat ${age(s.heartbeat_age_s)}`)),
+        el("td", {}, timeline(s, d.window_start_unix_s, d.window_end_unix_s)),
+        el("td", { class: "coverage" }, s.coverage_fraction === null ? "-"
+          : `${(100 * s.coverage_fraction).toFixed(1)} %`, sub(`${s.gaps.length} gap(s)`)),
+        el("td", { title: s.last_segment || "" }, iso(s.last_segment_end_unix_s),
+           sub(age(s.last_segment_age_s))),
         el("td", { class: "queue", text: s.queue_length === null ? "-"
           : `${s.queue_length}` + (s.queue_bytes ? ` (${bytes(s.queue_bytes)})` : "") }),
         el("td", { class: "offset", text: s.clock_offset_s === null ? "-"
           : `${(s.clock_offset_s * 1000).toFixed(1)} ms` }),
-        el("td", {}, sync, " ", el("span", { class: "muted small", text: syncTxt })),
+        el("td", {}, sync, sub(syncTxt || "\u00a0")),
         el("td", {}, el("span", { class: diskCls, text: s.disk_free_bytes === null ? "-"
-          : bytes(s.disk_free_bytes) + (s.disk_free_fraction !== null
-            ? ` (${(100 * s.disk_free_fraction).toFixed(0)} %)` : "") })),
-        el("td", {}, el("span", { class: tempCls, text: num(s.cpu_temperature_c, 1, " °C") })),
-        el("td", { class: "coverage", text: s.coverage_fraction === null ? "-"
-          : `${(100 * s.coverage_fraction).toFixed(1)} %, ${s.gaps.length} gap(s)` }),
-        el("td", {}, timeline(s, d.window_start_unix_s, d.window_end_unix_s)));
+          : bytes(s.disk_free_bytes) }), sub(s.disk_free_fraction !== null
+            ? `${(100 * s.disk_free_fraction).toFixed(0)} % free` : "\u00a0")),
+        el("td", {}, el("span", { class: tempCls, text: num(s.cpu_temperature_c, 1, " °C") })));
       if (s.last_error) row.title = "last error: " + s.last_error;
       tb.append(row);
     }
@@ -456,15 +456,20 @@ const view3d = {
       this.yaw += (e.clientX - drag[0]) * 0.01;
       this.pitch = Math.max(-1.5, Math.min(1.5, this.pitch + (e.clientY - drag[1]) * 0.01));
       drag = [e.clientX, e.clientY];
-      this.draw();
+      this.redraw();
     });
     c.addEventListener("wheel", (e) => {
       e.preventDefault();
       this.zoom *= e.deltaY < 0 ? 1.15 : 1 / 1.15;
-      this.draw();
+      this.redraw();
     }, { passive: false });
   },
   set(v) { this.v = v; this.zoom = 1; this.draw(); },
+  redraw() {                                  // at most once per animation frame
+    if (this.pending) return;
+    this.pending = true;
+    requestAnimationFrame(() => { this.pending = false; this.draw(); });
+  },
   draw() {
     const c = $("#view-3d"), ctx = c.getContext("2d"), v = this.v;
     ctx.clearRect(0, 0, c.width, c.height);
@@ -474,8 +479,11 @@ const view3d = {
     v.sites.forEach((s) => pts.push([s.east_m, s.north_m, s.up_m]));
     if (v.adsb) for (let i = 0; i < v.adsb.n; i++) pts.push([v.adsb.east_m[i], v.adsb.north_m[i], v.adsb.up_m[i]]);
     if (!pts.length) { c.dataset.nPoints = 0; return; }
-    const lo = [0, 1, 2].map((k) => Math.min(...pts.map((p) => p[k])));
-    const hi = [0, 1, 2].map((k) => Math.max(...pts.map((p) => p[k])));
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+    for (const p of pts) for (let k = 0; k < 3; k++) {
+      if (p[k] < lo[k]) lo[k] = p[k];
+      if (p[k] > hi[k]) hi[k] = p[k];
+    }
     const ctr = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
     const R = Math.max(1, ...[0, 1, 2].map((k) => hi[k] - lo[k])) / 2;
     const cy = Math.cos(this.yaw), sy = Math.sin(this.yaw), cp = Math.cos(this.pitch), sp = Math.sin(this.pitch);
@@ -516,15 +524,27 @@ const view3d = {
       ctx.fillText(s.name, b[0] + 8, b[1] + 4);
     }
     // camera points, far ones first, with their ground shadow
-    const cam = [];
-    v.tracks.forEach((t, k) => { for (let i = 0; i < t.n; i++) cam.push([t.east_m[i], t.north_m[i], t.up_m[i], k]); });
-    const pr = cam.map((p) => [proj(p), p[3], proj([p[0], p[1], zg])]).sort((a, b) => b[0][2] - a[0][2]);
+    // one path per track (fast with tens of thousands of points)
+    let nCam = 0;
     ctx.fillStyle = "rgba(80,90,110,0.18)";
-    for (const [, , s] of pr) ctx.fillRect(s[0] - 1, s[1] - 1, 2, 2);
-    for (const [p, k] of pr) {
-      ctx.fillStyle = TRACK_COLOURS[k % TRACK_COLOURS.length];
-      ctx.beginPath(); ctx.arc(p[0], p[1], 2.4, 0, 2 * Math.PI); ctx.fill();
+    ctx.beginPath();
+    for (const t of v.tracks) for (let i = 0; i < t.n; i++) {
+      const s = proj([t.east_m[i], t.north_m[i], zg]);
+      ctx.rect(s[0] - 1, s[1] - 1, 2, 2);
     }
+    ctx.fill();
+    v.tracks.forEach((t, k) => {
+      ctx.fillStyle = TRACK_COLOURS[k % TRACK_COLOURS.length];
+      ctx.beginPath();
+      for (let i = 0; i < t.n; i++) {
+        const p = proj([t.east_m[i], t.north_m[i], t.up_m[i]]);
+        ctx.moveTo(p[0] + 2.4, p[1]);
+        ctx.arc(p[0], p[1], 2.4, 0, 2 * Math.PI);
+      }
+      ctx.fill();
+      nCam += t.n;
+    });
+    const cam = { length: nCam };
     if (v.adsb) {                             // on top: it often runs right over the points
       ctx.strokeStyle = "#e07b00"; ctx.fillStyle = "#e07b00"; ctx.lineWidth = 1.2; ctx.beginPath();
       for (let i = 0; i < v.adsb.n; i++) {
@@ -554,10 +574,7 @@ function progressText() {
 }
 
 async function loadLabelRuns(selected) {
-  if (!state.runs.length) {
-    const rv = await api("/api/v1/runs");
-    state.runs = rv.runs;
-  }
+  state.runs = (await api("/api/v1/runs")).runs;
   const sel = $("#label-run");
   sel.replaceChildren(...state.runs.map((r) => el("option", { value: r.name, text: r.name })));
   const name = selected || state.label.run || (state.runs[0] && state.runs[0].name);
@@ -642,8 +659,8 @@ async function advance() {
 
 async function undo() {
   const L = state.label;
+  if (L.busy || !L.undo.length) return;
   const u = L.undo.pop();
-  if (!u || L.busy) return;
   L.busy = true;
   const base = `/api/v1/runs/${encodeURIComponent(L.run)}/labels/${encodeURIComponent(u.crop.crop_id)}`;
   try {
@@ -674,24 +691,33 @@ function onKey(ev) {
   const tag = (ev.target && ev.target.tagName) || "";
   if (tag === "INPUT" || tag === "SELECT" || tag === "TEXTAREA") return;
   if (ev.ctrlKey || ev.metaKey || ev.altKey) {
-    if ((ev.ctrlKey || ev.metaKey) && ev.key === "z") { ev.preventDefault(); undo(); }
+    if ((ev.ctrlKey || ev.metaKey) && ev.key === "z") { ev.preventDefault(); enqueue(undo); }
     return;
   }
   const L = state.label;
   const k = ev.key;
-  if (k === "a" || k === "1") { ev.preventDefault(); labelCurrent("aircraft"); }
-  else if (k === "o" || k === "2") { ev.preventDefault(); labelCurrent("other"); }
-  else if (k === "u" || k === "Backspace") { ev.preventDefault(); undo(); }
-  else if (k === "ArrowRight" || k === "l" || k === " ") {
-    ev.preventDefault(); L.cursor = Math.min(L.crops.length - 1, L.cursor + 1); highlight();
-  } else if (k === "ArrowLeft" || k === "h") {
-    ev.preventDefault(); L.cursor = Math.max(0, L.cursor - 1); highlight();
-  } else if (k === "n") {
-    ev.preventDefault();
-    if (L.offset + L.limit < L.matching) { L.offset += L.limit; loadCrops(false).catch(showError); }
-  } else if (k === "p") {
-    ev.preventDefault(); L.offset = Math.max(0, L.offset - L.limit); loadCrops(false).catch(showError);
-  }
+  let act = null;
+  if (k === "a" || k === "1") act = () => labelCurrent("aircraft");
+  else if (k === "o" || k === "2") act = () => labelCurrent("other");
+  else if (k === "u" || k === "Backspace") act = undo;
+  else if (k === "ArrowRight" || k === "l" || k === " ")
+    act = () => { L.cursor = Math.min(L.crops.length - 1, L.cursor + 1); highlight(); };
+  else if (k === "ArrowLeft" || k === "h")
+    act = () => { L.cursor = Math.max(0, L.cursor - 1); highlight(); };
+  else if (k === "n")
+    act = () => { if (L.offset + L.limit < L.matching) { L.offset += L.limit; return loadCrops(false); } };
+  else if (k === "p")
+    act = () => { L.offset = Math.max(0, L.offset - L.limit); return loadCrops(false); };
+  if (!act) return;
+  ev.preventDefault();
+  enqueue(act);
+}
+
+// keys act in the order pressed, each after the previous one's request has answered: a
+// fast labeller loses no keystroke and the cursor never races ahead of the server
+function enqueue(act) {
+  const L = state.label;
+  L.queue = (L.queue || Promise.resolve()).then(act).catch(showError);
 }
 
 /* ---------- routing ---------- */
