@@ -165,16 +165,29 @@ class VideoWriter:
 
     def write(self, image: np.ndarray) -> None:
         """Append one frame: grey (H, W) or BGR (H, W, 3) uint8."""
+        h, w = self._h, self._w
+        if image.ndim == 2:
+            yuv = np.empty((h * 3 // 2, w), np.uint8)
+            yuv[:h] = image
+            yuv[h:] = 128
+        else:
+            yuv = cv2.cvtColor(image, cv2.COLOR_BGR2YUV_I420)
+        self._encode_i420(yuv)
+
+    def write_planes(self, Y: np.ndarray, U: np.ndarray, V: np.ndarray) -> None:
+        """Append one frame from Y (H, W) and U, V (H/2, W/2) uint8 planes (no conversion)."""
+        h, w = self._h, self._w
+        yuv = np.empty((h * 3 // 2, w), np.uint8)
+        yuv[:h] = Y
+        q = h // 4
+        yuv[h:h + q] = U.reshape(q, w)
+        yuv[h + q:] = V.reshape(q, w)
+        self._encode_i420(yuv)
+
+    def _encode_i420(self, yuv: np.ndarray) -> None:
         import av
 
-        if image.ndim == 2:
-            yuv = np.empty((self._h * 3 // 2, self._w), np.uint8)
-            yuv[: self._h] = image
-            yuv[self._h:] = 128
-            frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
-        else:
-            frame = av.VideoFrame.from_ndarray(cv2.cvtColor(image, cv2.COLOR_BGR2YUV_I420),
-                                               format="yuv420p")
+        frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
         frame.pts = self.frames_written
         for packet in self._stream.encode(frame):
             self._container.mux(packet)

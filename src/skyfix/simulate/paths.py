@@ -37,10 +37,19 @@ def _read_parquet(path: Path) -> pd.DataFrame:
         raise DataError(path, f"not a readable Parquet file: {exc}") from None
 
 
+def _read_adsb(path: Path) -> pd.DataFrame:
+    """Any ADS-B file skyfix.adsb reads (SBS, aircraft.json, traces, OpenSky, Beast, ...)."""
+    from skyfix.adsb import read_adsb
+
+    df, _ = read_adsb(path)
+    return df
+
+
 #: format name -> reader returning a DataFrame (columns normalized by read_trajectory_table)
 TRAJECTORY_READERS: dict[str, Callable[[Path], pd.DataFrame]] = {
     "csv": _read_csv,
     "parquet": _read_parquet,
+    "adsb": _read_adsb,
 }
 
 _ALIASES = {
@@ -73,7 +82,7 @@ def read_trajectory_table(path: str | Path, fmt: str = "auto", select: str = "",
                                                        "flight") if c in cols), None)
         if col is None or col not in df.columns:
             raise DataError(path, f"cannot select {select!r}: no column {select_column or 'icao24'}")
-        df = df[df[col].astype(str).str.strip() == select]
+        df = df[df[col].astype(str).str.strip().str.lower() == select.strip().lower()]
     out = {}
     for std, names in _ALIASES.items():
         for n in names:

@@ -160,7 +160,7 @@ class SkySpec:
     brightness: float = 170.0      # luma of the overcast sky at the zenith (0-255)
     overcast: float = 0.7          # 0 clear blue sky, 1 fully overcast
     cloud_cover: float = 0.45      # fraction of sky in clouds (0-1)
-    cloud_contrast: float = 0.18   # cloud luma change, fraction of sky luma
+    cloud_contrast: float = 0.12   # cloud luma change, fraction of sky luma
     cloud_height_m: float = 1500.0
     cloud_scale_m: float = 900.0   # typical cloud size
     wind_mps: tuple[float, float] = (6.0, 2.0)   # cloud drift (east, north)
@@ -172,6 +172,8 @@ class SkySpec:
     vignetting: float = 0.35       # fractional luma loss at the lens edge
     noise_sigma: float = 1.8       # sensor noise, grey levels
     visibility_m: float = 15000.0  # atmospheric extinction of object contrast
+    skyline_scale: float = 1.0     # scales the skyline (tree line, buildings: ~1-10 deg)
+    exposure_changes_per_min: float = 0.0  # auto-exposure steps (gain +-3..10 %, 0.3 s ramp)
 
 
 @dataclass(frozen=True)
@@ -183,6 +185,7 @@ class DistractorSpec:
     ground: int = 3
     trees: int = 6
     bird_range_m: tuple[float, float] = (20.0, 250.0)
+    tree_free_azimuth_deg: tuple[float, float] | None = None  # [from, to] clockwise: no trees
 
 
 @dataclass(frozen=True)
@@ -244,18 +247,17 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     Raises ConfigError naming the file and key for any bad value.
     """
     p = Path(path_or_name)
-    if p.suffix.lower() != ".toml" and not p.exists():
-        name = str(path_or_name)
-        if name not in builtin_scenarios():
-            raise ConfigError(None, None, f"a scenario file or one of {builtin_scenarios()}",
-                              name)
+    name = str(path_or_name)
+    if not p.is_file() and p.suffix.lower() != ".toml" and name in builtin_scenarios():
         text = _scenario_dir().joinpath(name + ".toml").read_text(encoding="utf-8")
         source, base = f"builtin:{name}", None
-    else:
-        if not p.is_file():
-            raise ConfigError(p, None, "an existing scenario TOML file")
+    elif p.is_file():
         text = p.read_text(encoding="utf-8")
         source, base = str(p), p.resolve().parent
+    elif p.suffix.lower() == ".toml":
+        raise ConfigError(p, None, "an existing scenario TOML file")
+    else:
+        raise ConfigError(None, None, f"a scenario file or one of {builtin_scenarios()}", name)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -490,7 +492,10 @@ def scenario_from_dict(doc: dict, *, source: str = "<scenario>", text: str = "",
             glare=k.num("glare", sky.glare, 0, 2),
             vignetting=k.num("vignetting", sky.vignetting, 0, 0.9),
             noise_sigma=k.num("noise_sigma", sky.noise_sigma, 0, 30),
-            visibility_m=k.num("visibility_m", sky.visibility_m, 100, 1e6))
+            visibility_m=k.num("visibility_m", sky.visibility_m, 100, 1e6),
+            skyline_scale=k.num("skyline_scale", sky.skyline_scale, 0, 5),
+            exposure_changes_per_min=k.num("exposure_changes_per_min",
+                                           sky.exposure_changes_per_min, 0, 120))
         k.done()
     dis = DistractorSpec()
     if top.has("distractors"):
@@ -498,7 +503,9 @@ def scenario_from_dict(doc: dict, *, source: str = "<scenario>", text: str = "",
         dis = DistractorSpec(
             birds=k.int("birds", dis.birds, 0, 200), insects=k.int("insects", dis.insects, 0, 50),
             ground=k.int("ground", dis.ground, 0, 100), trees=k.int("trees", dis.trees, 0, 100),
-            bird_range_m=k.vec("bird_range_m", 2, list(dis.bird_range_m)))
+            bird_range_m=k.vec("bird_range_m", 2, list(dis.bird_range_m)),
+            tree_free_azimuth_deg=(k.vec("tree_free_azimuth_deg", 2)
+                                   if k.has("tree_free_azimuth_deg") else None))
         if not 1 <= dis.bird_range_m[0] < dis.bird_range_m[1]:
             raise ConfigError(source, k.key("bird_range_m"), "[near_m, far_m], 1 <= near < far",
                               list(dis.bird_range_m))

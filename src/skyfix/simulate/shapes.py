@@ -19,10 +19,15 @@ __all__ = ["Silhouette", "aircraft_silhouette", "subdivide", "bird_points"]
 
 @dataclass(frozen=True)
 class Silhouette:
-    """Polygons (list of (n_i, 3) arrays, body frame, metres) and their opacities (0-1)."""
+    """Polygons (list of (n_i, 3) arrays, body frame, metres), opacities (0-1) and shades.
+
+    ``shades`` scale the contrast of each polygon (1 = the aircraft's contrast; wings in the
+    light a little less dark, engine nacelles darker).
+    """
 
     polygons: tuple[np.ndarray, ...]
     alphas: tuple[float, ...]
+    shades: tuple[float, ...] = ()
 
     @property
     def points(self) -> np.ndarray:
@@ -133,8 +138,17 @@ def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhou
     else:
         raise ValueError(f"unknown aircraft kind {kind!r}")
     seg = max(b, L) / 24
+    shades = [1.0] * len(polys)
+    if kind in ("jet", "prop"):
+        shades[2] = 0.82     # wing
+        shades[3] = 0.9      # tailplane
+        shades[4] = 0.95     # fin
+        for i in range(5, len(polys)):
+            shades[i] = 1.15 if kind == "jet" else 1.0   # nacelles; prop disc
+    else:
+        shades[2] = shades[3] = 0.9    # tail boom
     polys = tuple(subdivide(np.asarray(p, float), seg) for p in polys)
-    return Silhouette(polys, tuple(alphas))
+    return Silhouette(polys, tuple(alphas), tuple(shades))
 
 
 def bird_points(span_m: float, flap: np.ndarray) -> np.ndarray:
@@ -143,9 +157,9 @@ def bird_points(span_m: float, flap: np.ndarray) -> np.ndarray:
     f = np.asarray(flap, float)[:, None]
     T = len(f)
     pts = np.zeros((T, 10, 3))
-    base = np.array([[0.45, 0, 0], [0.1, 0.06, 0], [0.05, 0.5, 0], [-0.1, 1.0, 0],
-                     [-0.12, 0.45, 0], [-0.45, 0.05, 0], [-0.12, -0.45, 0], [-0.1, -1.0, 0],
-                     [0.05, -0.5, 0], [0.1, -0.06, 0]]) * [0.6 * s, s, 0]
+    base = np.array([[0.45, 0, 0], [0.12, 0.07, 0], [0.14, 0.5, 0], [-0.1, 1.0, 0],
+                     [-0.3, 0.42, 0], [-0.5, 0.06, 0], [-0.3, -0.42, 0], [-0.1, -1.0, 0],
+                     [0.14, -0.5, 0], [0.12, -0.07, 0]]) * [0.6 * s, s, 0]
     pts[:] = base
     # wing points move up and inward as the wing beats (cos of the beat angle)
     for i, w in ((2, 0.5), (3, 1.0), (4, 0.45), (6, 0.45), (7, 1.0), (8, 0.5)):

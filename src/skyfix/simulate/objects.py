@@ -1,0 +1,591 @@
+"""Objects drawn in the video: aircraft, birds, insects, ground objects (people, cars), trees.
+
+Each object precomputes, for all frame times of its site at once (vectorized), the pixel
+coordinates of its 3D outline through the true camera; per frame it only draws. Layers:
+``sky`` objects are drawn before the ground ring is put on top (so the skyline hides them),
+``ground`` objects after it, ``lens`` objects (insects at the lens) last.
+
+Each ``draw`` returns the truth label of the object in that frame (a dict of the
+``labels.parquet`` columns) or None when the object is not present.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from skyfix.camera import Camera
+from skyfix.simulate.paths import AircraftPath, body_axes
+from skyfix.simulate.shapes import aircraft_silhouette, bird_points
+
+__all__ = ["Canvas", "AircraftObject", "BirdObject", "InsectObject", "GroundObject",
+           "TreeObject", "make_distractors"]
+
+_SHIFT = 4
+_ONE = 1 << _SHIFT
+
+
+def _yuv(b, g, r):
+    y = 0.299 * r + 0.587 * g + 0.114 * b
+    return (y, 128 + 0.564 * (b - y), 128 + 0.713 * (r - y))
+
+
+# natural colours (BGR): cars white, silver, black, grey, red, blue, dark green; clothes
+_CAR_YUV = [_yuv(*c) for c in ((230, 230, 230), (180, 180, 175), (30, 30, 32), (110, 110, 110),
+                               (40, 40, 170), (150, 70, 30), (50, 80, 40), (200, 200, 210))]
+_CLOTHES_YUV = [_yuv(*c) for c in ((40, 40, 40), (120, 80, 50), (200, 200, 200), (60, 60, 140),
+                                   (90, 110, 130), (30, 50, 90), (150, 150, 150))]
+
+
+class Canvas:
+    """I420 planes being drawn: Y (H, W), U, V (H/2, W/2) uint8, and the occluder mask.
+
+    ``occ`` (H, W) uint8 is non-zero where something nearer than the sky hides it: the
+    ground ring, the lens surround, tree crowns, people and cars of this frame.
+    """
+
+    def __init__(self, Y, U, V, occ):
+        self.Y, self.U, self.V, self.occ = Y, U, V, occ
+        self.H, self.W = Y.shape
+
+    def fill(self, polys, yuv, aa=True):
+        """Fill polygons (list of (n, 2) float pixel arrays), sub-pixel, anti-aliased."""
+        lt = cv2.LINE_AA if aa else cv2.LINE_8
+        pts = [np.rint(p * _ONE).astype(np.int32) for p in polys]
+        cv2.fillPoly(self.Y, pts, int(yuv[0]), lt, _SHIFT)
+        if yuv[1] is not None:
+            half = [np.rint((p - 0.5) * (_ONE / 2)).astype(np.int32) for p in polys]
+            cv2.fillPoly(self.U, half, int(yuv[1]), lt, _SHIFT)
+            cv2.fillPoly(self.V, half, int(yuv[2]), lt, _SHIFT)
+
+    def blend(self, x0: int, y0: int, alpha: np.ndarray, yuv) -> None:
+        """Blend colour ``yuv`` into the planes with coverage ``alpha`` (h, w) at (x0, y0).
+
+        ``yuv[0]`` may be a scalar or an (h, w) luma map; U, V are scalars.
+        x0, y0 must be even and h, w even (chroma alignment); the patch must lie inside.
+        """
+        h, w = alpha.shape
+        sl = (slice(y0, y0 + h), slice(x0, x0 + w))
+        p = self.Y[sl].astype(np.float32)
+        p += alpha * (np.asarray(yuv[0], np.float32) - p)
+        self.Y[sl] = np.clip(p + 0.5, 0, 255).astype(np.uint8)
+        if yuv[1] is not None:
+            a2 = cv2.resize(alpha, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            sl2 = (slice(y0 // 2, y0 // 2 + h // 2), slice(x0 // 2, x0 // 2 + w // 2))
+            for plane, c in ((self.U, yuv[1]), (self.V, yuv[2])):
+                q = plane[sl2].astype(np.float32)
+                q += a2 * (np.float32(c) - q)
+                plane[sl2] = np.clip(q + 0.5, 0, 255).astype(np.uint8)
+
+
+def _even_patch(umin, umax, vmin, vmax, W, H, pad=2):
+    """Even-aligned patch [x0, x1) x [y0, y1) covering the extents, clipped; None if empty."""
+    x0 = max(0, (int(math.floor(umin)) - pad) & ~1)
+    y0 = max(0, (int(math.floor(vmin)) - pad) & ~1)
+    x1 = min(W, (int(math.ceil(umax)) + pad + 2) & ~1)
+    y1 = min(H, (int(math.ceil(vmax)) + pad + 2) & ~1)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    return x0, y0, x1, y1
+
+
+def _bbox_from_extent(umin, umax, vmin, vmax, W, H):
+    x0 = int(math.floor(umin + 0.5))
+    y0 = int(math.floor(vmin + 0.5))
+    x1 = int(math.floor(umax + 0.5))
+    y1 = int(math.floor(vmax + 0.5))
+    x0, y0 = max(0, x0), max(0, y0)
+    x1, y1 = min(W - 1, x1), min(H - 1, y1)
+    return x0, y0, max(0, x1 - x0 + 1), max(0, y1 - y0 + 1)
+
+
+def _label(obj, k, u, v, size, bbox, visible, range_m, cu=math.nan, cv=math.nan,
+           contrast=math.nan):
+    return {"k": k, "object_id": obj.object_id, "class": obj.cls, "fine_class": obj.fine_class,
+            "u_px": float(u), "v_px": float(v), "size_px": float(size),
+            "bbox_x_px": bbox[0], "bbox_y_px": bbox[1], "bbox_w_px": bbox[2],
+            "bbox_h_px": bbox[3], "visible": bool(visible), "range_m": float(range_m),
+            "centroid_u_px": float(cu), "centroid_v_px": float(cv),
+            "contrast": float(contrast)}
+
+
+def _in_lens(cam: Camera, d_enu: np.ndarray) -> np.ndarray:
+    dc = d_enu @ cam.R_enu_cam
+    th = np.arctan2(np.hypot(dc[..., 0], dc[..., 1]), dc[..., 2])
+    return th <= math.radians(cam.lens.max_theta_deg)
+
+
+class _Projected:
+    """Base: pixel coordinates (T, P, 2) of outline points and of the reference point (T, 2)."""
+
+    layer = "sky"
+    cls = "other"
+    fine_class = "other"
+
+    def _project(self, cam: Camera, pts_rel: np.ndarray, ref_rel: np.ndarray) -> None:
+        T, P, _ = pts_rel.shape
+        u, v = cam.enu_to_pixel(pts_rel.reshape(-1, 3))
+        self.px = np.stack([u, v], -1).reshape(T, P, 2)
+        ur, vr = cam.enu_to_pixel(ref_rel)
+        self.ref = np.stack([ur, vr], -1)
+        self.range_m = np.linalg.norm(ref_rel, axis=-1)
+        self.in_lens = _in_lens(cam, ref_rel)
+        self.W, self.H = cam.width_px, cam.height_px
+
+    def _ref_in_image(self, k) -> bool:
+        u, v = self.ref[k]
+        return bool(self.in_lens[k] and 0 <= u <= self.W - 1 and 0 <= v <= self.H - 1)
+
+
+class AircraftObject(_Projected):
+    """An aircraft silhouette along its path, drawn with supersampled exact coverage.
+
+    Drawn after the ground ring and the trees, through the occluder mask, so that what is
+    hidden is neither drawn nor counted in its label's coverage and centroid.
+    """
+
+    layer = "air"
+    cls = "aircraft"
+
+    def __init__(self, spec, path: AircraftPath, cam: Camera, site_enu, t_s: np.ndarray,
+                 visibility_m: float, tint: tuple[float, float] = (0.0, 0.0)):
+        self.object_id = spec.object_id
+        self.fine_class = spec.kind
+        self.contrast = spec.contrast
+        self.visibility_m = visibility_m
+        self.tint = tint
+        self.active = (t_s >= spec.t_start_s) & (t_s <= spec.t_end_s)
+        if path.t_range_s is not None:
+            lo, hi = path.t_range_s
+            self.active &= (t_s >= lo) & (t_s <= hi)
+        self.sil = aircraft_silhouette(spec.kind, spec.wingspan_m, spec.length_m)
+        self.path, self.cam, self.t_s = path, cam, t_s
+        self.site = np.asarray(site_enu, float)
+        pos = path.position_enu(t_s) - self.site
+        ur, vr = cam.enu_to_pixel(pos)
+        self.ref = np.stack([ur, vr], -1)
+        self.range_m = np.linalg.norm(pos, axis=-1)
+        self.in_lens = _in_lens(cam, pos)
+        self.W, self.H = cam.width_px, cam.height_px
+        self._c0, self._chunk = -1, None                  # outline pixels, CHUNK frames at a time
+        self.splits = self.sil.splits
+        self.alphas = self.sil.alphas
+        self.shades = self.sil.shades or (1.0,) * len(self.alphas)
+
+    CHUNK = 256
+
+    def outline_px(self, k: int) -> np.ndarray:
+        """Pixels (P, 2) of the outline points at frame k (projected a chunk at a time)."""
+        c0 = (k // self.CHUNK) * self.CHUNK
+        if c0 != self._c0:
+            t = self.t_s[c0:c0 + self.CHUNK]
+            pos = self.path.position_enu(t)
+            axes = self.path.axes(t)                      # (T, 3, 3) columns fwd, left, up
+            pts = pos[:, None, :] + np.einsum("tij,pj->tpi", axes, self.sil.points)
+            u, v = self.cam.enu_to_pixel((pts - self.site).reshape(-1, 3))
+            self._chunk = np.stack([u, v], -1).reshape(len(t), -1, 2)
+            self._c0 = c0
+        return self._chunk[k - c0]
+
+    def draw(self, k: int, c: Canvas):
+        if not self.active[k]:
+            return None
+        u, v = self.ref[k]
+        pts = self.outline_px(k)
+        rng_m = self.range_m[k]
+        W, H = c.W, c.H
+        no = (0, 0, 0, 0)
+        if not self.in_lens[k] or not np.all(np.isfinite(pts)):
+            return _label(self, k, u, v, 0.0, no, False, rng_m)
+        umin, vmin = pts.min(0)
+        umax, vmax = pts.max(0)
+        size = float(max(umax - umin, vmax - vmin))
+        patch = _even_patch(umin, umax, vmin, vmax, W, H)
+        if patch is None or size > 2 * max(W, H):
+            return _label(self, k, u, v, size, no, False, rng_m)
+        x0, y0, x1, y1 = patch
+        w, h = x1 - x0, y1 - y0
+        s = 4 if max(w, h) <= 160 else 2 if max(w, h) <= 480 else 1
+        origin = np.array([x0, y0], float)
+        polys = np.split(pts, self.splits)
+        m1 = np.zeros((h * s, w * s), np.uint8)
+        m2 = None
+        for poly, a in zip(polys, self.alphas):
+            q = np.rint(((poly - origin + 0.5) * s - 0.5) * _ONE).astype(np.int32)
+            if a >= 1.0:
+                cv2.fillPoly(m1, [q], 255, cv2.LINE_8, _SHIFT)
+            else:
+                if m2 is None:
+                    m2 = np.zeros_like(m1)
+                tmp = np.zeros_like(m1)
+                cv2.fillPoly(tmp, [q], int(round(255 * a)), cv2.LINE_8, _SHIFT)
+                cv2.max(m2, tmp, dst=m2)
+        if m2 is not None:
+            cv2.max(m1, m2, dst=m1)
+        if s > 1:
+            alpha = cv2.resize(m1.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+        else:
+            alpha = m1.astype(np.float32)
+        alpha *= 1.0 / 255.0
+        vis_alpha = alpha * (c.occ[y0:y1, x0:x1] == 0)
+        cov = float(vis_alpha.sum())
+        if cov <= 1e-6:
+            return _label(self, k, u, v, size, no, False, rng_m)
+        xs = np.arange(x0, x1, dtype=np.float32)
+        ys = np.arange(y0, y1, dtype=np.float32)
+        cu = float((vis_alpha.sum(0) * xs).sum() / cov)
+        cv_ = float((vis_alpha.sum(1) * ys).sum() / cov)
+        # colour: a fraction of the local sky luma, fading with range (extinction)
+        iu = int(min(max(round(cu), 0), W - 1))
+        iv = int(min(max(round(cv_), 0), H - 1))
+        sky_y = float(c.Y[iv, iu])
+        ce = self.contrast * math.exp(-rng_m / self.visibility_m)
+        lum = min(255.0, max(0.0, sky_y * (1 - ce)))
+        # shading: each part's contrast scaled by its shade (drawn at 1x; coverage is exact)
+        shade = np.ones((h, w), np.float32)
+        for j in [j for j, sh in enumerate(self.shades) if sh != 1.0] + [
+                j for j, sh in enumerate(self.shades) if sh == 1.0 and self.alphas[j] >= 1]:
+            q = np.rint((polys[j] - origin) * _ONE).astype(np.int32)
+            cv2.fillPoly(shade, [q], float(self.shades[j]), cv2.LINE_8, _SHIFT)
+        lum_map = np.clip(sky_y * (1 - ce * shade), 0, 255)
+        c.blend(x0, y0, alpha, (lum_map, 128 + self.tint[0], 128 + self.tint[1]))
+        nz = np.nonzero(vis_alpha > 0.02)
+        if len(nz[0]):
+            bx0, bx1 = x0 + int(nz[1].min()), x0 + int(nz[1].max())
+            by0, by1 = y0 + int(nz[0].min()), y0 + int(nz[0].max())
+            bbox = (bx0, by0, bx1 - bx0 + 1, by1 - by0 + 1)
+        else:
+            bbox = no
+        visible = cov >= 0.25
+        return _label(self, k, u, v, size, bbox, visible, rng_m, cu, cv_, sky_y - lum)
+
+
+class BirdObject(_Projected):
+    """A flapping bird (0.3-1 m) on a wandering 3D path tens to hundreds of metres away."""
+
+    layer = "sky"
+    cls = "bird"
+    fine_class = "bird"
+
+    def __init__(self, object_id, cam: Camera, t_s: np.ndarray, rng: np.random.Generator,
+                 range_m=(20.0, 250.0), duration_s=30.0):
+        self.object_id = object_id
+        span = rng.uniform(0.3, 1.0)
+        self.span_m = span
+        near, far = range_m
+        r0 = math.exp(rng.uniform(math.log(near), math.log(far)))
+        az0 = rng.uniform(0, 2 * math.pi)
+        el0 = math.radians(rng.uniform(10, 75))
+        p0 = np.array([r0 * math.cos(el0) * math.sin(az0), r0 * math.cos(el0) * math.cos(az0),
+                       max(3.0, r0 * math.sin(el0))])
+        speed = rng.uniform(10, 20)
+        dt = 0.02
+        tg = np.arange(min(t_s.min(), 0.0) - dt, t_s.max() + 2 * dt, dt)
+        n = len(tg)
+        # smooth random turn rate and climb rate
+        turn = np.convolve(rng.normal(0, 1, n + 100), np.ones(50) / 50, "same")[50:50 + n]
+        turn *= math.radians(40) / max(turn.std(), 1e-9)
+        climb = np.convolve(rng.normal(0, 1, n + 100), np.ones(80) / 80, "same")[50:50 + n]
+        climb *= 1.0 / max(climb.std(), 1e-9)
+        pos = np.empty((n, 3))
+        p = p0.copy()
+        hdg = rng.uniform(0, 2 * math.pi)
+        for i in range(n):  # steer back when leaving the shell
+            dist = np.linalg.norm(p[:2])
+            if dist > far * 1.2 or p[2] > far or p[2] < 3:
+                to_site = math.atan2(-p[0], -p[1])
+                dh = (to_site - hdg + math.pi) % (2 * math.pi) - math.pi
+                hdg += 0.5 * dh * dt
+            hdg += turn[i] * dt
+            vz = climb[i] + (2.0 if p[2] < 5 else 0.0)
+            p = p + dt * np.array([speed * math.sin(hdg), speed * math.cos(hdg), vz])
+            pos[i] = p
+        P = np.stack([np.interp(t_s, tg, pos[:, j]) for j in range(3)], -1)
+        vel = np.gradient(P, t_s, axis=0) if len(t_s) > 1 else np.zeros_like(P)
+        f = rng.uniform(3, 7)
+        ph = rng.uniform(0, 2 * math.pi)
+        glide = (np.sin(2 * math.pi * t_s / rng.uniform(2, 6) + rng.uniform(0, 6)) > 0.4)
+        flap = np.sin(2 * math.pi * f * t_s + ph) * np.where(glide, 0.15, 1.0)
+        body = bird_points(span, flap)                    # (T, 10, 3)
+        axes = body_axes(vel)
+        pts = P[:, None, :] + np.einsum("tij,tpj->tpi", axes, body)
+        cam_origin = np.zeros(3)
+        self._project(cam, pts - cam_origin, P)
+        self.lum = rng.uniform(25, 80)
+
+    def draw(self, k: int, c: Canvas):
+        pts = self.px[k]
+        u, v = self.ref[k]
+        umin, vmin = pts.min(0)
+        umax, vmax = pts.max(0)
+        bbox = _bbox_from_extent(umin, umax, vmin, vmax, c.W, c.H)
+        size = max(umax - umin, vmax - vmin)
+        if not self._ref_in_image(k) or c.occ[int(round(v)), int(round(u))] != 0:
+            return _label(self, k, u, v, size, bbox, False, self.range_m[k])
+        sky_y = float(c.Y[int(round(v)), int(round(u))])
+        c.fill([pts], (self.lum, 128, 128))
+        m = cv2.moments(pts.astype(np.float32))
+        cu, cv_ = ((m["m10"] / m["m00"], m["m01"] / m["m00"]) if m["m00"] > 1e-9 else (u, v))
+        return _label(self, k, u, v, size, bbox, True, self.range_m[k], cu, cv_,
+                      sky_y - self.lum)
+
+
+class InsectObject:
+    """An insect centimetres from the lens: large, defocus-blurred, fast and erratic."""
+
+    layer = "lens"
+    cls = "insect"
+    fine_class = "insect"
+
+    def __init__(self, object_id, cam: Camera, t_s: np.ndarray, rng: np.random.Generator):
+        self.object_id = object_id
+        self.cam = cam
+        self.size_m = rng.uniform(0.005, 0.02)
+        dt = 0.01
+        tg = np.arange(t_s.min() - dt, t_s.max() + 2 * dt, dt)
+        n = len(tg)
+        p = np.array([rng.normal(0, 0.1), rng.normal(0, 0.1), rng.uniform(0.1, 0.4)])
+        v = rng.normal(0, 0.6, 3)
+        pos = np.empty((n, 3))
+        for i in range(n):
+            if rng.random() < dt / 0.12:  # erratic: new velocity every ~0.12 s
+                v = rng.normal(0, 0.8, 3)
+            r = np.linalg.norm(p)
+            if r > 0.6 or p[2] < 0.08:
+                v = -0.8 * p / max(r, 1e-6) + np.array([0, 0, 0.3])
+            p = p + v * dt
+            pos[i] = p
+        P = np.stack([np.interp(t_s, tg, pos[:, j]) for j in range(3)], -1)
+        self.P = P
+        # active in a few windows (flies in and out)
+        act = np.zeros(len(t_s), bool)
+        t0 = t_s.min()
+        dur = t_s.max() - t0
+        for _ in range(int(rng.integers(1, 3))):
+            a = t0 + rng.uniform(0, max(dur - 0.5, 0.1))
+            act |= (t_s >= a) & (t_s <= a + rng.uniform(0.5, 2.5))
+        self.active = act
+        u, vv = cam.enu_to_pixel(P)
+        self.ref = np.stack([u, vv], -1)
+        self.range_m = np.linalg.norm(P, axis=1)
+        self.in_lens = _in_lens(cam, P)
+        theta = np.arctan2(np.hypot(*(P @ cam.R_enu_cam)[:, :2].T), (P @ cam.R_enu_cam)[:, 2])
+        scale = cam.lens.radial_scale_px_per_rad(theta)
+        self.radius_px = np.clip(scale * self.size_m / 2 / self.range_m, 1.0, 60)
+        self.blur_px = np.clip(1.0 / self.range_m, 0.5, 12)
+        # out of focus, an opaque body spreads over its blur disc: its peak opacity drops
+        self.opacity = 0.85 * np.minimum(1.0, 2.0 * (self.radius_px
+                                                      / (self.radius_px + self.blur_px)) ** 2)
+        self.lum = rng.uniform(10, 50)
+
+    def draw(self, k: int, c: Canvas):
+        if not self.active[k]:
+            return None
+        u, v = self.ref[k]
+        r, b = float(self.radius_px[k]), float(self.blur_px[k])
+        k0 = max(k - 1, 0)
+        du, dv = (self.ref[k] - self.ref[k0]) * 0.5   # motion blur over half a frame
+        ext = r + 3 * b + abs(du) + abs(dv) + 2
+        bbox = _bbox_from_extent(u - r - b, u + r + b, v - r - b, v + r + b, c.W, c.H)
+        if not (self.in_lens[k] and 0 <= u < c.W and 0 <= v < c.H):
+            return _label(self, k, u, v, 2 * r, bbox, False, self.range_m[k])
+        patch = _even_patch(u - ext, u + ext, v - ext, v + ext, c.W, c.H, pad=0)
+        if patch is None:
+            return _label(self, k, u, v, 2 * r, bbox, False, self.range_m[k])
+        x0, y0, x1, y1 = patch
+        # defocus blur: draw and blur at a reduced scale q (a wide Gaussian is smooth)
+        q = max(1, int(b // 1.5))
+        hq, wq = max(2, (y1 - y0 + q - 1) // q), max(2, (x1 - x0 + q - 1) // q)
+        m = np.zeros((hq, wq), np.uint8)
+        sc = _ONE / q
+        p0 = (int((u - du - x0 + 0.5) * sc - _ONE / 2), int((v - dv - y0 + 0.5) * sc - _ONE / 2))
+        p1 = (int((u - x0 + 0.5) * sc - _ONE / 2), int((v - y0 + 0.5) * sc - _ONE / 2))
+        cv2.line(m, p0, p1, 255, max(1, int(round(2 * r / q))), cv2.LINE_AA, _SHIFT)
+        cv2.circle(m, p1, max(1, int(r * sc)), 255, -1, cv2.LINE_AA, _SHIFT)
+        a = cv2.GaussianBlur(m.astype(np.float32) * (float(self.opacity[k]) / 255), (0, 0),
+                             max(b / q, 0.3))
+        if q > 1:
+            a = cv2.resize(a, (wq * q, hq * q), interpolation=cv2.INTER_LINEAR)
+        a = np.ascontiguousarray(a[:y1 - y0, :x1 - x0])
+        sky_y = float(c.Y[int(v), int(u)])
+        c.blend(x0, y0, a, (self.lum, 128, 128))
+        cov = max(float(a.sum()), 1e-9)
+        cu = float((a.sum(0) * np.arange(x0, x1)).sum() / cov)
+        cv_ = float((a.sum(1) * np.arange(y0, y1)).sum() / cov)
+        return _label(self, k, u, v, 2 * r, bbox, True, self.range_m[k], cu, cv_,
+                      sky_y - self.lum)
+
+
+class GroundObject(_Projected):
+    """A person or a car moving on the ground around the image rim (a projected 3D box)."""
+
+    layer = "ground"
+    cls = "ground"
+
+    def __init__(self, object_id, cam: Camera, t_s: np.ndarray, rng: np.random.Generator,
+                 camera_height_m: float, duration_s: float):
+        self.object_id = object_id
+        car = rng.random() < 0.4
+        self.fine_class = "car" if car else "person"
+        if car:
+            half = np.array([2.25, 0.9, 0.75])
+            d0, speed = rng.uniform(25, 150), rng.uniform(6, 15)
+            self.yuv = _CAR_YUV[int(rng.integers(len(_CAR_YUV)))]
+        else:
+            half = np.array([0.25, 0.18, 0.85])
+            d0, speed = rng.uniform(6, 60), rng.uniform(0.9, 1.7)
+            self.yuv = _CLOTHES_YUV[int(rng.integers(len(_CLOTHES_YUV)))]
+        az = rng.uniform(0, 2 * math.pi)
+        hdg = az + math.pi / 2 + rng.normal(0, 0.4)
+        tc = rng.uniform(0, duration_s)
+        c0 = np.array([d0 * math.sin(az), d0 * math.cos(az), -camera_height_m + half[2]])
+        vel = speed * np.array([math.sin(hdg), math.cos(hdg), 0.0])
+        P = c0 + (t_s - tc)[:, None] * vel
+        if not car:  # walking bob
+            P[:, 2] += 0.03 * np.sin(2 * math.pi * 1.8 * t_s)
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1)
+                            for sz in (-1, 1)]) * half
+        ax = body_axes(np.repeat(vel[None], len(t_s), 0))
+        pts = P[:, None, :] + np.einsum("tij,pj->tpi", ax, corners)
+        self._project(cam, pts, P)
+        self.pts_in_lens = _in_lens(cam, pts)
+
+    def draw(self, k: int, c: Canvas):
+        pts = self.px[k]
+        u, v = self.ref[k]
+        umin, vmin = pts.min(0)
+        umax, vmax = pts.max(0)
+        size = max(umax - umin, vmax - vmin)
+        bbox = _bbox_from_extent(umin, umax, vmin, vmax, c.W, c.H)
+        if not (self._ref_in_image(k) and self.pts_in_lens[k].all()) or size > c.W / 3:
+            return _label(self, k, u, v, size, (0, 0, 0, 0), False, self.range_m[k])
+        c.fill([self._hull(k)], self.yuv)
+        return _label(self, k, u, v, size, bbox, True, self.range_m[k], u, v)
+
+    def _drawn(self, k) -> bool:
+        pts = self.px[k]
+        size = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]))
+        return bool(self._ref_in_image(k) and self.pts_in_lens[k].all() and size <= self.W / 3)
+
+    def _hull(self, k):
+        return cv2.convexHull(self.px[k].astype(np.float32))[:, 0, :].astype(float)
+
+    def occlude(self, k: int, occ: np.ndarray) -> None:
+        """Mark this object's pixels in the occluder mask (before the sky objects draw)."""
+        if self._drawn(k):
+            cv2.fillPoly(occ, [np.rint(self._hull(k) * _ONE).astype(np.int32)], 255,
+                         cv2.LINE_8, _SHIFT)
+
+
+class TreeObject(_Projected):
+    """A tree crown near the horizon swaying in the wind (its trunk is in the ground layer)."""
+
+    layer = "ground"
+    cls = "tree"
+    fine_class = "tree"
+
+    def __init__(self, object_id, cam: Camera, t_s: np.ndarray, rng: np.random.Generator,
+                 camera_height_m: float, brightness: float, free_sector_deg=None):
+        self.object_id = object_id
+        d = rng.uniform(20, 80)
+        az = rng.uniform(0, 2 * math.pi)
+        if free_sector_deg is not None:  # keep a sector (e.g. the approach) clear of trees
+            lo, hi = free_sector_deg
+            width = (hi - lo) % 360.0
+            if width > 0:
+                az = math.radians((hi + rng.uniform(0, 360.0 - width)) % 360.0)
+        R = rng.uniform(2.0, 5.0)
+        hc = rng.uniform(5, 12)
+        e_r = np.array([math.sin(az), math.cos(az), 0.0])
+        e_p = np.array([math.cos(az), -math.sin(az), 0.0])
+        c0 = d * e_r + np.array([0, 0, hc - camera_height_m])
+        amp = rng.uniform(0.1, 0.5)
+        f = rng.uniform(0.2, 0.6)
+        ph = rng.uniform(0, 2 * math.pi)
+        sway = amp * np.sin(2 * math.pi * f * t_s + ph) + 0.3 * amp * np.sin(
+            2 * math.pi * 2.3 * f * t_s + 2 * ph)
+        n = 28
+        phi = np.linspace(0, 2 * math.pi, n, endpoint=False)
+        bumps = 1 + sum(rng.uniform(0, 0.12) * np.sin(m * phi + rng.uniform(0, 6))
+                        for m in range(3, 9))
+        flutter = 1 + 0.03 * np.sin(2 * math.pi * 1.3 * t_s[:, None] + 5 * phi[None])
+        rad = R * bumps[None] * flutter                        # (T, n)
+        C = c0 + sway[:, None] * e_p                            # (T, 3)
+        # crown top sways more than its base
+        off = (np.sin(phi)[None] * 0.5 + 0.5) * sway[:, None]
+        pts = (C[:, None, :] + (rad * np.cos(phi))[..., None] * e_p
+               + (rad * np.sin(phi))[..., None] * np.array([0, 0, 1.0])
+               + off[..., None] * e_p * 0.5)
+        self._project(cam, pts, C)
+        self.trunk = (c0 - np.array([0, 0, hc]), c0 - np.array([0, 0, R * 0.8]))
+        self.trunk_w_m = R * 0.15
+        self.trunk_px = None
+        self.yuv = (brightness * rng.uniform(0.2, 0.32), rng.uniform(112, 122),
+                    rng.uniform(110, 122))
+        self.cam = cam
+
+    def draw_trunk(self, sky) -> None:
+        """Draw the static trunk into the ground layer of ``sky`` (a SkyRenderer), once."""
+        a, b = self.trunk
+        u, v = self.cam.enu_to_pixel(np.stack([a, b]))
+        if not np.all(np.isfinite(u)) or not _in_lens(self.cam, np.stack([a, b])).all():
+            return
+        thick = max(1, int(round(self.cam.lens.radial_scale_px_per_rad(1.5)
+                                 * self.trunk_w_m / np.linalg.norm(b))))
+        p0 = (int(u[0] * _ONE), int(v[0] * _ONE))
+        p1 = (int(u[1] * _ONE), int(v[1] * _ONE))
+        self.trunk_px = np.array([[u[0], v[0]], [u[1], v[1]]]) + np.array([[-1, -1], [1, 1]]) * (
+            thick / 2)
+        cv2.line(sky.ground_y, p0, p1, int(self.yuv[0] * 0.8), thick, cv2.LINE_AA, _SHIFT)
+        cv2.line(sky.ground_mask, p0, p1, 255, thick, cv2.LINE_8, _SHIFT)
+        h0 = (int((u[0] - 0.5) * _ONE / 2), int((v[0] - 0.5) * _ONE / 2))
+        h1 = (int((u[1] - 0.5) * _ONE / 2), int((v[1] - 0.5) * _ONE / 2))
+        th2 = max(1, thick // 2)
+        cv2.line(sky.ground_u, h0, h1, 124, th2, cv2.LINE_8, _SHIFT)
+        cv2.line(sky.ground_v, h0, h1, 132, th2, cv2.LINE_8, _SHIFT)
+        cv2.line(sky.ground_mask_uv, h0, h1, 255, th2, cv2.LINE_8, _SHIFT)
+        sky.sky_mask[:] = 255 - sky.ground_mask
+        sky.sky_mask_uv[:] = 255 - sky.ground_mask_uv
+
+    def draw(self, k: int, c: Canvas):
+        pts = self.px[k]
+        u, v = self.ref[k]
+        ext = pts if self.trunk_px is None else np.concatenate([pts, self.trunk_px])
+        umin, vmin = ext.min(0)   # the tree's extent includes its (static) trunk
+        umax, vmax = ext.max(0)
+        size = max(umax - umin, vmax - vmin)
+        bbox = _bbox_from_extent(umin, umax, vmin, vmax, c.W, c.H)
+        if not self._ref_in_image(k):
+            return _label(self, k, u, v, size, (0, 0, 0, 0), False, self.range_m[k])
+        c.fill([pts], self.yuv)
+        return _label(self, k, u, v, size, bbox, True, self.range_m[k], u, v)
+
+    def occlude(self, k: int, occ: np.ndarray) -> None:
+        """Mark the crown's pixels in the occluder mask (before the sky objects draw)."""
+        if self._ref_in_image(k):
+            cv2.fillPoly(occ, [np.rint(self.px[k] * _ONE).astype(np.int32)], 255,
+                         cv2.LINE_AA, _SHIFT)
+
+
+def make_distractors(dis, cam: Camera, t_s: np.ndarray, rng: np.random.Generator,
+                     camera_height_m: float, brightness: float, duration_s: float,
+                     first_id: int = 1000) -> list:
+    """This site's own birds, insects, ground objects and trees (ids from ``first_id``)."""
+    objs: list = []
+    oid = first_id
+    for _ in range(dis.trees):
+        objs.append(TreeObject(oid, cam, t_s, rng, camera_height_m, brightness,
+                               dis.tree_free_azimuth_deg))
+        oid += 1
+    for _ in range(dis.ground):
+        objs.append(GroundObject(oid, cam, t_s, rng, camera_height_m, duration_s))
+        oid += 1
+    for _ in range(dis.birds):
+        objs.append(BirdObject(oid, cam, t_s, rng, dis.bird_range_m, duration_s))
+        oid += 1
+    for _ in range(dis.insects):
+        objs.append(InsectObject(oid, cam, t_s, rng))
+        oid += 1
+    return objs
