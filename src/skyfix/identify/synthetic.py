@@ -19,8 +19,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 
-__all__ = ["render_crop", "make_crop_set", "AIRCRAFT_KINDS", "OTHER_KINDS"]
+__all__ = ["render_crop", "make_crop_set", "synthetic_detections", "AIRCRAFT_KINDS", "OTHER_KINDS"]
 
 AIRCRAFT_KINDS = ("jet", "prop", "helicopter")
 OTHER_KINDS = ("bird", "insect", "cloud", "person", "car", "tree")
@@ -94,9 +95,9 @@ def _object_color(rng, bg: np.ndarray, dark_p: float = 0.6):
     return np.array([v, v, v]) + rng.normal(0, 6, 3)
 
 
-def _aircraft(rng, img, kind: str):
+def _aircraft(rng, img, kind: str, fill: float):
     h, w = img.shape[:2]
-    size = min(h, w) * rng.uniform(0.45, 0.85)
+    size = min(h, w) * fill
     cx, cy = w / 2 + rng.normal(0, w * 0.04), h / 2 + rng.normal(0, h * 0.04)
     ang = rng.uniform(0, 2 * np.pi)
     squash = rng.uniform(0.25, 1.0) if rng.random() < 0.4 else 1.0  # viewed from the side
@@ -136,9 +137,9 @@ def _aircraft(rng, img, kind: str):
     return mask
 
 
-def _bird(rng, img):
+def _bird(rng, img, fill: float):
     h, w = img.shape[:2]
-    size = min(h, w) * rng.uniform(0.3, 0.8)
+    size = min(h, w) * fill
     cx, cy = w / 2 + rng.normal(0, w * 0.05), h / 2 + rng.normal(0, h * 0.05)
     ang = rng.uniform(0, 2 * np.pi)
     mask = np.zeros((h, w), np.float32)
@@ -157,13 +158,14 @@ def _bird(rng, img):
     return mask
 
 
-def _blob(rng, img, soft: bool):
+def _blob(rng, img, soft: bool, fill: float = 0.6):
     h, w = img.shape[:2]
     mask = np.zeros((h, w), np.float32)
     n = rng.integers(1, 4)
     for _ in range(n):
-        cx, cy = w / 2 + rng.normal(0, w * 0.08), h / 2 + rng.normal(0, h * 0.08)
-        a, b = min(h, w) * rng.uniform(0.06, 0.3), min(h, w) * rng.uniform(0.06, 0.3)
+        cx, cy = w / 2 + rng.normal(0, w * 0.08 * fill), h / 2 + rng.normal(0, h * 0.08 * fill)
+        a = min(h, w) * fill * rng.uniform(0.15, 0.5)
+        b = min(h, w) * fill * rng.uniform(0.15, 0.5)
         cv2.ellipse(mask, (int(cx), int(cy)), (max(1, int(a)), max(1, int(b))),
                     rng.uniform(0, 180), 0, 360, 1.0, -1, cv2.LINE_AA)
     if soft:
@@ -172,7 +174,7 @@ def _blob(rng, img, soft: bool):
 
 
 def render_crop(cls: str, rng: np.random.Generator, *, kind: str | None = None,
-                size_px: int | None = None) -> np.ndarray:
+                size_px: int | None = None, min_crop_px: int = 16) -> np.ndarray:
     """Render one synthetic crop.
 
     Parameters
@@ -180,7 +182,8 @@ def render_crop(cls: str, rng: np.random.Generator, *, kind: str | None = None,
     cls : ``"aircraft"`` or ``"other"``
     rng : random generator (fixed seed for reproducible sets)
     kind : sub-kind (see ``AIRCRAFT_KINDS``, ``OTHER_KINDS``); random if None
-    size_px : crop side before the random aspect; random 10-64 if None
+    size_px : crop side (about); random if None: object 2-56 px, crop at least
+        ``min_crop_px`` with a margin around it
 
     Returns
     -------
@@ -191,23 +194,32 @@ def render_crop(cls: str, rng: np.random.Generator, *, kind: str | None = None,
     if kind is None:
         kind = str(rng.choice(AIRCRAFT_KINDS if cls == "aircraft" else OTHER_KINDS,
                               p=[0.5, 0.35, 0.15] if cls == "aircraft" else None))
-    s = int(size_px or int(np.exp(rng.uniform(np.log(10), np.log(64)))))
-    h = max(6, int(s * rng.uniform(0.7, 1.3)))
-    w = max(6, int(s * rng.uniform(0.7, 1.3)))
+    # object extent (px) and the crop around it: like the detector's crops, at least
+    # ``min_crop_px`` wide with a margin, so a small object is a few pixels inside its crop
+    if size_px is not None:
+        obj = float(size_px) * rng.uniform(0.45, 0.85)
+    else:
+        obj = float(np.exp(rng.uniform(np.log(4.0 if cls == "aircraft" else 2.0), np.log(56.0))))
+        if cls == "other" and kind in ("bird", "insect") and rng.random() < 0.5:
+            obj = float(np.exp(rng.uniform(np.log(1.5), np.log(10.0))))  # mostly small
+    s = max(min_crop_px, obj * rng.uniform(1.15, 1.7) + 2)
+    fill = float(np.clip(obj / s, 0.05, 0.95))
+    h = max(6, int(round(s * rng.uniform(0.85, 1.15))))
+    w = max(6, int(round(s * rng.uniform(0.85, 1.15))))
     hi = 4  # render at 4x and shrink: anti-aliased small objects
     H, W = h * hi, w * hi
     blur = rng.uniform(0.0, 1.2) * hi
     if kind in AIRCRAFT_KINDS:
         bg = _sky(rng, H, W)
-        mask = _aircraft(rng, bg, kind)
+        mask = _aircraft(rng, bg, kind, fill)
         color = _object_color(rng, bg, 0.65)
     elif kind == "bird":
         bg = _sky(rng, H, W)
-        mask = _bird(rng, bg)
+        mask = _bird(rng, bg, fill)
         color = _object_color(rng, bg, 0.85) * np.array([0.9, 0.95, 1.05])
     elif kind == "insect":
         bg = _sky(rng, H, W) if rng.random() < 0.7 else _ground(rng, H, W)
-        mask = _blob(rng, bg, soft=True)
+        mask = _blob(rng, bg, soft=True, fill=fill)
         if rng.random() < 0.5:  # motion streak
             k = max(3, int(min(H, W) * rng.uniform(0.1, 0.4)))
             kern = np.zeros((k, k), np.float32)
@@ -219,13 +231,13 @@ def render_crop(cls: str, rng: np.random.Generator, *, kind: str | None = None,
         blur += rng.uniform(1, 3) * hi
     elif kind == "cloud":
         bg = _sky(rng, H, W)
-        mask = _blob(rng, bg, soft=True) * rng.uniform(0.3, 0.9)
+        mask = _blob(rng, bg, soft=True, fill=max(fill, 0.5)) * rng.uniform(0.3, 0.9)
         color = np.full(3, rng.uniform(200, 255))
     elif kind == "person":
         bg = _ground(rng, H, W)
         mask = np.zeros((H, W), np.float32)
         cx, cy = W / 2, H / 2
-        hh = min(H, W) * rng.uniform(0.4, 0.8)
+        hh = min(H, W) * fill
         cv2.ellipse(mask, (int(cx), int(cy)), (max(1, int(hh * 0.15)), int(hh * 0.45)),
                     rng.uniform(-20, 20), 0, 360, 1.0, -1, cv2.LINE_AA)
         cv2.circle(mask, (int(cx), int(cy - hh * 0.55)), max(1, int(hh * 0.1)), 1.0, -1)
@@ -233,7 +245,7 @@ def render_crop(cls: str, rng: np.random.Generator, *, kind: str | None = None,
     elif kind == "car":
         bg = _ground(rng, H, W)
         mask = np.zeros((H, W), np.float32)
-        L = min(H, W) * rng.uniform(0.4, 0.8)
+        L = min(H, W) * fill
         box = cv2.boxPoints(((W / 2, H / 2), (L, L * rng.uniform(0.35, 0.55)),
                              rng.uniform(0, 180)))
         cv2.fillPoly(mask, [box.astype(np.int32)], 1.0, cv2.LINE_AA)
@@ -243,7 +255,7 @@ def render_crop(cls: str, rng: np.random.Generator, *, kind: str | None = None,
         noise = cv2.GaussianBlur(rng.normal(0, 1, (H, W)).astype(np.float32), (0, 0),
                                  rng.uniform(1.5, 4) * hi / 2)
         mask = (noise > rng.uniform(-0.2, 0.3) * noise.std()).astype(np.float32)
-        mask *= _blob(rng, bg, soft=True) > 0.2
+        mask *= _blob(rng, bg, soft=True, fill=max(fill, 0.6)) > 0.2
         color = np.array([rng.uniform(20, 70), rng.uniform(60, 130), rng.uniform(20, 80)])
     else:
         raise ValueError(f"unknown kind {kind!r}")
@@ -278,3 +290,129 @@ def make_crop_set(out_dir: str | Path, n_per_class: int, seed: int = 0) -> Path:
         wr.writerow(["path", "class"])
         wr.writerows(rows)
     return out
+
+
+# --- synthetic detection tables (tracks) ---------------------------------------------------
+
+DETECTION_COLUMNS = ["site", "video", "frame_index", "t_unix_s", "det_id", "u_px", "v_px",
+                     "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px", "area_px",
+                     "contrast", "azimuth_deg", "elevation_deg", "ray_e", "ray_n", "ray_u"]
+
+
+def _straight_flight(rng, t, t_mid, heading_deg, height_m, speed_mps, offset_m):
+    """ENU positions (T, 3) of a straight, level flight passing closest at t_mid."""
+    h = np.radians(heading_deg)
+    d = np.array([np.sin(h), np.cos(h), 0.0])
+    perp = np.array([np.cos(h), -np.sin(h), 0.0])
+    return (d[None] * (speed_mps * (t - t_mid))[:, None] + perp * offset_m
+            + np.array([0, 0, height_m]))
+
+
+def _wander(rng, t, range_m, speed_mps, turn_rate_rad_s, climb=True):
+    """ENU positions of an object wandering near the camera (bird, insect)."""
+    n = len(t)
+    dt = np.diff(t, prepend=t[0])
+    az0, el0 = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(15, 80))
+    p0 = range_m * np.array([np.cos(el0) * np.sin(az0), np.cos(el0) * np.cos(az0), np.sin(el0)])
+    head = rng.uniform(0, 2 * np.pi)
+    omega = rng.normal(0, turn_rate_rad_s, n).cumsum() * 0.05
+    head = head + np.cumsum(omega * dt)
+    vz = rng.normal(0, 0.3 * speed_mps, n) if climb else np.zeros(n)
+    v = np.stack([np.sin(head) * speed_mps, np.cos(head) * speed_mps,
+                  np.convolve(vz, np.ones(10) / 10, "same")], axis=1)
+    p = p0 + np.cumsum(v * dt[:, None], axis=0)
+    p[:, 2] = np.maximum(p[:, 2], 2.0)
+    return p
+
+
+def synthetic_detections(seed: int = 0, *, duration_s: float = 60.0, fps: float = 10.0,
+                         n_aircraft: int = 2, n_birds: int = 3, n_insects: int = 1,
+                         crossing: bool = True, clutter_per_frame: float = 0.0,
+                         gaps_s: tuple[tuple[float, float], ...] = (),
+                         sigma_deg: float = 0.08, p_detect: float = 0.97,
+                         with_crops: bool = False, t0_unix_s: float = 1.7e9,
+                         px_per_deg: float = 5.0, site: str = "A") -> pd.DataFrame:
+    """A synthetic detection table with truth columns ``object_id`` and ``truth_class``.
+
+    Aircraft fly straight and level (a great circle on the sky); with ``crossing`` the first
+    two pass over the zenith at the same moment on perpendicular headings, at different
+    heights (their directions cross at the zenith). Birds and insects wander near the camera.
+    ``gaps_s``: time windows (seconds from start) in which aircraft are hidden (cloud).
+    ``clutter_per_frame``: Poisson rate of single false detections anywhere in the sky.
+    Columns follow the detection table (docs/architecture.md); ``crop_png`` if ``with_crops``.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, duration_s, 1.0 / fps)
+    objs = []  # (object_id, class, positions (T, 3), size_m)
+    for i in range(n_aircraft):
+        if crossing and i < 2:
+            t_mid, heading, height, off = duration_s / 2, 90.0 * i + rng.uniform(-5, 5), \
+                [300.0, 450.0][i], 0.0
+        else:
+            t_mid = rng.uniform(0.2, 0.8) * duration_s
+            heading, height, off = rng.uniform(0, 360), rng.uniform(150, 800), rng.uniform(-600, 600)
+        speed = rng.uniform(50, 80)
+        objs.append((i, "aircraft", _straight_flight(rng, t, t_mid, heading, height, speed, off),
+                     rng.uniform(12, 40)))
+    for j in range(n_birds):
+        objs.append((100 + j, "bird", _wander(rng, t, rng.uniform(20, 120), rng.uniform(6, 15), 1.5),
+                     rng.uniform(0.3, 1.2)))
+    for j in range(n_insects):
+        objs.append((200 + j, "insect", _wander(rng, t, rng.uniform(1, 4), rng.uniform(1, 4), 6.0),
+                     rng.uniform(0.005, 0.02)))
+    rows = []
+    sig = np.radians(sigma_deg)
+    for oid, cls, pos, size_m in objs:
+        rng_m = np.linalg.norm(pos, axis=1)
+        ray = pos / rng_m[:, None]
+        ray = ray + rng.normal(0, sig, ray.shape)
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        el = np.degrees(np.arcsin(ray[:, 2]))
+        vis = (el > 3.0) & (rng.random(len(t)) < p_detect)
+        if cls == "aircraft":
+            for a, b in gaps_s:
+                vis &= ~((t >= a) & (t < b))
+        if cls != "aircraft":  # wanderers appear for a while only
+            a = rng.uniform(0, 0.6) * duration_s
+            vis &= (t >= a) & (t < a + rng.uniform(3, 20))
+        size_px = np.clip(np.degrees(size_m / rng_m) * px_per_deg, 1.5, 80)
+        for k in np.nonzero(vis)[0]:
+            rows.append((k, oid, cls, ray[k], size_px[k]))
+    n_frames = len(t)
+    n_clutter = rng.poisson(clutter_per_frame * n_frames)
+    for _ in range(n_clutter):
+        k = int(rng.integers(n_frames))
+        az, el = rng.uniform(0, 2 * np.pi), np.arcsin(rng.uniform(0.05, 1))
+        r = np.array([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)])
+        rows.append((k, -1, "clutter", r, rng.uniform(1.5, 6)))
+    rows.sort(key=lambda x: (x[0], x[1]))
+    ray = np.array([r[3] for r in rows]).reshape(-1, 3)
+    az = np.degrees(np.mod(np.arctan2(ray[:, 0], ray[:, 1]), 2 * np.pi))
+    el = np.degrees(np.arcsin(np.clip(ray[:, 2], -1, 1)))
+    rr = px_per_deg * (90 - el)
+    u = 960 - rr * np.sin(np.radians(az))
+    v = 960 - rr * np.cos(np.radians(az))
+    size = np.array([r[4] for r in rows])
+    fi = np.array([r[0] for r in rows], np.int64)
+    df = pd.DataFrame({
+        "site": site, "video": "seg-0001.mp4", "frame_index": fi,
+        "t_unix_s": t0_unix_s + t[fi], "det_id": np.arange(len(rows), dtype=np.int64),
+        "u_px": u, "v_px": v,
+        "bbox_x_px": np.floor(u - size / 2).astype(np.int32),
+        "bbox_y_px": np.floor(v - size / 2).astype(np.int32),
+        "bbox_w_px": np.ceil(size).astype(np.int32), "bbox_h_px": np.ceil(size).astype(np.int32),
+        "area_px": size ** 2 * 0.5, "contrast": rng.uniform(10, 60, len(rows)),
+        "azimuth_deg": az, "elevation_deg": el,
+        "ray_e": ray[:, 0], "ray_n": ray[:, 1], "ray_u": ray[:, 2],
+        "object_id": np.array([r[1] for r in rows], np.int64),
+        "truth_class": [r[2] for r in rows],
+    })
+    if with_crops:
+        crops = []
+        for cls, s in zip(df["truth_class"], size):
+            kind = {"aircraft": None, "bird": "bird", "insect": "insect"}.get(cls, "cloud")
+            img = render_crop("aircraft" if cls == "aircraft" else "other", rng, kind=kind,
+                              size_px=int(np.clip(s * 1.6, 8, 64)))
+            crops.append(cv2.imencode(".png", img)[1].tobytes())
+        df["crop_png"] = crops
+    return df

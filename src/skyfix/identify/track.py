@@ -9,8 +9,12 @@ north and nothing is singular at the zenith.
 Each frame (time ``t_unix_s``): predict every live track to ``t``; gate detections with the
 Mahalanobis distance (chi-square, 2 dof); assign with ``scipy.optimize.linear_sum_assignment``
 on ``d^2 + ln det S`` (confirmed tracks first, then tentative ones); start tentative tracks
-on what is left. A confirmed track coasts through gaps of up to ``max_gap_s`` (cloud, missed
-detections); a tentative one dies after ``max_tentative_gap_s``. Tracks shorter than
+on what is left. A confirmed track coasts ``coast_s``; a tentative one dies after
+``max_tentative_gap_s``; pieces are joined across gaps of up to ``max_gap_s`` (cloud, missed
+detections) afterwards (:meth:`Tracker.stitch`). Measurement noise grows with the blob size;
+a second blob inside the extent of a moving track's blob is absorbed, tracks that move
+together inside each other's extent are merged, and per frame the largest blob is the
+track's detection, the others its parts (``part_of_track``). Tracks shorter than
 ``min_track_detections`` get ``track_id = -1``.
 
 :func:`nearest_neighbour_tracks` is the simple baseline (greedy nearest neighbour on angular
@@ -29,7 +33,7 @@ from scipy.optimize import linear_sum_assignment
 from skyfix.errors import ConfigError, DataError
 
 __all__ = ["TrackerConfig", "Tracker", "track_detections", "nearest_neighbour_tracks",
-           "track_features", "rays_of"]
+           "track_features", "rays_of", "rad_per_px", "blob_size_rad"]
 
 _BIG = 1e9
 
@@ -43,20 +47,38 @@ class TrackerConfig:
         std grows by this much per sqrt(second)
     max_rate_deg_s : angular rates expected up to this (sets the gate of a track's 2nd point)
     gate_chi2 : Mahalanobis gate, chi-square with 2 dof (13.8 = 99.9 %)
-    max_gap_s : a confirmed track coasts this long without detections
+    coast_s : a confirmed track coasts this long without detections before it ends
+    max_gap_s : track pieces separated by up to this gap (clouds, missed detections) are
+        joined afterwards when their end states agree (4-dof chi-square gate ``stitch_chi2``)
     max_tentative_gap_s : a tentative track dies after this long without detections
     min_hits : detections to confirm a track
     min_track_detections : shorter tracks are dropped (track_id -1)
+    size_sigma_factor : a blob's barycentre wanders with its size: the measurement noise of
+        a detection is hypot(sigma_meas, size_sigma_factor * blob size), angles
+    absorb_factor : a detection closer than absorb_factor * (mean half size of the two blobs)
+        to a detection just assigned to a confirmed track joins that track without
+        updating it (an aircraft split into several blobs stays one track), when that
+        track moves at least ``absorb_min_rate_deg_s``
+    merge_fraction : two tracks are merged when, at more than this fraction of their common
+        frames (at least 2), they lie within each other's blob extent (the same rule as
+        absorbing) and move together there (summed |step A - step B| <= 0.6 x the mean
+        summed step): a large, close aircraft seen as several blobs becomes one track
     """
 
     sigma_meas_deg: float = 0.25
-    accel_noise_deg_s15: float = 6.0
+    accel_noise_deg_s15: float = 4.0
     max_rate_deg_s: float = 60.0
     gate_chi2: float = 13.8
+    coast_s: float = 0.5
     max_gap_s: float = 3.0
+    stitch_chi2: float = 18.5
     max_tentative_gap_s: float = 0.5
     min_hits: int = 3
     min_track_detections: int = 3
+    size_sigma_factor: float = 0.1
+    absorb_factor: float = 1.0
+    absorb_min_rate_deg_s: float = 2.0
+    merge_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -118,6 +140,7 @@ class Tracker:
         self._r2 = math.radians(c.sigma_meas_deg) ** 2
         self._q = math.radians(c.accel_noise_deg_s15) ** 2
         self._v0 = (math.radians(c.max_rate_deg_s) / 3.0) ** 2
+        self._absorb_rate = math.radians(c.absorb_min_rate_deg_s)
         self.x = np.zeros((0, 6))
         self.P = np.zeros((0, 6, 6))
         self.t_last = np.zeros(0)
@@ -125,41 +148,68 @@ class Tracker:
         self.tid = np.zeros(0, np.int64)  # internal ids
         self._next = 0
         self.t_seen = np.zeros(0)  # time of the last detection of each track
+        self.last_state: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self.assoc: list[tuple[int, int]] = []  # (detection index, internal track id)
 
     # -- Kalman filter pieces, vectorized over tracks ------------------------------------
     def _predict(self, t: float) -> None:
         if len(self.x) == 0:
             return
-        dt = (t - self.t_last)[:, None, None]
+        dt1 = t - self.t_last
+        dt = dt1[:, None, None]
         I3 = np.eye(3)[None]
-        F = np.block([[np.ones_like(dt) * I3, dt * I3], [np.zeros_like(dt) * I3, np.ones_like(dt) * I3]])
+        one, zero = np.ones_like(dt), np.zeros_like(dt)
+        F = np.block([[one * I3, dt * I3], [zero * I3, one * I3]])
         Q = self._q * np.block([[dt ** 3 / 3 * I3, dt ** 2 / 2 * I3], [dt ** 2 / 2 * I3, dt * I3]])
-        self.x = np.einsum("nij,nj->ni", F, self.x)
-        self.P = F @ self.P @ F.transpose(0, 2, 1) + Q
+        # the mean moves along the great circle at constant angular rate (exact on the sphere)
+        p, v = self.x[:, :3], self.x[:, 3:]
+        w = np.linalg.norm(v, axis=1)
+        a = (w * dt1)[:, None]
+        safe = np.where(w > 0, w, 1.0)[:, None]
+        sinc = np.where(w[:, None] > 0, np.sin(a) / safe, dt1[:, None])
+        p_new = p * np.cos(a) + v * sinc
+        v_new = -p * (w[:, None] * np.sin(a)) + v * np.cos(a)
+        p_new /= np.linalg.norm(p_new, axis=1, keepdims=True)
+        self.x = np.concatenate([p_new, v_new], axis=1)
+        self.P = self._tangent_only(F @ self.P @ F.transpose(0, 2, 1) + Q, p_new)
         self.t_last = np.full(len(self.x), t)
 
-    def _innovation(self, idx: np.ndarray, z: np.ndarray):
-        """Tangent-plane residuals (n, m, 2), S (n, 2, 2), Sinv, H (n, 2, 6), cos angle (n, m)."""
+    @staticmethod
+    def _tangent_only(P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Project covariances (n, 6, 6) onto the tangent plane at unit u (n, 3): the
+        radial direction is neither observed nor part of the state's freedom."""
+        Pi = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
+        T = np.zeros((len(u), 6, 6))
+        T[:, :3, :3] = Pi
+        T[:, 3:, 3:] = Pi
+        P = T @ P @ T.transpose(0, 2, 1)
+        return 0.5 * (P + P.transpose(0, 2, 1)) + 1e-14 * np.eye(6)[None]
+
+    def _innovation(self, idx: np.ndarray, z: np.ndarray, r2: np.ndarray | None = None):
+        """Tangent-plane residuals (n, m, 2), S (n, m, 2, 2), Sinv, H (n, 2, 6), cos (n, m)."""
         p = self.x[idx, :3]
         norm = np.linalg.norm(p, axis=1)
         u = p / norm[:, None]
         B = _tangent_basis(u)  # (n, 3, 2)
         H = np.zeros((len(idx), 2, 6))
         H[:, :, :3] = B.transpose(0, 2, 1) / norm[:, None, None]
-        S = H @ self.P[idx] @ H.transpose(0, 2, 1) + self._r2 * np.eye(2)[None]
+        S0 = H @ self.P[idx] @ H.transpose(0, 2, 1)
+        r2 = np.full(len(z), self._r2) if r2 is None else r2
+        S = S0[:, None] + r2[None, :, None, None] * np.eye(2)
+        det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+        Sinv = np.stack([np.stack([S[..., 1, 1], -S[..., 0, 1]], -1),
+                         np.stack([-S[..., 1, 0], S[..., 0, 0]], -1)], -2) / det[..., None, None]
         y = np.einsum("nki,mk->nmi", B, z)  # B^T z: tangent components of the measurement
         cosang = u @ z.T
-        return y, S, np.linalg.inv(S), H, cosang
+        return y, S, Sinv, H, cosang, det
 
-    def _cost(self, idx: np.ndarray, z: np.ndarray):
-        y, S, Sinv, H, cosang = self._innovation(idx, z)
-        d2 = np.einsum("nmi,nij,nmj->nm", y, Sinv, y)
+    def _cost(self, idx: np.ndarray, z: np.ndarray, r2: np.ndarray | None = None):
+        y, S, Sinv, H, cosang, det = self._innovation(idx, z, r2)
+        d2 = np.einsum("nmi,nmij,nmj->nm", y, Sinv, y)
         d2 = np.where(cosang > 0, d2, _BIG)
-        logdet = np.log(np.linalg.det(S))[:, None]
-        return d2, d2 + logdet, (y, Sinv, H)
+        return d2, d2 + np.log(det), (y, Sinv, H)
 
-    def _update(self, k: int, zk: np.ndarray, y: np.ndarray, Sinv: np.ndarray, H: np.ndarray):
+    def _update(self, k: int, y: np.ndarray, Sinv: np.ndarray, H: np.ndarray):
         P = self.P[k]
         K = P @ H.T @ Sinv
         x = self.x[k] + K @ y
@@ -169,15 +219,16 @@ class Tracker:
         p = x[:3] / n
         v = x[3:] - p * (x[3:] @ p)
         self.x[k] = np.concatenate([p, v])
-        self.P[k] = 0.5 * (P + P.T)
+        self.P[k] = self._tangent_only(P[None], p[None])[0]
 
-    def _spawn(self, z: np.ndarray, t: float) -> np.ndarray:
+    def _spawn(self, z: np.ndarray, t: float, r2: np.ndarray | None = None) -> np.ndarray:
         n = len(z)
         if n == 0:
             return np.zeros(0, np.int64)
+        r2 = np.full(n, self._r2) if r2 is None else r2
         tan = np.eye(3)[None] - z[:, :, None] * z[:, None, :]
         P = np.zeros((n, 6, 6))
-        P[:, :3, :3] = self._r2 * tan + 1e-12 * np.eye(3)
+        P[:, :3, :3] = r2[:, None, None] * tan + 1e-12 * np.eye(3)
         P[:, 3:, 3:] = self._v0 * tan + 1e-12 * np.eye(3)
         ids = np.arange(self._next, self._next + n)
         self._next += n
@@ -189,11 +240,12 @@ class Tracker:
         self.t_seen = np.concatenate([self.t_seen, np.full(n, t)])
         return ids
 
-    def _assign(self, idx: np.ndarray, z: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:
+    def _assign(self, idx: np.ndarray, z: np.ndarray, free: np.ndarray,
+                r2: np.ndarray) -> list[tuple[int, int]]:
         """Assign free detections (indices into z) to tracks idx; returns (track row, det)."""
         if len(idx) == 0 or len(free) == 0:
             return []
-        d2, cost, (y, Sinv, H) = self._cost(idx, z[free])
+        d2, cost, (y, Sinv, H) = self._cost(idx, z[free], r2[free])
         gated = d2 <= self.config.gate_chi2
         if not gated.any():
             return []
@@ -203,50 +255,86 @@ class Tracker:
         for r, cc in zip(rows, cols):
             if gated[r, cc]:
                 k = idx[r]
-                self._update(k, z[free[cc]], y[r, cc], Sinv[r], H[r])
+                self._update(k, y[r, cc], Sinv[r, cc], H[r])
                 out.append((k, free[cc]))
         return out
 
     # -- public -----------------------------------------------------------------------------
-    def step(self, t_unix_s: float, rays: np.ndarray, det_index: np.ndarray | None = None) -> None:
+    def step(self, t_unix_s: float, rays: np.ndarray, det_index: np.ndarray | None = None,
+             sigma_rad: np.ndarray | None = None, size_rad: np.ndarray | None = None) -> None:
         """Process one frame: unit ENU rays (m, 3) at time ``t_unix_s``.
 
-        ``det_index`` (m,) are caller's indices recorded in :attr:`assoc` (default 0..m-1).
+        ``det_index`` (m,) are caller's indices recorded in :attr:`assoc` (default 0..m-1);
+        ``sigma_rad`` (m,) per-detection measurement noise (default ``sigma_meas_deg``);
+        ``size_rad`` (m,) angular blob sizes (for absorbing split blobs; default 0).
         """
         c = self.config
         z = np.asarray(rays, float).reshape(-1, 3)
-        det_index = np.arange(len(z)) if det_index is None else np.asarray(det_index)
+        m = len(z)
+        det_index = np.arange(m) if det_index is None else np.asarray(det_index)
+        r2 = np.full(m, self._r2) if sigma_rad is None else np.asarray(sigma_rad, float) ** 2
+        size = np.zeros(m) if size_rad is None else np.asarray(size_rad, float)
         if len(self.x):
-            alive = np.where(self.hits >= c.min_hits, c.max_gap_s, c.max_tentative_gap_s)
+            alive = np.where(self.hits >= c.min_hits, c.coast_s, c.max_tentative_gap_s)
             keep = (t_unix_s - self.t_seen) <= alive + 1e-9
             if not keep.all():
                 self.x, self.P, self.t_last = self.x[keep], self.P[keep], self.t_last[keep]
                 self.hits, self.tid, self.t_seen = self.hits[keep], self.tid[keep], self.t_seen[keep]
         self._predict(t_unix_s)
-        free = np.arange(len(z))
+        free = np.arange(m)
         confirmed = np.nonzero(self.hits >= c.min_hits)[0]
         tentative = np.nonzero(self.hits < c.min_hits)[0]
-        matched = self._assign(confirmed, z, free)
+        matched = self._assign(confirmed, z, free, r2)
         used = {d for _, d in matched}
         free = np.array([i for i in free if i not in used], np.int64)
-        matched2 = self._assign(tentative, z, free)
+        # split blobs: what lies within the blob extent of a confirmed track's detection
+        if len(matched) and len(free):
+            md = np.array([d for _, d in matched])
+            ang = np.arccos(np.clip(z[free] @ z[md].T, -1, 1))
+            lim = c.absorb_factor * 0.5 * (size[free][:, None] + size[md][None, :]) \
+                + 3 * np.sqrt(r2[free])[:, None]
+            # only moving tracks absorb (a swaying tree must not swallow what passes it)
+            k_rows = np.array([k for k, _ in matched])
+            moving = np.linalg.norm(self.x[k_rows, 3:], axis=1) >= self._absorb_rate
+            lim = np.where(moving[None, :], lim, -1.0)
+            near = np.where(ang <= lim, ang, np.inf)
+            best = np.argmin(near, axis=1)
+            absorbed = []
+            for j, b in enumerate(best):
+                if np.isfinite(near[j, b]):
+                    k = matched[b][0]
+                    self.assoc.append((int(det_index[free[j]]), int(self.tid[k])))
+                    absorbed.append(free[j])
+            used |= set(absorbed)
+            free = np.array([i for i in free if i not in used], np.int64)
+        matched2 = self._assign(tentative, z, free, r2)
         used |= {d for _, d in matched2}
         for k, d in matched + matched2:
             self.hits[k] += 1
             self.t_seen[k] = t_unix_s
+            self.last_state[int(self.tid[k])] = (self.x[k].copy(), self.P[k].copy(), t_unix_s)
             self.assoc.append((int(det_index[d]), int(self.tid[k])))
-        rest = np.array([i for i in range(len(z)) if i not in used], np.int64)
-        ids = self._spawn(z[rest], t_unix_s)
+        rest = np.array([i for i in range(m) if i not in used], np.int64)
+        ids = self._spawn(z[rest], t_unix_s, r2[rest])
         for d, i in zip(rest, ids):
             self.assoc.append((int(det_index[d]), int(i)))
 
-    def labels(self, n_detections: int) -> np.ndarray:
+    def labels(self, n_detections: int, rays: np.ndarray | None = None,
+               t_unix_s: np.ndarray | None = None) -> np.ndarray:
         """track_id per detection index (0..n-1): consecutive ids from 0 in order of first
-        detection for tracks with >= min_track_detections, -1 otherwise."""
+        detection for tracks with >= min_track_detections, -1 otherwise.
+
+        With ``rays`` and ``t_unix_s`` of all detections (indexed like ``det_index``), track
+        pieces are first joined across gaps of up to ``max_gap_s`` (:meth:`stitch`).
+        """
         out = np.full(n_detections, -1, np.int64)
         if not self.assoc:
             return out
         a = np.asarray(self.assoc, np.int64)
+        if rays is not None and t_unix_s is not None:
+            join = self.stitch(a, rays, t_unix_s)
+            a = a.copy()
+            a[:, 1] = [join.get(int(i), int(i)) for i in a[:, 1]]
         ids, counts = np.unique(a[:, 1], return_counts=True)
         good = set(ids[counts >= self.config.min_track_detections].tolist())
         remap: dict[int, int] = {}
@@ -256,6 +344,131 @@ class Tracker:
                     remap[i] = len(remap)
                 out[d] = remap[i]
         return out
+
+    def _filter_backward(self, rays: np.ndarray, t: np.ndarray):
+        """Filter one piece's detections backwards in time; state at its first detection,
+        in reversed time (velocity points backwards)."""
+        k = Tracker(self.config)
+        k._spawn(rays[-1:], -t[-1])
+        for z, tt in zip(rays[-2::-1], t[-2::-1]):
+            if -tt <= k.t_last[0]:
+                continue  # same-time detections (split blobs): the first is enough
+            k._predict(-tt)
+            y, S, Sinv, H, _, _ = k._innovation(np.array([0]), z[None])
+            k._update(0, y[0, 0], Sinv[0, 0], H[0])
+        return k.x[0], k.P[0]
+
+    def stitch(self, assoc: np.ndarray, rays: np.ndarray, t_unix_s: np.ndarray) -> dict[int, int]:
+        """Join confirmed track pieces across gaps: {internal id: id of the chain's head}.
+
+        For pieces A (ends at tA) and B (starts at tB, 0 < tB - tA <= max_gap_s), A's last
+        filtered state is predicted forward and B's backward-filtered first state backward
+        to the middle of the gap; positions and velocities must agree within the 4-dof
+        chi-square gate ``stitch_chi2``. Pairs are chosen by linear_sum_assignment.
+        """
+        c = self.config
+        ids, counts = np.unique(assoc[:, 1], return_counts=True)
+        pieces = [int(i) for i, n in zip(ids, counts)
+                  if n >= c.min_hits and int(i) in self.last_state]
+        if len(pieces) < 2:
+            return {}
+        det_of = {i: assoc[assoc[:, 1] == i, 0] for i in pieces}
+        t_start = {i: float(t_unix_s[det_of[i]].min()) for i in pieces}
+        t_end = {i: self.last_state[i][2] for i in pieces}
+        starts = sorted(pieces, key=t_start.get)
+        cost = np.full((len(pieces), len(pieces)), _BIG)
+        back: dict[int, tuple] = {}
+        ts = np.array([t_start[i] for i in pieces])
+        te = np.array([t_end[i] for i in pieces])
+        first_ray = {i: rays[det_of[i][np.argmin(t_unix_s[det_of[i]])]] for i in pieces}
+        end_p = np.array([self.last_state[i][0][:3] for i in pieces])
+        by_start = np.argsort(ts, kind="stable")
+        max_rate = math.radians(c.max_rate_deg_s)
+        for ia, A in enumerate(pieces):
+            lo = np.searchsorted(ts[by_start], te[ia], side="right")
+            hi = np.searchsorted(ts[by_start], te[ia] + c.max_gap_s, side="right")
+            for ib in by_start[lo:hi]:
+                B = pieces[ib]
+                gap = ts[ib] - te[ia]
+                if A == B or not (0 < gap <= c.max_gap_s):
+                    continue
+                # coarse gate: it cannot have moved faster than max_rate_deg_s in the gap
+                if math.acos(min(1.0, float(end_p[ia] @ first_ray[B]))) > max_rate * gap + \
+                        math.radians(5 * c.sigma_meas_deg + 1.0):
+                    continue
+                if B not in back:
+                    d = det_of[B]
+                    d = d[np.argsort(t_unix_s[d], kind="stable")][:40]
+                    back[B] = self._filter_backward(rays[d], t_unix_s[d])
+                xa, Pa, ta = self.last_state[A]
+                xb, Pb = back[B]
+                tm = 0.5 * (ta + t_start[B])
+                ka = Tracker(c)
+                ka.x, ka.P, ka.t_last = xa[None].copy(), Pa[None].copy(), np.array([ta])
+                ka._predict(tm)
+                kb = Tracker(c)
+                kb.x, kb.P, kb.t_last = xb[None].copy(), Pb[None].copy(), np.array([-t_start[B]])
+                kb._predict(-tm)
+                pa, va = ka.x[0, :3], ka.x[0, 3:]
+                pb, vb = kb.x[0, :3], -kb.x[0, 3:]
+                if pa @ pb <= 0:
+                    continue
+                Bt = _tangent_basis(pa[None])[0]  # (3, 2)
+                J = np.zeros((4, 6))
+                J[:2, :3] = Bt.T
+                J[2:, 3:] = Bt.T
+                r = np.concatenate([Bt.T @ (pb - pa), Bt.T @ (vb - va)])
+                S = J @ (ka.P[0] + kb.P[0]) @ J.T + 1e-12 * np.eye(4)
+                d2 = float(r @ np.linalg.solve(S, r))
+                if d2 <= c.stitch_chi2:
+                    cost[ia, ib] = d2 + math.log(np.linalg.det(S))
+        if not (cost < _BIG).any():
+            return {}
+        rows, cols = linear_sum_assignment(cost)
+        nxt = {pieces[r]: pieces[cc] for r, cc in zip(rows, cols) if cost[r, cc] < _BIG}
+        prev = {b: a for a, b in nxt.items()}
+        join = {}
+        for s0 in starts:
+            if s0 in prev:
+                continue
+            cur = s0
+            while cur in nxt:
+                cur = nxt[cur]
+                join[cur] = s0
+        return join
+
+
+def rad_per_px(df: pd.DataFrame, default: float = 1 / 275.0, seed: int = 0) -> float:
+    """Typical angular size of a pixel (rad), measured from the table's own pixels and rays.
+
+    Median of angle / pixel distance over pairs of detections 4-60 px apart in the same
+    video; ``default`` (a 960 px, 200 degree fish-eye) when the table cannot tell.
+    """
+    if not {"u_px", "v_px"} <= set(df.columns) or len(df) < 2:
+        return default
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(df), size=min(len(df), 400), replace=False)
+    uv = df[["u_px", "v_px"]].to_numpy(float)[idx]
+    r = rays_of(df.iloc[idx])
+    vid = df["video"].to_numpy()[idx] if "video" in df else np.zeros(len(idx))
+    dpx = np.hypot(uv[:, None, 0] - uv[None, :, 0], uv[:, None, 1] - uv[None, :, 1])
+    ok = (dpx > 4) & (dpx < 60) & (vid[:, None] == vid[None, :])
+    if ok.sum() < 10:
+        return default
+    ang = np.arccos(np.clip(r @ r.T, -1, 1))
+    ratio = ang[ok] / dpx[ok]
+    ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+    return float(np.median(ratio)) if len(ratio) >= 10 else default
+
+
+def blob_size_rad(df: pd.DataFrame) -> np.ndarray:
+    """Angular size (N,) of each detection's blob: sqrt(bbox w * h) pixels times rad_per_px."""
+    if not {"bbox_w_px", "bbox_h_px"} <= set(df.columns):
+        return np.zeros(len(df))
+    w = df["bbox_w_px"].to_numpy(float)
+    h = df["bbox_h_px"].to_numpy(float)
+    s = np.sqrt(np.clip(w, 0, None) * np.clip(h, 0, None))
+    return np.where(np.isfinite(s), s, 0.0) * rad_per_px(df)
 
 
 def _frames(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -279,23 +492,112 @@ def track_detections(df: pd.DataFrame, config: TrackerConfig | dict | None = Non
 
     Returns
     -------
-    A copy of ``df`` (same row order) with ``track_id`` (int64, -1 for no track).
+    A copy of ``df`` (same row order) with ``track_id`` (int64, -1 for no track) and
+    ``part_of_track`` (int64): for a second blob of a tracked object in the same frame (a
+    large aircraft split by frame differencing) the track it belongs to, with ``track_id``
+    -1 (so that a track has one direction per frame); -1 otherwise.
     """
     if isinstance(config, dict):
         config = TrackerConfig.from_dict(config)
     out = df.copy()
     if len(df) == 0:
         out["track_id"] = np.zeros(0, np.int64)
+        out["part_of_track"] = np.zeros(0, np.int64)
         return out
+    config = config or TrackerConfig()
     rays = rays_of(df)
     order, starts = _frames(df)
     t = df["t_unix_s"].to_numpy(float)
+    size_rad = blob_size_rad(df)
+    sigma = np.hypot(math.radians(config.sigma_meas_deg), config.size_sigma_factor * size_rad)
     trk = Tracker(config)
     for a, b in zip(starts[:-1], starts[1:]):
         rows = order[a:b]
-        trk.step(float(t[rows[0]]), rays[rows], rows)
-    out["track_id"] = trk.labels(len(df))
+        trk.step(float(t[rows[0]]), rays[rows], rows, sigma[rows], size_rad[rows])
+    labels = trk.labels(len(df), rays, t)
+    labels = merge_overlapping(labels, rays, t, size_rad, sigma, config)
+    out["track_id"], out["part_of_track"] = primary_and_parts(labels, t, size_rad)
     return out
+
+
+def merge_overlapping(track_id: np.ndarray, rays: np.ndarray, t: np.ndarray,
+                      size_rad: np.ndarray, sigma_rad: np.ndarray,
+                      config: TrackerConfig) -> np.ndarray:
+    """Merge tracks that run inside each other's blob extent (see ``merge_fraction``).
+
+    Returns new track ids, consecutive from 0 in order of first detection, -1 kept.
+    """
+    tid = np.asarray(track_id)
+    ids = np.unique(tid[tid >= 0])
+    if len(ids) < 2:
+        return tid.copy()
+    rows = {int(k): np.nonzero(tid == k)[0] for k in ids}
+    # one detection (the largest) per time and track
+    per = {}
+    for k, r in rows.items():
+        r = r[np.lexsort((-size_rad[r], t[r]))]
+        tt, first = np.unique(t[r], return_index=True)
+        per[k] = (tt, r[first])
+    span = {k: (v[0][0], v[0][-1]) for k, v in per.items()}
+    mean_ray = {k: rays[v[1]].mean(axis=0) for k, v in per.items()}
+    parent = {int(k): int(k) for k in ids}
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    keys = sorted(per, key=lambda k: span[k][0])
+    for i, a in enumerate(keys):
+        for b in keys[i + 1:]:
+            if span[b][0] > span[a][1]:
+                break
+            ma, mb = mean_ray[a], mean_ray[b]
+            if ma @ mb < 0.5 * np.linalg.norm(ma) * np.linalg.norm(mb):  # > 60 deg apart
+                continue
+            common, ia, ib = np.intersect1d(per[a][0], per[b][0], return_indices=True)
+            if len(common) < 2:
+                continue
+            ra, rb = per[a][1][ia], per[b][1][ib]
+            ang = np.arccos(np.clip(np.sum(rays[ra] * rays[rb], axis=1), -1, 1))
+            lim = config.absorb_factor * 0.5 * (size_rad[ra] + size_rad[rb]) \
+                + 3 * np.hypot(sigma_rad[ra], sigma_rad[rb])
+            if not np.mean(ang <= lim) > config.merge_fraction:
+                continue
+            # and they must move together (an aircraft and a tree it passes do not)
+            ok = ang <= lim
+            ra, rb = ra[ok], rb[ok]
+            if len(ra) < 2:
+                continue
+            da, db = np.diff(rays[ra], axis=0), np.diff(rays[rb], axis=0)
+            move = 0.5 * (np.linalg.norm(da, axis=1) + np.linalg.norm(db, axis=1)).sum()
+            if move > 0 and np.linalg.norm(da - db, axis=1).sum() <= 0.6 * move:
+                parent[find(b)] = find(a)
+    root = np.array([find(int(k)) if k >= 0 else -1 for k in tid])
+    out = np.full(len(tid), -1, np.int64)
+    order = np.argsort(t, kind="stable")
+    remap: dict[int, int] = {}
+    for i in order:
+        if root[i] >= 0:
+            out[i] = remap.setdefault(int(root[i]), len(remap))
+    return out
+
+
+def primary_and_parts(track_id: np.ndarray, t: np.ndarray, size_rad: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """One detection per track and frame: the largest blob keeps ``track_id``; the other
+    blobs of that frame become parts (``track_id`` -1, ``part_of_track`` = the track)."""
+    tid = np.asarray(track_id).copy()
+    part = np.full(len(tid), -1, np.int64)
+    sel = np.nonzero(tid >= 0)[0]
+    if len(sel) == 0:
+        return tid, part
+    o = sel[np.lexsort((-size_rad[sel], t[sel], tid[sel]))]
+    dup = np.r_[False, (tid[o][1:] == tid[o][:-1]) & (t[o][1:] == t[o][:-1])]
+    part[o[dup]] = tid[o[dup]]
+    tid[o[dup]] = -1
+    return tid, part
 
 
 def nearest_neighbour_tracks(df: pd.DataFrame, *, gate_deg: float = 3.0, max_gap_s: float = 3.0,
@@ -371,19 +673,25 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
     curvature_deg_per_deg (mean absolute geodesic turning per degree travelled),
     gc_residual_deg (RMS distance of the rays to their best-fit great circle: a straight
     flight line projects to a great circle), area_median_px, size_trend_per_s (slope of
-    ln area over time), contrast_median. Rates use steps of at least ``min_step_s``.
+    ln area over time), contrast_median, size_median_deg (sqrt of the blob area, as an
+    angle), lengths_per_s (rate_median / size_median: body lengths per second, independent
+    of range: about 1-4 for aircraft, 5-30 for birds and insects), net_ratio (chord_deg /
+    (rate_median * duration): about 1 for a pass, much less for a swaying tree or a
+    circling bird). Rates use steps of at least ``min_step_s``.
     """
     cols = ["track_id", "n_detections", "t_start_unix_s", "t_end_unix_s", "duration_s",
             "entry_azimuth_deg", "entry_elevation_deg", "exit_azimuth_deg",
             "exit_elevation_deg", "min_elevation_deg", "max_elevation_deg", "path_deg",
             "chord_deg", "straightness", "rate_median_deg_s", "rate_cv",
             "curvature_deg_per_deg", "gc_residual_deg", "area_median_px",
-            "size_trend_per_s", "contrast_median"]
+            "size_median_deg", "lengths_per_s", "net_ratio", "size_trend_per_s",
+            "contrast_median"]
     d = df[df["track_id"] >= 0]
     if len(d) == 0:
         return pd.DataFrame({c: pd.Series(dtype="int64" if c in ("track_id", "n_detections")
                                           else "float64") for c in cols})
     rays_all = rays_of(d)
+    deg_px = math.degrees(rad_per_px(df))
     t_all = d["t_unix_s"].to_numpy(float)
     area_all = d["area_px"].to_numpy(float) if "area_px" in d else np.full(len(d), np.nan)
     con_all = d["contrast"].to_numpy(float) if "contrast" in d else np.full(len(d), np.nan)
@@ -441,6 +749,7 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
             gc = np.nan
         ar = area_all[ix]
         okA = np.isfinite(ar) & (ar > 0)
+        size_deg = float(np.sqrt(np.median(ar[okA])) * deg_px) if okA.any() else np.nan
         if okA.sum() >= 3 and np.ptp(t_all[ix][okA]) > 0:
             trend = float(np.polyfit(t_all[ix][okA] - t_all[ix][okA][0], np.log(ar[okA]), 1)[0])
         else:
@@ -449,7 +758,10 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
                      float(t[-1] - t[0]), az[0], el[0], az[-1], el[-1], float(el.min()),
                      float(el.max()), path, chord, chord / path if path > 0 else np.nan,
                      med, cv, curv, gc,
-                     float(np.median(ar[okA])) if okA.any() else np.nan, trend,
+                     float(np.median(ar[okA])) if okA.any() else np.nan,
+                     size_deg, med / size_deg if size_deg > 0 else np.nan,
+                     chord / (med * (t[-1] - t[0])) if med > 0 and t[-1] > t[0] else np.nan,
+                     trend,
                      float(np.nanmedian(con_all[ix])) if np.isfinite(con_all[ix]).any() else np.nan])
     out = pd.DataFrame(rows, columns=cols)
     return out.astype({"track_id": "int64", "n_detections": "int64"})

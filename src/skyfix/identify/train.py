@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from skyfix.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["train", "load_crop_dir", "build_model", "export_onnx", "IMAGE_SUFFIXES"]
+__all__ = ["train", "synthetic_crops", "load_crop_dir", "build_model", "export_onnx", "IMAGE_SUFFIXES"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 CLASSES = ("other", "aircraft")
@@ -129,19 +130,24 @@ def _augment(xb, gen):
 
 
 def _pick_threshold(p: np.ndarray, y: np.ndarray, target_precision: float) -> float:
-    """Lowest threshold whose precision on (p, y) is >= target_precision; 0.5 if none."""
-    order = np.argsort(-p)
+    """Threshold on (p, y) with the highest recall at precision >= target_precision.
+
+    0.5 when no threshold reaches the target (the report then says so) or when 0.5 already
+    does (it is never lowered below 0.5: a small validation set cannot justify it).
+    """
+    order = np.argsort(-p, kind="stable")
     ps, ys = p[order], y[order]
     tp = np.cumsum(ys == 1)
     fp = np.cumsum(ys == 0)
     prec = tp / np.maximum(tp + fp, 1)
-    ok = np.nonzero(prec >= target_precision)[0]
+    # only cut between distinct scores
+    last_of_value = np.r_[ps[1:] != ps[:-1], True]
+    ok = np.nonzero((prec >= target_precision) & last_of_value)[0]
     if len(ok) == 0:
         return 0.5
     k = ok[-1]
-    # threshold between the last accepted and the next score, at least a little above 0
     nxt = ps[k + 1] if k + 1 < len(ps) else 0.0
-    return float(min(0.5, max(1e-3, 0.5 * (ps[k] + nxt))))
+    return float(max(0.5, 0.5 * (ps[k] + nxt)))
 
 
 def export_onnx(model, out_onnx: str | Path, size: int, metadata: dict) -> Path:
@@ -154,9 +160,11 @@ def export_onnx(model, out_onnx: str | Path, size: int, metadata: dict) -> Path:
     model.eval()
     dummy = torch.zeros(2, 3, size, size)
     tmp = out.with_name(out.name + ".tmp")
-    torch.onnx.export(model, (dummy,), str(tmp), input_names=["crop"], output_names=["prob"],
-                      dynamic_axes={"crop": {0: "n"}, "prob": {0: "n"}}, opset_version=17,
-                      dynamo=False)
+    with warnings.catch_warnings():  # the TorchScript exporter is deprecated but single-file
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(model, (dummy,), str(tmp), input_names=["crop"],
+                          output_names=["prob"], dynamic_axes={"crop": {0: "n"}, "prob": {0: "n"}},
+                          opset_version=17, dynamo=False)
     m = onnx.load(str(tmp))
     for k, v in metadata.items():
         entry = m.metadata_props.add()
@@ -248,11 +256,32 @@ def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed
         report.update(val_accuracy=float(np.mean(pred == (yv == 1))),
                       val_recall=tp / max(tp + fn, 1), val_precision=tp / max(tp + fp, 1))
     report["threshold"] = threshold
+    report["train_time_s"] = round(time.perf_counter() - t0, 1)
+    report["threads"] = torch.get_num_threads()
     meta = {"skyfix:classes": ",".join(CLASSES), "skyfix:input_size": size,
             "skyfix:threshold": f"{threshold:.6g}", "skyfix:input": "BGR float [0,1] NCHW",
             "skyfix:trained_on": trained_on or str(Path(crops_dir).name),
             "skyfix:train_report": json.dumps(report)}
     export_onnx(model, out_onnx, size, meta)
-    report["train_time_s"] = time.perf_counter() - t0
     report["out_onnx"] = str(out_onnx)
     return report
+
+
+def synthetic_crops(out_dir: str | Path, n_per_class: int, seed: int = 0) -> str:
+    """Write training crops for the default model; returns a description of their source.
+
+    Uses the simulator's exporter (:func:`skyfix.simulate.export_crops`) when it is
+    available, else identify's own renderer (:mod:`skyfix.identify.synthetic`), with a
+    warning.
+    """
+    try:
+        from skyfix.simulate import export_crops
+
+        export_crops(out_dir, n_per_class=n_per_class, seed=seed)
+        return f"skyfix.simulate.export_crops(n_per_class={n_per_class}, seed={seed})"
+    except (ImportError, NotImplementedError) as exc:
+        log.warning("simulator crops unavailable (%s); using skyfix.identify.synthetic", exc)
+    from skyfix.identify.synthetic import make_crop_set
+
+    make_crop_set(out_dir, n_per_class, seed)
+    return f"skyfix.identify.synthetic.make_crop_set(n_per_class={n_per_class}, seed={seed})"

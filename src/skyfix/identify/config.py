@@ -1,0 +1,219 @@
+"""Configuration of the identify stage (dataclasses, validated in one place).
+
+TOML (``--config identify.toml``, or an ``[identify]`` table in survey.toml)::
+
+    method = "track"            # "track" (default: tracks + CNN votes + track features)
+                                # or "paper" (boundary band + CNN + hue screening, sec. 3.3)
+    model = "my_model.onnx"     # default: the shipped model
+    threads = 1                 # ONNX Runtime threads
+    max_votes_per_track = 48    # CNN crops per track (evenly spread along it)
+    cnn_scope = "all"           # "all" or "band" (CNN only on detections inside the band)
+
+    [tracker]                   # skyfix.identify.track.TrackerConfig fields
+    sigma_meas_deg = 0.25
+
+    [decision]                  # DecisionConfig fields
+    min_duration_s = 1.0
+
+    [hue]                       # the paper's screening
+    threshold = 0.85
+    window_s = 2.0
+    bins = 32
+
+    [band]                      # for every site (the paper's +-2 deg boundary band) ...
+    elevation_deg = 30.0        # ... an elevation circle, or
+    # line = [[az1, el1], [az2, el2]]   a great-circle arc on the sky
+    half_width_deg = 2.0
+
+    [sites.A.band]              # per-site band (overrides [band])
+    line = [[150.0, 5.0], [210.0, 5.0]]
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from skyfix.errors import ConfigError
+from skyfix.identify.screen import BoundaryBand
+from skyfix.identify.track import TrackerConfig
+
+__all__ = ["IdentifyConfig", "DecisionConfig", "HueConfig", "load_identify_config"]
+
+
+def _positive(v, file, key, *, allow_zero=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            or (v < 0 if allow_zero else v <= 0):
+        raise ConfigError(file, key, "a non-negative number" if allow_zero else
+                          "a positive number", v)
+    if integer and int(v) != v:
+        raise ConfigError(file, key, "an integer", v)
+    return int(v) if integer else float(v)
+
+
+@dataclass(frozen=True)
+class DecisionConfig:
+    """Track-level decision: class from CNN votes plus track features.
+
+    ``z = prior_logit + w_cnn * mean(logit p - logit threshold) * min(1, n_votes / full_votes)
+    - short_penalty [duration < min_duration_s or fewer than min_detections]
+    - w_gc * min(gc_cap, max(0, gc_residual_deg - gc_tolerance_deg) / gc_tolerance_deg)
+    - w_speed * min(speed_cap, max(0, lengths_per_s / speed_tolerance_per_s - 1))
+    - w_net * max(0, net_tolerance - net_ratio) / net_tolerance`` (the last for tracks of
+    at least ``net_min_duration_s``; net_ratio: a pass moves on, a tree sways back)
+    (lengths_per_s: body lengths per second, range-free: aircraft ~1-4, birds 5-30);
+    aircraft when sigmoid(z) >= 0.5, confidence sigmoid(z) (or 1 - it for other).
+    Untracked detections are aircraft only when their own CNN probability >=
+    ``untracked_min_prob``.
+    """
+
+    prior_logit: float = 0.0
+    w_cnn: float = 1.0
+    vote_clip: float = 0.02
+    full_votes: int = 5
+    min_duration_s: float = 1.0
+    min_detections: int = 5
+    short_penalty: float = 6.0
+    gc_tolerance_deg: float = 2.0
+    w_gc: float = 1.0
+    gc_cap: float = 4.0
+    speed_tolerance_per_s: float = 4.0
+    w_speed: float = 2.5
+    speed_cap: float = 4.0
+    net_tolerance: float = 0.7
+    w_net: float = 5.0
+    net_min_duration_s: float = 2.0
+    untracked_min_prob: float = 0.99
+
+    @classmethod
+    def from_dict(cls, d: dict, file=None, where="decision") -> "DecisionConfig":
+        known = {f.name: f for f in fields(cls)}
+        kw = {}
+        for k, v in d.items():
+            if k not in known:
+                raise ConfigError(file, f"{where}.{k}", f"one of {sorted(known)}", k)
+            if k == "prior_logit":
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise ConfigError(file, f"{where}.{k}", "a number", v)
+                kw[k] = float(v)
+            else:
+                kw[k] = _positive(v, file, f"{where}.{k}", allow_zero=True,
+                                  integer=known[k].type in ("int", int))
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class HueConfig:
+    """The paper's hue screening: correlation threshold, time window, histogram bins."""
+
+    threshold: float = 0.85
+    window_s: float = 2.0
+    bins: int = 32
+
+    @classmethod
+    def from_dict(cls, d: dict, file=None, where="hue") -> "HueConfig":
+        kw = {}
+        for k, v in d.items():
+            if k == "threshold":
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not -1 <= v <= 1:
+                    raise ConfigError(file, f"{where}.threshold", "a number in [-1, 1]", v)
+                kw[k] = float(v)
+            elif k == "window_s":
+                kw[k] = _positive(v, file, f"{where}.window_s")
+            elif k == "bins":
+                kw[k] = _positive(v, file, f"{where}.bins", integer=True)
+            else:
+                raise ConfigError(file, f"{where}.{k}", "one of bins, threshold, window_s", k)
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """Everything the identify stage can be told (see module docstring)."""
+
+    method: str = "track"
+    model: Path | None = None
+    threads: int = 1
+    max_votes_per_track: int = 48
+    cnn_scope: str = "all"
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    decision: DecisionConfig = field(default_factory=DecisionConfig)
+    hue: HueConfig = field(default_factory=HueConfig)
+    band: BoundaryBand | None = None
+    site_bands: dict = field(default_factory=dict)
+
+    def band_for(self, site: str) -> BoundaryBand | None:
+        return self.site_bands.get(site, self.band)
+
+    @classmethod
+    def from_dict(cls, d: dict, file=None, where: str = "") -> "IdentifyConfig":
+        pre = f"{where}." if where else ""
+        kw: dict = {}
+        for k, v in d.items():
+            key = pre + k
+            if k == "method":
+                if v not in ("track", "paper"):
+                    raise ConfigError(file, key, "'track' or 'paper'", v)
+                kw[k] = v
+            elif k == "cnn_scope":
+                if v not in ("all", "band"):
+                    raise ConfigError(file, key, "'all' or 'band'", v)
+                kw[k] = v
+            elif k == "model":
+                if not isinstance(v, str):
+                    raise ConfigError(file, key, "a path to an .onnx file", v)
+                p = Path(v)
+                if not p.is_absolute() and file is not None:
+                    p = Path(file).parent / p
+                kw[k] = p
+            elif k in ("threads", "max_votes_per_track"):
+                kw[k] = _positive(v, file, key, integer=True)
+            elif k == "tracker":
+                kw[k] = _table(TrackerConfig.from_dict, v, file, key)
+            elif k == "decision":
+                kw[k] = _table(DecisionConfig.from_dict, v, file, key)
+            elif k == "hue":
+                kw[k] = _table(HueConfig.from_dict, v, file, key)
+            elif k == "band":
+                kw[k] = _table(BoundaryBand.from_dict, v, file, key)
+            elif k == "sites":
+                if not isinstance(v, dict):
+                    raise ConfigError(file, key, "a table [sites.<name>.band]", v)
+                bands = {}
+                for site, sv in v.items():
+                    if not isinstance(sv, dict) or set(sv) - {"band"}:
+                        raise ConfigError(file, f"{key}.{site}", "a table with only 'band'", sv)
+                    if "band" in sv:
+                        bands[site] = _table(BoundaryBand.from_dict, sv["band"], file,
+                                             f"{key}.{site}.band")
+                kw["site_bands"] = bands
+            else:
+                raise ConfigError(file, key, "one of method, model, threads, "
+                                  "max_votes_per_track, cnn_scope, tracker, decision, hue, band, "
+                                  "sites", k)
+        if kw.get("cnn_scope") == "band" and "band" not in kw and not kw.get("site_bands"):
+            raise ConfigError(file, pre + "cnn_scope", "a [band] table when cnn_scope = 'band'")
+        return cls(**kw)
+
+
+def _table(fn, v, file, key):
+    if not isinstance(v, dict):
+        raise ConfigError(file, key, "a table", v)
+    return fn(v, file, key)
+
+
+def load_identify_config(path: str | Path) -> IdentifyConfig:
+    """Read an identify TOML file (or a survey.toml's ``[identify]`` table)."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(path, None, "an existing TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    if "identify" in doc and isinstance(doc["identify"], dict) and "origin" in doc:
+        return IdentifyConfig.from_dict(doc["identify"], path, "identify")
+    return IdentifyConfig.from_dict(doc, path)

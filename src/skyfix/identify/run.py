@@ -1,0 +1,299 @@
+"""The identify stage: detections of a site -> tracks, classes and confidences.
+
+``identify_site(df, config, classifier)`` works on one site's detection table in memory;
+``identify_run(out_dir, survey)`` reads ``OUT/detect/<site>/*.parquet`` and writes
+``OUT/identify/<site>.parquet`` (every detection column except ``crop_png``, plus
+``track_id``, ``class``, ``confidence``) and ``OUT/identify/<site>_tracks.csv`` (one row per
+track: features, CNN votes, class, confidence).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from skyfix.errors import ConfigError, DataError
+from skyfix.identify.classify import Classifier
+from skyfix.identify.config import IdentifyConfig, load_identify_config
+from skyfix.identify.screen import hue_histograms, hue_screen
+from skyfix.identify.track import rays_of, track_detections, track_features
+
+log = logging.getLogger(__name__)
+
+__all__ = ["identify_site", "identify_run", "decide_tracks", "REQUIRED_COLUMNS"]
+
+REQUIRED_COLUMNS = ("t_unix_s", "ray_e", "ray_n", "ray_u")
+
+
+def _logit(p):
+    p = np.asarray(p, float)
+    return np.log(p) - np.log1p(-p)
+
+
+def _vote_rows(idx: np.ndarray, k: int) -> np.ndarray:
+    """Up to k rows evenly spread along a track (idx sorted by time)."""
+    if len(idx) <= k:
+        return idx
+    return idx[np.unique(np.linspace(0, len(idx) - 1, k).round().astype(int))]
+
+
+def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: float,
+                  config: IdentifyConfig) -> pd.DataFrame:
+    """Add n_votes, cnn_mean_prob, cnn_score, score, class, confidence to track features.
+
+    ``votes``: track_id -> CNN aircraft probabilities of some of its detections (NaN = no
+    crop). See :class:`~skyfix.identify.config.DecisionConfig` for the rule.
+    """
+    c = config.decision
+    f = feats.copy()
+    n_votes, mean_p, cnn_score, score = [], [], [], []
+    lt = float(_logit(np.clip(threshold, 1e-6, 1 - 1e-6)))
+    for _, row in f.iterrows():
+        p = votes.get(int(row.track_id), np.zeros(0))
+        p = p[np.isfinite(p)]
+        n = len(p)
+        if n:
+            lp = _logit(np.clip(p, c.vote_clip, 1 - c.vote_clip)) - lt
+            s_cnn = float(np.mean(lp)) * min(1.0, n / max(c.full_votes, 1))
+        else:
+            s_cnn = -3.0  # no evidence of aircraft at all
+        z = c.prior_logit + c.w_cnn * s_cnn
+        if row.duration_s < c.min_duration_s or row.n_detections < c.min_detections:
+            z -= c.short_penalty
+        gc = row.gc_residual_deg
+        if np.isfinite(gc) and c.gc_tolerance_deg > 0:
+            z -= c.w_gc * min(c.gc_cap, max(0.0, gc - c.gc_tolerance_deg) / c.gc_tolerance_deg)
+        lps = row.get("lengths_per_s", np.nan)
+        if np.isfinite(lps) and c.speed_tolerance_per_s > 0:
+            z -= c.w_speed * min(c.speed_cap, max(0.0, lps / c.speed_tolerance_per_s - 1.0))
+        net = row.get("net_ratio", np.nan)
+        if np.isfinite(net) and c.net_tolerance > 0 and row.duration_s >= c.net_min_duration_s:
+            z -= c.w_net * max(0.0, c.net_tolerance - net) / c.net_tolerance
+        n_votes.append(n)
+        mean_p.append(float(np.mean(p)) if n else np.nan)
+        cnn_score.append(s_cnn)
+        score.append(z)
+    z = np.asarray(score, float)
+    prob = 1 / (1 + np.exp(-z))
+    f["n_votes"] = np.asarray(n_votes, np.int64)
+    f["cnn_mean_prob"] = mean_p
+    f["cnn_score"] = cnn_score
+    f["score"] = z
+    f["class"] = np.where(prob >= 0.5, "aircraft", "other")
+    f["confidence"] = np.where(prob >= 0.5, prob, 1 - prob)
+    return f
+
+
+def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
+                  classifier: Classifier | None = None, *, site: str | None = None,
+                  file=None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Track, classify and decide one site's detections.
+
+    Parameters
+    ----------
+    df : detection table (docs/architecture.md); ``crop_png`` is used when present
+    config : IdentifyConfig (defaults if None)
+    classifier : a loaded Classifier (the config's model if None)
+    site : site name (selects the site's boundary band)
+
+    Returns
+    -------
+    (detections, tracks): detections without ``crop_png`` plus track_id, part_of_track,
+    class, confidence (same row order as ``df``); one row per track with features, votes,
+    class, confidence. A second blob of a tracked object in the same frame has track_id -1,
+    part_of_track = the track, and the track's class.
+    """
+    config = config or IdentifyConfig()
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise DataError(file, f"detection table lacks columns {missing} "
+                        f"(expected the schema of docs/architecture.md)")
+    site = site or (str(df["site"].iloc[0]) if "site" in df and len(df) else "")
+    band = config.band_for(site)
+    if config.cnn_scope == "band" and band is None:
+        raise ConfigError(None, "cnn_scope", f"a band for site {site!r}")
+    if classifier is None:
+        classifier = Classifier(config.model, threads=config.threads)
+    tr = track_detections(df.drop(columns=["crop_png"], errors="ignore"), config.tracker)
+    rays = rays_of(tr)
+    t = tr["t_unix_s"].to_numpy(float)
+    tid = tr["track_id"].to_numpy()
+    if "crop_png" in df:
+        crops = df["crop_png"].to_numpy(object)
+    else:
+        crops = np.full(len(df), None, object)
+        if len(df):
+            log.warning("%s: detections have no crop_png column: the CNN cannot vote and "
+                        "every track will be 'other'", file or site)
+    in_band = band.contains(rays) if band is not None else np.ones(len(df), bool)
+    feats = track_features(tr)
+    feats["crosses_band"] = [bool(band.crossed_by(rays[np.sort(np.nonzero(tid == k)[0])]))
+                             if band is not None else True for k in feats["track_id"]]
+    cls = np.full(len(df), "other", object)
+    conf = np.zeros(len(df))
+    prob_all = np.full(len(df), np.nan)
+
+    if config.method == "paper":
+        # paper section 3.3: CNN on band detections, hue correlation spreads the label
+        rows = np.nonzero(in_band)[0]
+        prob_all[rows] = classifier.predict_proba(list(crops[rows]))
+        seed = np.nan_to_num(prob_all, nan=0.0) >= classifier.threshold
+        hists = hue_histograms(crops, config.hue.bins)
+        label = hue_screen(t, hists, seed, threshold=config.hue.threshold,
+                           window_s=config.hue.window_s)
+        cls[label] = "aircraft"
+        conf = np.where(np.isfinite(prob_all), np.where(label, prob_all, 1 - prob_all),
+                        np.where(label, config.hue.threshold, 0.5))
+        fr = []
+        for k in feats["track_id"]:
+            m = tid == k
+            fr.append(float(np.mean(label[m])))
+        feats["aircraft_fraction"] = fr
+        feats["n_votes"] = [int(np.sum(np.isfinite(prob_all[tid == k]))) for k in feats["track_id"]]
+        feats["cnn_mean_prob"] = [float(np.nanmean(prob_all[tid == k]))
+                                  if np.isfinite(prob_all[tid == k]).any() else np.nan
+                                  for k in feats["track_id"]]
+        feats["class"] = np.where(feats["aircraft_fraction"] >= 0.5, "aircraft", "other")
+        feats["confidence"] = np.where(feats["class"] == "aircraft", feats["aircraft_fraction"],
+                                       1 - feats["aircraft_fraction"])
+    else:
+        votes: dict[int, np.ndarray] = {}
+        want: list[int] = []
+        owners: list[int] = []
+        order = np.argsort(t, kind="stable")
+        tid_sorted = tid[order]
+        for k in feats["track_id"]:
+            idx = order[tid_sorted == k]
+            if config.cnn_scope == "band":
+                idx = idx[in_band[idx]]
+            sel = _vote_rows(idx, config.max_votes_per_track)
+            want += sel.tolist()
+            owners += [int(k)] * len(sel)
+        part = tr["part_of_track"].to_numpy() if "part_of_track" in tr else np.full(len(tr), -1)
+        untracked = np.nonzero((tid < 0) & (part < 0))[0]
+        if config.cnn_scope == "band":
+            untracked = untracked[in_band[untracked]]
+        want_all = np.asarray(want + untracked.tolist(), np.int64)
+        if len(want_all):
+            prob_all[want_all] = classifier.predict_proba(list(crops[want_all]))
+        owners_arr = np.asarray(owners, np.int64)
+        want_arr = np.asarray(want, np.int64)
+        for k in feats["track_id"]:
+            votes[int(k)] = prob_all[want_arr[owners_arr == k]]
+        feats = decide_tracks(feats, votes, classifier.threshold, config)
+        if band is not None and config.cnn_scope == "band":
+            never = ~feats["crosses_band"].to_numpy(bool)
+            feats.loc[never, "class"] = "other"
+        tc = dict(zip(feats["track_id"], feats["class"]))
+        tconf = dict(zip(feats["track_id"], feats["confidence"]))
+        for k in feats["track_id"]:
+            m = tid == k
+            cls[m] = tc[k]
+            conf[m] = tconf[k]
+        for k in feats["track_id"]:  # second blobs of a tracked object take its class
+            m = part == k
+            cls[m] = tc[k]
+            conf[m] = tconf[k]
+        u = (tid < 0) & (part < 0)
+        pu = np.nan_to_num(prob_all[u], nan=0.0)
+        air = pu >= config.decision.untracked_min_prob
+        cls[np.nonzero(u)[0][air]] = "aircraft"
+        conf[u] = np.where(air, pu, np.where(np.isfinite(prob_all[u]), 1 - pu, 0.5))
+    out = tr.copy()
+    out["class"] = pd.Series(cls, index=out.index, dtype="string")
+    out["confidence"] = np.clip(conf, 0, 1)
+    if "site" not in feats:
+        feats.insert(0, "site", site)
+    return out, feats
+
+
+def _read_site(out_dir: Path, site: str) -> pd.DataFrame:
+    try:
+        from skyfix.detect import read_detections
+    except ImportError:  # detect not installed in this checkout: read the files directly
+        read_detections = None
+    if read_detections is not None:
+        return read_detections(out_dir, site)
+    d = out_dir / "detect" / site
+    files = sorted(d.glob("*.parquet"))
+    if not files:
+        raise DataError(d, "no detections for this site (run 'skyfix detect' first)")
+    return pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
+
+
+def _write_parquet(df: pd.DataFrame, path: Path, complete: bool) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    meta = dict(table.schema.metadata or {})
+    meta[b"skyfix:complete"] = b"true" if complete else b"false"
+    table = table.replace_schema_metadata(meta)
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(path)
+
+
+def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | dict | str | Path
+                 | None = None, progress: bool = True) -> dict[str, Path]:
+    """Run identify on every site of a run folder.
+
+    Parameters
+    ----------
+    out_dir : the run folder (has ``detect/<site>/``)
+    survey : a Survey, a survey.toml path, or None (sites = folders under OUT/detect)
+    config : IdentifyConfig, a dict, a TOML path, or None (the survey's ``[identify]`` table
+        if it has one, else defaults)
+    progress : log one line per site
+
+    Returns
+    -------
+    {site: path of OUT/identify/<site>.parquet}; ``<site>_tracks.csv`` lies beside it.
+    """
+    out_dir = Path(out_dir)
+    if survey is not None and not hasattr(survey, "sites"):
+        from skyfix.survey import load_survey
+
+        survey = load_survey(survey)
+    if isinstance(config, (str, Path)):
+        config = load_identify_config(config)
+    elif isinstance(config, dict):
+        config = IdentifyConfig.from_dict(config)
+    elif config is None:
+        extra = getattr(survey, "extra", {}) or {}
+        config = (IdentifyConfig.from_dict(extra["identify"], survey.path, "identify")
+                  if isinstance(extra.get("identify"), dict) else IdentifyConfig())
+    if survey is not None:
+        sites = [s.name for s in survey.sites]
+    else:
+        ddir = out_dir / "detect"
+        if not ddir.is_dir():
+            raise DataError(ddir, "no detections (run 'skyfix detect' first)")
+        sites = sorted(p.name for p in ddir.iterdir() if p.is_dir())
+        if not sites:
+            raise DataError(ddir, "no site folders (run 'skyfix detect' first)")
+    clf = Classifier(config.model, threads=config.threads)
+    idir = out_dir / "identify"
+    idir.mkdir(parents=True, exist_ok=True)
+    result = {}
+    for site in sites:
+        df = _read_site(out_dir, site)
+        incomplete = df.attrs.get("incomplete_videos", [])
+        dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site)
+        p = idir / f"{site}.parquet"
+        _write_parquet(dets, p, complete=not incomplete)
+        tp = idir / f"{site}_tracks.csv"
+        tmp = tp.with_name(tp.name + ".tmp")
+        tracks.to_csv(tmp, index=False, float_format="%.6g")
+        tmp.replace(tp)
+        result[site] = p
+        if progress:
+            n_air = int((tracks["class"] == "aircraft").sum()) if len(tracks) else 0
+            log.warning("identify %s: %d detections, %d tracks, %d aircraft tracks, %d aircraft "
+                        "detections%s", site, len(dets), len(tracks), n_air,
+                        int((dets["class"] == "aircraft").sum()),
+                        " (INCOMPLETE videos: %s)" % incomplete if incomplete else "")
+    return result
