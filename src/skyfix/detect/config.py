@@ -3,9 +3,9 @@
 A ``detect.toml`` holds the keys of :class:`DetectConfig` at top level (or under a
 ``[detect]`` table), plus optional per-site exclusion polygons::
 
-    mode = "diff"            # "diff" | "lag" | "background"
+    mode = "lag"             # "diff" | "lag" | "background"
     k_sigma = 5.0
-    min_threshold = 6
+    min_threshold = 10
     elevation_min_deg = 0.0
 
     [masks]                  # per site: polygons in pixels [[u, v], ...] that are ignored
@@ -36,14 +36,19 @@ class DetectConfig:
 
     Attributes
     ----------
-    mode : "diff" (paper: consecutive frames), "lag" (difference against the frame
+    mode : "diff" (paper: consecutive frames), "lag" (default; difference against the frame
         ``lag_frames`` back: catches sub-pixel-per-frame motion of distant aircraft at the
         same cost), or "background" (running-average background, ``background_alpha``).
+        Chosen on simulator figures (BENCHMARKS.md, "## detect").
     lag_frames : frames back for mode "lag" (>= 1; 1 equals "diff").
     background_alpha : weight of the newest frame in the running average (0-1).
+    diff_scale : 1 or 2: difference and threshold on frames box-averaged 2x2 (default 2:
+        4x less work and 2x less pixel noise; a moving object of >= 2 px keeps its contrast).
+        Barycentres are always measured at full resolution.
     k_sigma : threshold in robust noise sigmas of the difference image.
     min_threshold : lowest binarization threshold, grey levels (H.264 removes most noise, so
-        the MAD sigma is often ~0 on a clear sky).
+        the MAD sigma is often < 1 on a clear sky; 10 keeps drifting cloud edges out in "lag"
+        mode; 6 finds more of a far aircraft).
     noise_update_frames : re-estimate the noise sigma every this many frames.
     object_k_sigma : a pixel belongs to the object in the current frame when it differs from
         the local sky (fitted on the box border) by more than this many local noise sigmas
@@ -53,33 +58,42 @@ class DetectConfig:
         paper's dilation joining fragments; pixels up to ~2 join_px apart are joined).
     min_diff_px : a blob needs at least this many above-threshold difference pixels (drops
         isolated compression-noise pixels before any per-blob work).
+    hold_frames : an object found by the difference that then stops changing (sub-pixel
+        motion, e.g. an aircraft flying toward the camera) is re-measured in the current
+        frame around its last box for up to this many frames (0: off).
+    hold_max_area_px : only objects up to this area are held.
     min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
     elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
     lens_margin_px : ignore a band this wide inside the lens circle's rim.
     max_blobs_per_frame : a frame with more blobs (exposure jump, rain) is skipped and counted.
     crop_margin : crops are the bbox grown by this fraction on each side...
     crop_min_px : ...and at least this many pixels on a side.
+    crop_max_px : crops larger than this (a tree, an aircraft overhead) are scaled down to it.
     png_compression : PNG compression level of the crops (0-9).
     chunk_frames : rows are written to Parquet every this many frames (constant memory).
     masks : per site, a tuple of exclusion polygons, each a tuple of (u_px, v_px).
     """
 
-    mode: str = "diff"
-    lag_frames: int = 3
+    mode: str = "lag"
+    lag_frames: int = 30
     background_alpha: float = 0.05
+    diff_scale: int = 2
     k_sigma: float = 5.0
-    min_threshold: float = 6.0
+    min_threshold: float = 10.0
     noise_update_frames: int = 30
     object_k_sigma: float = 3.0
     join_px: int = 6
     min_diff_px: int = 2
-    min_area_px: float = 2.0
+    hold_frames: int = 0
+    hold_max_area_px: float = 5000.0
+    min_area_px: float = 3.0
     max_area_px: float = 40000.0
     elevation_min_deg: float = 0.0
     lens_margin_px: float = 4.0
     max_blobs_per_frame: int = 300
     crop_margin: float = 0.5
     crop_min_px: int = 16
+    crop_max_px: int = 128
     png_compression: int = 1
     chunk_frames: int = 300
     masks: dict = field(default_factory=dict)
@@ -102,12 +116,16 @@ class DetectConfig:
             raise ConfigError(file, "mode", f"one of {list(MODES)}", self.mode)
         num("lag_frames", 1, 300, integer=True)
         num("background_alpha", 0.0, 1.0, lo_open=True)
+        if self.diff_scale not in (1, 2) or isinstance(self.diff_scale, bool):
+            raise ConfigError(file, "diff_scale", "1 or 2", self.diff_scale)
         num("k_sigma", 0.0, 100.0, lo_open=True)
         num("min_threshold", 1.0, 254.0)
         num("noise_update_frames", 1, 10**6, integer=True)
         num("object_k_sigma", 0.0, 100.0, lo_open=True)
         num("join_px", 1, 256, integer=True)
         num("min_diff_px", 1, 10**6, integer=True)
+        num("hold_frames", 0, 10**6, integer=True)
+        num("hold_max_area_px", 0.0)
         num("min_area_px", 0.0)
         num("max_area_px", 1.0)
         if self.max_area_px < self.min_area_px:
@@ -118,6 +136,7 @@ class DetectConfig:
         num("max_blobs_per_frame", 1, 10**6, integer=True)
         num("crop_margin", 0.0, 10.0)
         num("crop_min_px", 1, 4096, integer=True)
+        num("crop_max_px", 16, 4096, integer=True)
         num("png_compression", 0, 9, integer=True)
         num("chunk_frames", 1, 10**6, integer=True)
         if not isinstance(self.masks, dict):

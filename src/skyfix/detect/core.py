@@ -31,6 +31,12 @@ __all__ = ["ReferenceModel", "PreviousFrame", "LagFrame", "RunningAverage", "mak
            "FrameDetector", "Blob", "robust_sigma_u8"]
 
 
+MIN_GROW_PX = 6
+MAX_GROW_PX = 24
+WIDE_GROW_PX = 64
+_K3 = np.ones((3, 3), np.uint8)
+
+
 class ReferenceModel:
     """What the current frame is differenced against. ``reference()`` is None while warming up."""
 
@@ -57,14 +63,15 @@ class PreviousFrame(ReferenceModel):
 
 
 class LagFrame(ReferenceModel):
-    """The frame ``lag`` frames back (ring buffer of copies)."""
+    """The frame ``lag`` frames back (ring buffer of copies; fewer at the video's start)."""
 
     def __init__(self, lag: int) -> None:
         self._buf: deque[np.ndarray] = deque(maxlen=lag)
         self._lag = lag
 
     def reference(self):
-        return self._buf[0] if len(self._buf) == self._lag else None
+        # while the buffer fills, the oldest frame there is (the video's first frames too)
+        return self._buf[0] if self._buf else None
 
     def update(self, gray):
         if len(self._buf) == self._lag:
@@ -137,6 +144,26 @@ class Blob:
     contrast: float
 
 
+def _plane(A: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Least-squares plane coefficients (normal equations; A is [1, x, y] with x, y small)."""
+    AtA = A.T @ A
+    try:
+        return np.linalg.solve(AtA, A.T @ z)
+    except np.linalg.LinAlgError:
+        return np.array([float(np.median(z)), 0.0, 0.0])
+
+
+def _overlap(a: Blob, b: Blob) -> bool:
+    """Boxes overlap (with a 2 px margin)."""
+    return (a.x - 2 < b.x + b.w and b.x - 2 < a.x + a.w
+            and a.y - 2 < b.y + b.h and b.y - 2 < a.y + a.h)
+
+
+def _same(a: Blob, b: Blob) -> bool:
+    """Two changed regions (e.g. the leading and trailing edge) that found one object."""
+    return abs(a.u_px - b.u_px) < 0.5 and abs(a.v_px - b.v_px) < 0.5 and a.area_px == b.area_px
+
+
 class FrameDetector:
     """Stateful detector for one video stream.
 
@@ -154,34 +181,59 @@ class FrameDetector:
         self.mask = np.ascontiguousarray(mask, np.uint8)
         H, W = self.mask.shape
         self.shape = (H, W)
+        self.s = s = config.diff_scale
+        self._hw = (H // s * s, W // s * s)
+        self.work_shape = (H // s, W // s)
+        if s == 1:
+            self._mask_w = self.mask
+        else:  # a work pixel is allowed only if all the pixels it averages are
+            m = cv2.resize(self.mask[:self._hw[0], :self._hw[1]], self.work_shape[::-1],
+                           interpolation=cv2.INTER_AREA)
+            self._mask_w = np.where(m == 255, 255, 0).astype(np.uint8)
         self.ref = make_reference(config)
-        self._mask_sub = np.ascontiguousarray(self.mask[::4, ::4])
-        self._cell = int(config.join_px)
-        self._grid = np.zeros((-(-H // self._cell), -(-W // self._cell)), np.uint8)
-        self._d = np.empty((H, W), np.uint8)
-        self._b = np.empty((H, W), np.uint8)
+        step = max(1, 4 // s)
+        self._mask_sub = np.ascontiguousarray(self._mask_w[::step, ::step])
+        self._step = step
+        self._cell = max(1, int(config.join_px) // s)
+        h, w = self.work_shape
+        self._grid = np.zeros((-(-h // self._cell), -(-w // self._cell)), np.uint8)
+        self._d = np.empty((h, w), np.uint8)
+        self._b = np.empty((h, w), np.uint8)
+        self._small = np.empty((h, w), np.uint8) if s > 1 else None
         self.sigma = None
         self.threshold = float(config.min_threshold)
         self._since_noise = 0
         self.skipped_frames = 0
         self.frames_processed = 0
+        self._held: list[tuple[Blob, int]] = []
 
     def _update_threshold(self, d: np.ndarray) -> None:
-        sub = np.ascontiguousarray(d[::4, ::4])
+        st = self._step
+        sub = np.ascontiguousarray(d[::st, ::st])
         self.sigma = robust_sigma_u8(sub, self._mask_sub)
         self.threshold = max(self.config.min_threshold, self.config.k_sigma * self.sigma)
 
+    def _work(self, gray: np.ndarray) -> np.ndarray:
+        if self.s == 1:
+            return gray
+        h, w = self._hw
+        cv2.resize(gray[:h, :w], self.work_shape[::-1], dst=self._small,
+                   interpolation=cv2.INTER_AREA)
+        return self._small
+
     def process(self, gray: np.ndarray) -> list[Blob]:
+        """Detect the moving objects of one grey frame (uint8 (H, W)); updates the state."""
         cfg = self.config
         if gray.shape != self.shape:
             raise ValueError(f"frame shape {gray.shape} differs from the mask's {self.shape}")
+        small = self._work(gray)
         ref = self.ref.reference()
         if ref is None:
-            self.ref.update(gray)
+            self.ref.update(small)
             return []
         d = self._d
-        cv2.absdiff(gray, ref, dst=d)
-        cv2.bitwise_and(d, self.mask, dst=d)
+        cv2.absdiff(small, ref, dst=d)
+        cv2.bitwise_and(d, self._mask_w, dst=d)
         if self.sigma is None or self._since_noise >= cfg.noise_update_frames:
             self._update_threshold(d)
             self._since_noise = 0
@@ -191,19 +243,56 @@ class FrameDetector:
         # THRESH_BINARY keeps d > thresh: pass ceil(T) - 1 so that d >= ceil(T) survives
         cv2.threshold(d, np.ceil(T) - 1, 255, cv2.THRESH_BINARY, dst=self._b)
         pts = cv2.findNonZero(self._b)
-        self.ref.update(gray)
-        if pts is None:
-            return []
-        boxes = self._group(pts.reshape(-1, 2))
-        if len(boxes) > cfg.max_blobs_per_frame:
-            self.skipped_frames += 1
-            return []
-        out = []
-        for x0, y0, x1, y1 in boxes:
-            blob = self._measure(gray, d, int(x0), int(y0), int(x1), int(y1), T)
-            if blob is not None:
-                out.append(blob)
-        return out
+        self.ref.update(small)
+        out: list[Blob] = []
+        s = self.s
+        if pts is not None:
+            boxes = self._group(pts.reshape(-1, 2))
+            if len(boxes) > cfg.max_blobs_per_frame:
+                self.skipped_frames += 1
+                self._held = []
+                return []
+            # large changed regions first: the smaller pieces of one object (the swaying
+            # branches of a tree) then fall inside its box and are not measured again
+            order = np.argsort(-(boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]),
+                               kind="stable")
+            for x0, y0, x1, y1 in boxes[order]:
+                if any(o.x <= x0 * s and o.y <= y0 * s and x1 * s <= o.x + o.w
+                       and y1 * s <= o.y + o.h for o in out):
+                    continue
+                blob = self._measure(gray, d, int(x0), int(y0), int(x1), int(y1), T, s)
+                if blob is not None and not any(_same(blob, o) for o in out):
+                    out.append(blob)
+        return self._hold(gray, d, T, out)
+
+    def _hold(self, gray, d, T, found: list[Blob]) -> list[Blob]:
+        """Keep measuring, for up to ``hold_frames`` frames, objects that stopped changing.
+
+        A distant aircraft flying toward the camera moves a few hundredths of a pixel per
+        frame: once the difference image has found it, it is re-measured in the current frame
+        around its last box (the same sky-fit barycentre) until it changes again.
+        """
+        cfg = self.config
+        ages = [0] * len(found)
+        if cfg.hold_frames > 0:
+            s = self.s
+            H, W = self.shape
+            for blob, age in self._held:
+                if age >= cfg.hold_frames or blob.area_px > cfg.hold_max_area_px:
+                    continue
+                if any(_overlap(blob, o) for o in found):
+                    continue
+                wx0, wy0 = blob.x // s, blob.y // s
+                wx1 = min(W // s, -(-(blob.x + blob.w) // s))
+                wy1 = min(H // s, -(-(blob.y + blob.h) // s))
+                b = self._measure(gray, d, wx0, wy0, wx1, wy1, T, s)
+                if (b is not None and abs(b.u_px - blob.u_px) <= 0.5 * blob.w + 2
+                        and abs(b.v_px - blob.v_px) <= 0.5 * blob.h + 2
+                        and not any(_overlap(b, o) for o in found)):
+                    found.append(b)
+                    ages.append(age + 1)
+        self._held = list(zip(found, ages))
+        return found
 
     def _group(self, pts: np.ndarray) -> np.ndarray:
         """Join above-threshold pixels (N, 2) [x, y] into blobs; returns (M, 4) x0, y0, x1, y1.
@@ -233,45 +322,110 @@ class FrameDetector:
         keep = counts >= self.config.min_diff_px
         return np.stack([x0, y0, x1, y1], 1)[keep]
 
-    def _measure(self, gray, d, x0, y0, x1, y1, T) -> Blob | None:
-        """Barycentre of the object in the current frame inside box [x0, x1) x [y0, y1)."""
+    def _measure(self, gray, d, wx0, wy0, wx1, wy1, T, s) -> Blob | None:
+        """Barycentre of the object in the current frame around work box [wx0, wx1) x ...
+
+        The region of interest is the changed box grown by its own size (at least
+        ``MIN_GROW_PX``, at most ``MAX_GROW_PX``), so that an object whose difference image
+        shows only its moving edges (slow or large objects) is measured whole. The local sky
+        is a plane fitted to the ROI's border band; object pixels are the connected pieces of
+        ``|frame - sky| > thr`` that reach into the changed box.
+        """
         cfg = self.config
+        x0, y0, x1, y1 = wx0 * s, wy0 * s, wx1 * s, wy1 * s
         H, W = self.shape
-        pad = 3
-        X0, Y0, X1, Y1 = max(0, x0 - pad), max(0, y0 - pad), min(W, x1 + pad), min(H, y1 + pad)
-        cur = gray[Y0:Y1, X0:X1].astype(np.float32)
-        m = self.mask[Y0:Y1, X0:X1] > 0
-        hh, ww = cur.shape
-        yy, xx = np.mgrid[0:hh, 0:ww]
-        inner = np.zeros((hh, ww), bool)
-        inner[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = True
-        ring = ~inner & m
-        if ring.sum() < 6:
-            ring = m.copy()
-            if ring.sum() < 6:
+        g = int(min(MAX_GROW_PX, max(MIN_GROW_PX, 0.5 * max(x1 - x0, y1 - y0))))
+        for _attempt in range(2):
+            X0, Y0 = max(0, x0 - g), max(0, y0 - g)
+            X1, Y1 = min(W, x1 + g), min(H, y1 + g)
+            res = self._object(gray, X0, Y0, X1, Y1, x0, y0, x1, y1)
+            if res is None:
                 return None
-        # local sky: least-squares plane on the ring
-        A = np.stack([np.ones(ring.sum(), np.float32), xx[ring].astype(np.float32),
-                      yy[ring].astype(np.float32)], 1)
-        coef, *_ = np.linalg.lstsq(A, cur[ring], rcond=None)
-        sky = coef[0] + coef[1] * xx + coef[2] * yy
-        resid = cur - sky
-        rr = resid[ring]
-        sigma = max(0.5, 1.4826 * float(np.median(np.abs(rr - np.median(rr)))))
-        thr = max(cfg.object_k_sigma * sigma, 0.5 * cfg.min_threshold)
-        a = np.abs(resid)
-        obj = (a > thr) & inner & m
+            obj, a, touches = res
+            if not touches or g >= WIDE_GROW_PX:
+                break
+            g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
         area = int(obj.sum())
         if area < max(1, cfg.min_area_px) or area > cfg.max_area_px:
             return None
-        wgt = a[obj]
+        ys, xs = np.nonzero(obj)
+        wgt = a[ys, xs]
         sw = float(wgt.sum())
-        ys, xs = yy[obj], xx[obj]
         u = X0 + float((xs * wgt).sum()) / sw
         v = Y0 + float((ys * wgt).sum()) / sw
         bx0, bx1 = int(xs.min()), int(xs.max())
         by0, by1 = int(ys.min()), int(ys.max())
-        dd = d[y0:y1, x0:x1]
+        dd = d[wy0:wy1, wx0:wx1]
         sel = dd >= np.ceil(T)
         contrast = float(dd[sel].mean()) if sel.any() else float(dd.max())
         return Blob(u, v, X0 + bx0, Y0 + by0, bx1 - bx0 + 1, by1 - by0 + 1, float(area), contrast)
+
+    def _object(self, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
+        cfg = self.config
+        cur = gray[Y0:Y1, X0:X1].astype(np.float32)
+        m = self.mask[Y0:Y1, X0:X1] > 0
+        hh, ww = cur.shape
+        band = np.zeros((hh, ww), bool)
+        b = 2
+        band[:b] = band[-b:] = True
+        band[:, :b] = band[:, -b:] = True
+        ring = band & m
+        if ring.sum() < 6:
+            ring = m & ~self._inner(hh, ww, X0, Y0, x0, y0, x1, y1)
+            if ring.sum() < 6:
+                return None
+        ys, xs = np.nonzero(ring)
+        vals = cur[ys, xs]
+        # local sky: least-squares plane on the ring, once refitted without outliers
+        A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
+        coef = _plane(A, vals)
+        r = vals - A @ coef
+        med = float(np.median(r))
+        sigma = max(0.5, 1.4826 * float(np.median(np.abs(r - med))))
+        ok = np.abs(r - med) <= 3 * sigma
+        if 6 <= ok.sum() < len(r):
+            coef = _plane(A[ok], vals[ok])
+            r = vals[ok] - A[ok] @ coef
+            sigma = max(0.5, 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+        sky = (coef[0] + coef[1] * np.arange(ww, dtype=np.float32)[None, :]
+               + coef[2] * np.arange(hh, dtype=np.float32)[:, None])
+        a = np.abs(cur - sky.astype(np.float32))
+        thr = max(cfg.object_k_sigma * sigma, 0.5 * cfg.min_threshold)
+        # seed: pixels above half the object's peak contrast (in the changed box), so that
+        # cloud texture next to a contrasty aircraft does not join it; then grow the seed by
+        # one pixel into the pixels above the noise threshold (the soft, partly covered edge)
+        allowed = (a > thr) & m
+        bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
+        box_a = np.where(allowed[by0:by1, bx0:bx1], a[by0:by1, bx0:bx1], 0.0)
+        peak = float(box_a.max()) if box_a.size else 0.0
+        if peak <= 1.5 * thr:  # at least one pixel at 1.5x the noise threshold (4.5 sigma)
+            return None
+        seed = ((a > max(thr, 0.5 * peak)) & m).view(np.uint8)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(seed, connectivity=8)
+        inner_labels = np.unique(lab[by0:by1, bx0:bx1])
+        inner_labels = inner_labels[inner_labels > 0]
+        if inner_labels.size == 0:
+            return None
+        lut = np.zeros(n, np.uint8)
+        lut[inner_labels] = 1
+        grown = cv2.dilate(lut[lab], _K3) > 0
+        obj = (grown & allowed).view(np.uint8)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(obj, connectivity=8)
+        keep = np.flatnonzero(st[1:, cv2.CC_STAT_AREA] >= max(2, cfg.min_area_px)) + 1
+        if keep.size == 0:
+            return None
+        lut = np.zeros(n, bool)
+        lut[keep] = True
+        sel = lut[lab]
+        L, T_, Wd, Hd = (st[keep, cv2.CC_STAT_LEFT], st[keep, cv2.CC_STAT_TOP],
+                         st[keep, cv2.CC_STAT_WIDTH], st[keep, cv2.CC_STAT_HEIGHT])
+        touches = bool(((L == 0) & (X0 > 0)).any() or ((T_ == 0) & (Y0 > 0)).any()
+                       or ((L + Wd == ww) & (X1 < self.shape[1])).any()
+                       or ((T_ + Hd == hh) & (Y1 < self.shape[0])).any())
+        return sel, a, touches
+
+    @staticmethod
+    def _inner(hh, ww, X0, Y0, x0, y0, x1, y1):
+        inner = np.zeros((hh, ww), bool)
+        inner[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = True
+        return inner

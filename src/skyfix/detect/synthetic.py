@@ -19,7 +19,8 @@ import pandas as pd
 from skyfix.survey import write_frames_csv
 from skyfix.video import VideoWriter
 
-__all__ = ["SynthObject", "sky_image", "render_frames", "make_synthetic_video", "write_camera_toml"]
+__all__ = ["SynthObject", "sky_image", "render_frames", "make_synthetic_video", "write_camera_toml",
+           "make_synthetic_survey"]
 
 
 @dataclass(frozen=True)
@@ -137,4 +138,43 @@ def write_camera_toml(path: str | Path, *, width_px: int = 320, height_px: int =
         lines.append(f"center_px = [{float(center_px[0])!r}, {float(center_px[1])!r}]")
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def make_synthetic_survey(root: str | Path, *, sites: dict[str, bool] | None = None,
+                          n_videos: int = 2, n_frames: int = 40, size_px: int = 320,
+                          objects: list[SynthObject] | None = None, seed: int = 0,
+                          codec: str = "libx264") -> Path:
+    """A small survey.toml with synthetic videos; returns its path.
+
+    ``sites`` maps site name -> whether camera.toml has ``center_px`` (False: detect must find
+    the lens circle). Every video shows ``objects`` (default: two moving ellipses). Truth of
+    each video is written beside it as ``<stem>.truth.csv``.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    sites = {"A": True, "B": False} if sites is None else sites
+    objs = objects if objects is not None else [
+        SynthObject(60.3, 100.7, 2.37, 0.61, 4.0, 3.0, -50.0),
+        SynthObject(200.1, 250.2, -0.9, -1.3, 2.5, 2.5, 40.0)]
+    c = (size_px - 1) / 2
+    R = 0.47 * size_px
+    lines = ['name = "synthetic"', "[origin]", "lat_deg = 35.45", "lon_deg = 139.45",
+             "alt_m = 60.0", ""]
+    for k, (name, with_center) in enumerate(sites.items()):
+        d = root / name
+        d.mkdir(exist_ok=True)
+        write_camera_toml(d / "camera.toml", width_px=size_px, height_px=size_px,
+                          px_per_deg=R / 95.0, center_px=(c, c) if with_center else None)
+        for j in range(n_videos):
+            truth = make_synthetic_video(d / f"seg-{j:04d}.mp4", n_frames, objs,
+                                         width_px=size_px, height_px=size_px, codec=codec,
+                                         t0_unix_s=1.7e9 + j * n_frames / 30.0,
+                                         seed=seed + 100 * k + j)
+            truth.to_csv(d / f"seg-{j:04d}.truth.csv", index=False)
+        lines += ["[[sites]]", f'name = "{name}"', f"lat_deg = {35.45 + 0.001 * k}",
+                  "lon_deg = 139.45", "alt_m = 60.0", f'camera = "{name}/camera.toml"',
+                  f'videos = ["{name}/seg-*.mp4"]', ""]
+    path = root / "survey.toml"
+    path.write_text("\n".join(lines))
     return path

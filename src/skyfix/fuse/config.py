@@ -31,6 +31,7 @@ class FuseConfig:
     # per-ray noise: measured per track from second differences of the pixel track
     sigma_px_floor: float = 0.1
     sigma_px_default: float = 1.0
+    sigma_size_fraction: float = 0.08
     noise_window: int = 31
     # interpolation of ray tracks onto common epochs
     max_gap_s: float = 0.35
@@ -42,12 +43,17 @@ class FuseConfig:
     assoc_min_fraction: float = 0.7
     assoc_min_overlap_s: float = 1.0
     max_range_m: float = 30000.0
+    # a located object both this low (above the lowest site) and this slow is a ground
+    # object that identify took for an aircraft (trees, masts, parked vehicles): dropped
+    ground_height_m: float = 30.0
+    ground_speed_mps: float = 5.0
     # clock offsets (stamp = reference time + offset_s)
     estimate_clock_offsets: bool = True
     reference_site: str | None = None
     clock_offsets_s: dict = field(default_factory=dict)
     max_clock_offset_s: float = 0.5
     clock_max_sigma_s: float = 0.05
+    clock_prior_sigma_s: float = 0.02
     clock_blocks: int = 10
     clock_max_epochs: int = 4000
     # triangulation and outliers

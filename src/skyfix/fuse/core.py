@@ -74,6 +74,11 @@ class FuseResult:
 def triangulate_robust(origins, rays, sigma, valid, config: FuseConfig
                        ) -> tuple[Triangulation, np.ndarray, np.ndarray, np.ndarray]:
     """Triangulate epochs (E, N) dropping outlier rays; returns (tri, valid, chi2, epoch_ok)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _triangulate_robust(origins, rays, sigma, valid, config)
+
+
+def _triangulate_robust(origins, rays, sigma, valid, config):
     valid = valid.copy()
     rays = np.where(valid[..., None], rays, [0.0, 0.0, 1.0])
     sigma = np.where(valid, sigma, 1.0)
@@ -96,6 +101,98 @@ def triangulate_robust(origins, rays, sigma, valid, config: FuseConfig
     ok = ((tri.flags & int(bad_flags)) == 0) & (valid.sum(-1) >= 2)
     ok &= chi2_dist.sf(total, dof) >= config.outlier_p
     return tri, valid, total, ok
+
+
+def _correlated_cov(o, members, site_names, t, offsets, valid, rays, scale, cfg):
+    """Covariance (E, 3, 3) of the points from the time-correlated part of the ray errors
+    (an extended object's centroid wander): added to the smoothed covariance in full, since
+    the smoother, which assumes white measurement errors, cannot average it away."""
+    E, N = valid.shape
+    sc = np.zeros((E, N))
+    for k, name in enumerate(site_names):
+        tr = members.get(name)
+        if tr is not None:
+            sc[:, k] = np.interp(t + offsets[k], tr.t_s, tr.sigma_corr_rad) * scale
+    if not np.any(sc[valid] > 0):
+        return np.zeros((E, 3, 3))
+    v = valid & (sc > 0)
+    # rays without a correlated part: weight them by a tiny sigma (they pin the point)
+    sig = np.where(v, sc, 1e-3 * np.nanmax(np.where(valid, sc, np.nan)) + 1e-12)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tri = triangulate(o, np.where(valid[..., None], rays, [0.0, 0.0, 1.0]), sig, valid,
+                          min_convergence_deg=0.0)
+    return np.nan_to_num(tri.cov_enu)
+
+
+def _clock_cov(o, members, site_names, t, offsets, sigma_s, status, sig, valid, X, cfg):
+    """Covariance (E, 3, 3) of the points from the clock offsets' uncertainty: dX/d offset_k
+    (by re-triangulating with offset_k + h) times sigma_k^2, summed over the sites; sites
+    whose offset could not be estimated get ``clock_prior_sigma_s`` (their NTP stamps).
+    The error is common to all epochs, so it is added after (not inside) the smoother's
+    white-noise measurement model would average it away: see fuse_tracks."""
+    out = np.zeros((len(t), 3, 3))
+    h = 1e-3
+    for k, st in enumerate(status):
+        if st == "estimated":
+            sk = sigma_s[k]
+        elif st in ("unobservable", "no_data"):
+            sk = cfg.clock_prior_sigma_s   # the site's own stamps, as good as its NTP
+        else:
+            continue
+        if not np.isfinite(sk) or sk <= 0:
+            continue
+        off = offsets.copy()
+        off[k] += h
+        rays, _, v = sample_group(members, site_names, t, off, cfg.max_gap_s)
+        v &= valid
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tri = triangulate(o, np.where(v[..., None], rays, [0.0, 0.0, 1.0]),
+                              np.where(v, sig, 1.0), v, min_convergence_deg=0.0)
+        d = np.nan_to_num((tri.point_enu - X) / h)
+        out += sk ** 2 * d[:, :, None] * d[:, None, :]
+    return out
+
+
+def _drop_ground_objects(members, site_names, o, cfg):
+    """Groups that are a stationary object near the ground (median height above the lowest
+    site below ``ground_height_m`` and median speed below ``ground_speed_mps``)."""
+    keep, dropped = [], []
+    zero = np.zeros(len(site_names))
+    for m in members:
+        t = group_epochs(m, site_names, zero, 0.5, cfg.max_gap_s)
+        if len(t) < 3:
+            keep.append(m)
+            continue
+        rays, sig, valid = sample_group(m, site_names, t, zero, cfg.max_gap_s)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tri = triangulate(o, np.where(valid[..., None], rays, [0.0, 0.0, 1.0]),
+                              np.where(valid, sig, 1.0), valid, min_convergence_deg=0.0)
+        X = tri.point_enu
+        bad = int(TriangulationFlag.BEHIND_CAMERA | TriangulationFlag.BELOW_GROUND)
+        ok = np.isfinite(X).all(-1) & ((tri.flags & bad) == 0)
+        if ok.mean() < 0.5:
+            log.warning("dropping a group of tracks (sites %s) whose rays meet behind a camera "
+                        "or below ground at most epochs", "+".join(sorted(m)))
+            dropped.append(m)
+            continue
+        if ok.sum() < 3:
+            keep.append(m)
+            continue
+        h = np.median(X[ok, 2]) - o[:, 2].min()
+        # net speed between the first and last quarters (robust to the noise of far points)
+        Xo, to = X[ok], t[ok]
+        q = max(1, len(to) // 4)
+        dt = np.median(to[-q:]) - np.median(to[:q])
+        speed = (np.linalg.norm(np.median(Xo[-q:], axis=0) - np.median(Xo[:q], axis=0)) / dt
+                 if dt > 0 else 0.0)
+        log.debug("group %s: median height %.1f m, speed %.1f m/s", "+".join(sorted(m)), h, speed)
+        if h < cfg.ground_height_m and speed < cfg.ground_speed_mps:
+            log.warning("dropping a located object %.1f m high moving at %.1f m/s (sites %s): "
+                        "a ground object, not a flight", h, speed, "+".join(sorted(m)))
+            dropped.append(m)
+        else:
+            keep.append(m)
+    return keep, dropped
 
 
 def _segments(t: np.ndarray, gap_s: float):
@@ -124,6 +221,7 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
             by_site.setdefault(tracks[k].site, []).append(tracks[k])
         members.append({s: merge_tracks(sorted(p, key=lambda r: r.t_start_s))
                         for s, p in by_site.items()})
+    members, dropped = _drop_ground_objects(members, site_names, o, cfg)
     offsets_df = estimate_clock_offsets(members, site_names, o, cfg)
     offsets = offsets_df["offset_s"].to_numpy(float)
 
@@ -155,6 +253,12 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         tk = t[keep]
         X = tri.point_enu[keep]
         C = tri.cov_enu[keep]
+        Ccorr = _correlated_cov(o, m, site_names, tk, offsets, vout[keep], rays[keep],
+                                np.sqrt(F), cfg)
+        Cclk = _clock_cov(o, m, site_names, tk, offsets,
+                                           offsets_df["sigma_s"].to_numpy(float),
+                                           offsets_df["status"].tolist(), sig[keep],
+                                           vout[keep], X, cfg)
         res = tri.residuals_rad[keep]
         nr = tri_valid[keep].sum(-1)
         rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
@@ -166,11 +270,12 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                 sm = rts_smooth(tk[a:b], X[a:b], C[a:b], cfg.process_noise_grid)
                 pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
                 q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
+            P[:, :3, :3] += Cclk + Ccorr
         else:
             P[:] = np.nan
-            P[:, :3, :3] = C
+            P[:, :3, :3] = C + Cclk
         tid = len(fused) + 1
-        fused.append(FusedTrack(tid, m, tk, X, C, nr, rms, tri.convergence_deg[keep], pos, vel,
+        fused.append(FusedTrack(tid, m, tk, X, C + Cclk, nr, rms, tri.convergence_deg[keep], pos, vel,
                                 P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs))
         for s, tr in m.items():
             ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)

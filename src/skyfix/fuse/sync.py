@@ -5,8 +5,8 @@ reference is one site (offset 0 by definition; the first site unless configured)
 ``"mean"`` (offsets sum to zero over the sites that were estimated).
 
 The offsets are those that minimize the angle between every ray and the triangulated point
-of its epoch, over all associated tracks (scipy.optimize.least_squares with a soft-L1 loss,
-after a coarse scan per site). A clock error moves a ray along the aircraft's angular motion;
+of its epoch, over all associated tracks (robust soft-L1 Gauss-Newton after a coarse scan per
+site). A clock error moves a ray along the aircraft's angular motion;
 only the part of that motion out of the plane holding the baseline and the aircraft shows as
 a residual, so an aircraft flying exactly along the line of two sites leaves the offset
 unobservable. The uncertainty reported is the larger of the Gauss-Newton one (scaled by the
@@ -21,7 +21,6 @@ import logging
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import least_squares
 
 from skyfix.fuse.config import FuseConfig
 from skyfix.fuse.tracks import RayTrack
@@ -33,7 +32,7 @@ log = logging.getLogger("skyfix.fuse")
 
 
 def sample_group(members: dict[str, RayTrack], site_names: list[str], t_ref_s: np.ndarray,
-                 offsets_s: np.ndarray, max_gap_s: float):
+                 offsets_s: np.ndarray, max_gap_s: float, method: str = "akima"):
     """Rays (E, N, 3), sigma_rad (E, N), valid (E, N) of a group at reference times (E,).
 
     Site k is sampled at its own clock time ``t_ref_s + offsets_s[k]``; sites not in the
@@ -47,7 +46,7 @@ def sample_group(members: dict[str, RayTrack], site_names: list[str], t_ref_s: n
         tr = members.get(name)
         if tr is None:
             continue
-        rays[:, k], sig[:, k], valid[:, k] = tr.sample(t_ref_s + offsets_s[k], max_gap_s)
+        rays[:, k], sig[:, k], valid[:, k] = tr.sample(t_ref_s + offsets_s[k], max_gap_s, method)
     return rays, sig, valid
 
 
@@ -73,55 +72,98 @@ def ray_residual_vectors(point_enu, origins_enu, rays_enu, sigma_rad, valid) -> 
 
 
 class _Problem:
-    """Stacked epochs of all groups for the offset fit."""
+    """Stacked epochs of all groups for the offset fit.
 
-    def __init__(self, groups, site_names, sites_enu, config, offsets0):
+    Each group's epochs are the raw frame times of one "anchor" site of the group (the
+    reference site when it is in the group), so the anchor's rays are never interpolated;
+    the other sites are interpolated linearly with their interpolated rays' own sigma. Both
+    keep the cost free of a ripple at the frame period (the interpolation phase changes the
+    noise of interpolated rays, which would otherwise dominate the clock signal).
+    """
+
+    def __init__(self, groups, site_names, sites_enu, config, offsets0, ref):
         self.groups = groups
         self.site_names = site_names
         self.o = sites_enu
         self.cfg = config
-        step = 1.0 / 30.0
-        total = 0
+        self.anchor = []
         self.epochs = []
         for m in groups:
-            t = group_epochs(m, site_names, offsets0, step, config.max_gap_s)
-            self.epochs.append(t)
-            total += len(t)
+            name = site_names[ref] if site_names[ref] in m else next(
+                n for n in site_names if n in m)
+            a = site_names.index(name)
+            self.anchor.append(a)
+            self.epochs.append(m[name].t_s.copy())
+        total = sum(len(t) for t in self.epochs)
         if total > config.clock_max_epochs:  # thin evenly, keep the geometry's spread
-            keep = config.clock_max_epochs / total
-            self.epochs = [t[np.round(np.arange(0, len(t), 1 / keep)).astype(int).clip(0, len(t) - 1)]
+            step = total / config.clock_max_epochs
+            self.epochs = [t[np.unique(np.floor(np.arange(0, len(t), step)).astype(int))]
                            for t in self.epochs]
-            self.epochs = [np.unique(t) for t in self.epochs]
         self.t_all = np.concatenate(self.epochs) if self.epochs else np.zeros(0)
         self.set_mask(offsets0)
+
+    def _sample(self, members, a, t, offsets, shift=0.0):
+        # anchor clock -> every site's clock: t - offsets[a] + offsets[k]
+        rays, sig, valid = sample_group(members, self.site_names, t + shift - offsets[a],
+                                        offsets, self.cfg.max_gap_s, method="linear")
+        return rays, sig, valid
 
     def set_mask(self, offsets):
         m = 0.05
         masks = []
-        for members, t in zip(self.groups, self.epochs):
-            _, _, v0 = sample_group(members, self.site_names, t - m, offsets, self.cfg.max_gap_s)
-            _, _, v1 = sample_group(members, self.site_names, t + m, offsets, self.cfg.max_gap_s)
+        for members, a, t in zip(self.groups, self.anchor, self.epochs):
+            _, _, v0 = self._sample(members, a, t, offsets, -m)
+            _, _, v1 = self._sample(members, a, t, offsets, +m)
             v = v0 & v1
+            v[:, a] = True
             v &= (v.sum(-1) >= 2)[:, None]
             masks.append(v)
         self.masks = masks
         self.n_rays_site = sum(v.sum(0) for v in masks) if masks else np.zeros(len(self.site_names))
 
-    def residuals(self, offsets, weights=None):
-        out = []
-        for members, t, mask in zip(self.groups, self.epochs, self.masks):
-            rays, sig, valid = sample_group(members, self.site_names, t, offsets, self.cfg.max_gap_s)
-            valid &= mask
-            rays = np.where(valid[..., None], rays, [0.0, 0.0, 1.0])
-            sig = np.where(valid, sig, 1.0)
+    def jacobian(self, offsets, free: list[int], h: float = 1e-3) -> np.ndarray:
+        """d residuals / d offset_k for k in ``free``, from the smoothed ray rates (the
+        clock signal without the frame-to-frame noise a secant of noisy rays would add)."""
+        cols = []
+        for k in free:
+            parts = []
+            for members, a, t, mask in zip(self.groups, self.anchor, self.epochs, self.masks):
+                rays, sig, valid = self._sample(members, a, t, offsets)
+                valid &= mask
+                name = self.site_names[k]
+                rate = np.zeros_like(rays)
+                if name in members:
+                    tk = t - offsets[a] + offsets[k]
+                    rate[:, k] = members[name].ray_rate(tk, self.cfg.max_gap_s)
+                rp = self._resid_from(rays + h * rate, sig, valid)
+                rm = self._resid_from(rays - h * rate, sig, valid)
+                parts.append(((rp[0] - rm[0]) / (2 * h)).reshape(len(t), -1))
+            cols.append(np.concatenate(parts, axis=0).ravel())
+        return np.stack(cols, axis=-1)
+
+    def _resid_from(self, rays, sig, valid):
+        rays = np.where(valid[..., None], rays, [0.0, 0.0, 1.0])
+        rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        sig = np.where(valid, sig, 1.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
             tri = triangulate(self.o, rays, sig, valid, min_convergence_deg=0.0)
             X = np.where(np.isfinite(tri.point_enu), tri.point_enu, 0.0)
-            r = ray_residual_vectors(X, self.o, rays, sig, valid & (tri.n_rays >= 2)[:, None])
+            used = valid & (tri.n_rays >= 2)[:, None]
+            r = ray_residual_vectors(X, self.o, rays, sig, used)
+        return r, int(np.maximum(2 * used.sum(-1) - 3, 0).sum())
+
+    def residuals(self, offsets, weights=None, counts=False):
+        out = []
+        n_valid = 0
+        for members, a, t, mask in zip(self.groups, self.anchor, self.epochs, self.masks):
+            rays, sig, valid = self._sample(members, a, t, offsets)
+            r, n = self._resid_from(rays, sig, valid & mask)
+            n_valid += n
             out.append(r.reshape(len(t), -1))
         r = np.concatenate(out, axis=0) if out else np.zeros((0, 3 * len(self.site_names)))
         if weights is not None:
             r = r * weights[:, None]
-        return r.ravel()
+        return (r.ravel(), n_valid) if counts else r.ravel()
 
     def dof(self) -> int:
         return int(sum(np.maximum(2 * v.sum(-1) - 3, 0).sum() for v in self.masks))
@@ -157,7 +199,7 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
     ref = site_names.index(ref_name)
     if status[ref] != "fixed":
         status[ref], sigma[ref] = "reference", 0.0
-    prob = _Problem(groups, site_names, sites_enu, config, offsets) if groups else None
+    prob = _Problem(groups, site_names, sites_enu, config, offsets, ref) if groups else None
     n_rays = (prob.n_rays_site.astype(int) if prob is not None else np.zeros(N, int))
     free = [k for k in range(N) if status[k] == "no_data" and site_names[k] in seen
             and n_rays[k] > 0]
@@ -168,9 +210,7 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
         prob.set_mask(full)
         x = _fit(prob, full, free, config, scan=False)
         full[free] = x
-        sig_gn = _gn_sigma(prob, full, free)
-        sig_jk = _jackknife_sigma(prob, full, free, config)
-        s = np.fmax(sig_gn, sig_jk)
+        s = _sigmas(prob, full, free, config)
         for i, k in enumerate(free):
             sigma[k] = s[i]
             if np.isfinite(s[i]) and s[i] <= config.clock_max_sigma_s:
@@ -207,36 +247,72 @@ def _fit(prob: _Problem, base: np.ndarray, free: list[int], config: FuseConfig,
             for g in grid:
                 xi = x.copy()
                 xi[i] = g
-                r = prob.residuals(full(xi), weights)
-                costs.append(np.sum(2 * (np.sqrt(1 + (r / 3) ** 2) - 1)))
+                r, n = prob.residuals(full(xi), weights, counts=True)
+                # per degree of freedom: shifts that push rays off the tracks' ends must
+                # not look better for having fewer residuals
+                costs.append(np.sum(2 * (np.sqrt(1 + (r / 3) ** 2) - 1)) / max(n, 1))
             x[i] = grid[int(np.argmin(costs))]
-    x = np.clip(x, -lim * 0.999, lim * 0.999)
-    res = least_squares(lambda z: prob.residuals(full(z), weights), x, bounds=(-lim, lim),
-                        loss="soft_l1", f_scale=3.0, x_scale=0.01, diff_step=1e-4,
-                        method="trf")
-    return res.x
+        prob.set_mask(full(x))
+    return _gauss_newton(lambda z: prob.residuals(full(z), weights),
+                         lambda z: _weighted(prob.jacobian(full(z), free), weights), x, lim)
 
 
-def _gn_sigma(prob: _Problem, offsets: np.ndarray, free: list[int]) -> np.ndarray:
-    h = 1e-4
-    r0 = prob.residuals(offsets)
-    J = np.empty((len(r0), len(free)))
-    for i, k in enumerate(free):
-        o1, o2 = offsets.copy(), offsets.copy()
-        o1[k] += h
-        o2[k] -= h
-        J[:, i] = (prob.residuals(o1) - prob.residuals(o2)) / (2 * h)
-    clipped = np.clip(r0, -3 * 3.0, 3 * 3.0)  # limit outliers in the variance estimate
-    s2 = max(1.0, float(np.sum(clipped ** 2)) / max(prob.dof() - len(free), 1))
+def _weighted(J, weights):
+    if weights is None:
+        return J
+    return J * np.repeat(weights, J.shape[0] // len(weights))[:, None]
+
+
+def _gauss_newton(fun, jac, x0: np.ndarray, lim: float, f_scale: float = 3.0,
+                  iterations: int = 12) -> np.ndarray:
+    """Robust (soft-L1 IRLS) Gauss-Newton for a few parameters with step halving and bounds
+    +-lim. ``jac`` gives the Jacobian of the clock signal (see _Problem.jacobian)."""
+
+    def cost(r):
+        return float(np.sum(2 * (np.sqrt(1 + (r / f_scale) ** 2) - 1)))
+
+    x = np.clip(np.asarray(x0, float), -lim, lim)
+    r = fun(x)
+    c = cost(r)
+    for _ in range(iterations):
+        J = jac(x)
+        w = 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        try:
+            step = -np.linalg.solve(A, g)
+        except np.linalg.LinAlgError:
+            break
+        for _half in range(8):
+            xn = np.clip(x + step, -lim, lim)
+            rn = fun(xn)
+            cn = cost(rn)
+            if cn <= c:
+                break
+            step = step / 2
+        else:
+            break
+        converged = np.all(np.abs(xn - x) < 2e-5)
+        x, r, c = xn, rn, cn
+        if converged:
+            break
+    return x
+
+
+def _sigmas(prob: _Problem, offsets: np.ndarray, free: list[int], config: FuseConfig,
+            f_scale: float = 3.0) -> np.ndarray:
+    """max(Gauss-Newton sigma scaled by the residual variance, linearized block jackknife)."""
+    fun = lambda z: prob.residuals(_put(offsets, free, z))  # noqa: E731
+    x = offsets[free]
+    r = fun(x)
+    J = prob.jacobian(offsets, free)
+    w = 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
+    A = J.T @ (J * w[:, None])
+    s2 = max(1.0, float(np.sum(w * r ** 2)) / max(prob.dof() - len(free), 1))
     try:
-        cov = np.linalg.inv(J.T @ J) * s2
-        return np.sqrt(np.clip(np.diag(cov), 0, None))
+        sig_gn = np.sqrt(np.clip(np.diag(np.linalg.inv(A)) * s2, 0, None))
     except np.linalg.LinAlgError:
         return np.full(len(free), np.inf)
-
-
-def _jackknife_sigma(prob: _Problem, offsets: np.ndarray, free: list[int],
-                     config: FuseConfig) -> np.ndarray:
     E = len(prob.t_all)
     K = min(config.clock_blocks, E // 20)
     if K < 3:
@@ -244,9 +320,21 @@ def _jackknife_sigma(prob: _Problem, offsets: np.ndarray, free: list[int],
     order = np.argsort(prob.t_all, kind="stable")
     block = np.empty(E, int)
     block[order] = np.arange(E) * K // E
+    rows = np.repeat(block, len(r) // E)
     est = []
     for b in range(K):
-        w = (block != b).astype(float)
-        est.append(_fit(prob, offsets, free, config, scan=False, weights=w))
+        keep = (rows != b).astype(float) * w
+        Ab = J.T @ (J * keep[:, None])
+        try:
+            est.append(x - np.linalg.solve(Ab, J.T @ (keep * r)))
+        except np.linalg.LinAlgError:
+            return np.full(len(free), np.inf)
     est = np.array(est)
-    return np.sqrt((K - 1) / K * np.sum((est - est.mean(0)) ** 2, axis=0))
+    sig_jk = np.sqrt((K - 1) / K * np.sum((est - est.mean(0)) ** 2, axis=0))
+    return np.fmax(sig_gn, sig_jk)
+
+
+def _put(base: np.ndarray, free: list[int], x: np.ndarray) -> np.ndarray:
+    o = base.copy()
+    o[free] = x
+    return o

@@ -44,12 +44,10 @@ class Aircraft:
         if self.turn_deg_s == 0.0:
             return p0 + tau[..., None] * v
         w = np.radians(self.turn_deg_s)
-        c, s = np.cos(w * tau), np.sin(w * tau)
         # integrate a horizontal velocity rotating clockwise at w
         ve, vn = v[0], v[1]
         de = (ve * np.sin(w * tau) - vn * (np.cos(w * tau) - 1)) / w
         dn = (vn * np.sin(w * tau) + ve * (np.cos(w * tau) - 1)) / w
-        del c, s
         return p0 + np.stack([de, dn, v[2] * tau], axis=-1)
 
 
@@ -68,6 +66,8 @@ class SceneSpec:
     gap_s: dict = field(default_factory=dict)       # (site, aircraft index) -> (t0, t1) rel
     false_tracks_per_site: int = 1
     outlier_fraction: float = 0.0                   # rays replaced by a gross error
+    centroid_wander_fraction: float = 0.0           # extended object: the visual centroid
+    #   wanders over the body by this fraction of the blob size, slowly, differently per site
     max_range_m: float = 3000.0
     headings_deg: dict[str, float] = field(default_factory=dict)
 
@@ -133,12 +133,17 @@ def make_scene(spec: SceneSpec, seed: int = 0):
             u, v = cam.enu_to_pixel(d[idx])
             u = u + rng.normal(0, spec.sigma_px, len(idx))
             v = v + rng.normal(0, spec.sigma_px, len(idx))
+            size_px = np.maximum(size / rng_m[idx] * 275.0, 1.0)
+            if spec.centroid_wander_fraction and kind == "aircraft":
+                phi = rng.uniform(0, 2 * np.pi) + rng.uniform(0.1, 0.4) * tt[idx]
+                amp = spec.centroid_wander_fraction * np.sqrt(0.3) * size_px
+                u = u + amp * np.cos(phi)
+                v = v + amp * np.sin(phi)
             if spec.outlier_fraction and kind == "aircraft":
                 bad = rng.random(len(idx)) < spec.outlier_fraction
                 u[bad] += rng.choice([-1, 1], bad.sum()) * rng.uniform(8, 20, bad.sum())
             ray = cam.pixel_to_ray_enu(u, v)
             az, el = unit_enu_to_az_el(ray)
-            size_px = np.maximum(size / rng_m[idx] * 275.0, 1.0)
             area = np.maximum(size_px ** 2 * 0.3, 2.0)
             rows.append(pd.DataFrame({
                 "site": name, "video": "synthetic.mp4", "frame_index": idx.astype(np.int64),

@@ -5,7 +5,8 @@ error. It interpolates onto arbitrary times with a C1 (Akima) interpolant of the
 Cartesian components, renormalized: no azimuth wrap, no pole at the zenith. Dropped frames
 are bridged; gaps longer than ``max_gap_s`` give invalid samples.
 
-Per-ray noise is measured from the track itself: the robust scatter of each pixel sample
+Per-ray noise is measured from the track itself (plus ``sigma_size_fraction`` of the blob's
+linear size, for extended objects whose visual centroid wanders over the body): the robust scatter of each pixel sample
 about the line through its two neighbours (second differences; the aircraft's own motion
 curves a 30 fps track by hundredths of a pixel), in a sliding window, so a ray's sigma
 follows the detection quality along the track (small far blobs, clouds, large near blobs).
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy.interpolate import Akima1DInterpolator
+from scipy.interpolate import Akima1DInterpolator, make_smoothing_spline
 
 from skyfix.camera import Camera
 from skyfix.errors import DataError
@@ -36,7 +37,9 @@ class RayTrack:
     track_id : the identify stage's track id at that site (a list for merged fragments)
     t_s : (n,) site-clock stamps, strictly increasing, UTC POSIX seconds
     rays_enu : (n, 3) unit ENU rays
-    sigma_rad : (n,) 1-sigma angular error of each ray
+    sigma_rad : (n,) 1-sigma angular error of each ray (all of it)
+    sigma_corr_rad : (n,) the part of sigma_rad that is correlated in time (an extended
+        object's centroid wander), which smoothing does not average away
     """
 
     site: str
@@ -44,6 +47,7 @@ class RayTrack:
     t_s: np.ndarray
     rays_enu: np.ndarray
     sigma_rad: np.ndarray
+    sigma_corr_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         order = np.argsort(self.t_s, kind="stable")
@@ -54,6 +58,9 @@ class RayTrack:
         self.rays_enu = r / np.linalg.norm(r, axis=-1, keepdims=True)
         self.sigma_rad = np.broadcast_to(np.asarray(self.sigma_rad, float),
                                          (len(order),))[order][keep].copy()
+        sc = 0.0 if self.sigma_corr_rad is None else self.sigma_corr_rad
+        self.sigma_corr_rad = np.broadcast_to(np.asarray(sc, float),
+                                              (len(order),))[order][keep].copy()
         self._segments = None
         self._seg_gap = None
 
@@ -85,15 +92,32 @@ class RayTrack:
         self._segments, self._seg_gap = segs, max_gap_s
         return segs
 
-    def sample(self, t_query_s, max_gap_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def sample(self, t_query_s, max_gap_s: float, method: str = "akima"
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rays (m, 3), sigma_rad (m,) and valid (m,) at site-clock times ``t_query_s`` (m,).
 
         Invalid (NaN rays) outside the track and inside gaps longer than ``max_gap_s``.
+        ``method="akima"``: C1 interpolant, sigma of the nearest raw samples (see
+        skyfix.fuse.core on why). ``method="linear"``: normalized linear interpolation
+        between the two neighbouring frames with the interpolated ray's own sigma,
+        ``sigma sqrt((1 - a)^2 + a^2)``, so that a chi-square of interpolated rays has the
+        same expectation whatever the interpolation phase ``a`` (the clock fit needs that).
         """
         tq = np.asarray(t_query_s, float)
+        t = self.t_s
+        if method == "linear":
+            i1 = np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1)
+            i0 = i1 - 1
+            dt = t[i1] - t[i0]
+            a = (tq - t[i0]) / dt
+            valid = (a >= 0) & (a <= 1) & (dt <= max_gap_s)
+            a = np.clip(a, 0, 1)
+            rays = (1 - a)[:, None] * self.rays_enu[i0] + a[:, None] * self.rays_enu[i1]
+            rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+            sig = np.sqrt(((1 - a) * self.sigma_rad[i0]) ** 2 + (a * self.sigma_rad[i1]) ** 2)
+            return (np.where(valid[:, None], rays, np.nan), np.where(valid, sig, np.nan), valid)
         rays = np.full(tq.shape + (3,), np.nan)
         valid = np.zeros(tq.shape, bool)
-        t = self.t_s
         for a, b, f in self._build(max_gap_s):
             m = (tq >= t[a]) & (tq <= t[b - 1])
             if not m.any():
@@ -108,6 +132,33 @@ class RayTrack:
         rays = rays / np.where(valid[..., None], n, 1.0)
         sigma = np.interp(tq, t, self.sigma_rad)
         return rays, np.where(valid, sigma, np.nan), valid
+
+    def ray_rate(self, t_query_s, max_gap_s: float, bandwidth_s: float = 0.3) -> np.ndarray:
+        """Smoothed time derivative of the unit ray (m, 3), 1/s (0 where unknown).
+
+        From a cubic smoothing spline of each component (``lam = density * bandwidth^4``),
+        so that it carries the motion, not the frame-to-frame noise.
+        """
+        if getattr(self, "_rate", None) is None:
+            t = self.t_s
+            cuts = np.flatnonzero(np.diff(t) > max_gap_s) + 1
+            segs = []
+            for a, b in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(t)]])):
+                if b - a < 8:
+                    continue
+                ts = t[a:b] - t[a]
+                lam = (b - a) / max(ts[-1], 1e-9) * bandwidth_s ** 4
+                fs = [make_smoothing_spline(ts, self.rays_enu[a:b, c], lam=lam).derivative()
+                      for c in range(3)]
+                segs.append((t[a], t[b - 1], fs))
+            self._rate = segs
+        tq = np.asarray(t_query_s, float)
+        out = np.zeros(tq.shape + (3,))
+        for t0, t1, fs in self._rate:
+            m = (tq >= t0) & (tq <= t1)
+            if m.any():
+                out[m] = np.stack([f(tq[m] - t0) for f in fs], axis=-1)
+        return out
 
     def angular_rate_rad_s(self, t_query_s, max_gap_s: float) -> np.ndarray:
         """|d ray / dt| (rad/s) at ``t_query_s`` by central differences (NaN where invalid)."""
@@ -189,12 +240,25 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
             raise DataError(file, f"track {tid} has non-finite rays or times")
         spx = pixel_noise_px(t, u, v, config.noise_window, config.sigma_px_floor,
                              config.sigma_px_default)
-        if camera is not None:
-            sig = camera.angular_sigma_rad(u, v, 1.0) * spx
-        else:
-            sig = spx / 275.0
-        out.append(RayTrack(site, int(tid), t, rays, sig))
+        size = _blob_size_px(g)
+        corr_px = np.zeros_like(spx)
+        if size is not None and config.sigma_size_fraction > 0:
+            # an extended object's visual centroid is not a fixed point of its body: it
+            # moves over the body as the aspect changes and differs between sites
+            corr_px = config.sigma_size_fraction * size
+        px_rad = camera.angular_sigma_rad(u, v, 1.0) if camera is not None else 1 / 275.0
+        out.append(RayTrack(site, int(tid), t, rays, px_rad * np.hypot(spx, corr_px),
+                            px_rad * corr_px))
     return out
+
+
+def _blob_size_px(g: pd.DataFrame) -> np.ndarray | None:
+    """Linear size of each detection's blob, px (sqrt of its area or of its bbox)."""
+    if "area_px" in g.columns:
+        return np.sqrt(np.clip(g["area_px"].to_numpy(float), 0, None))
+    if {"bbox_w_px", "bbox_h_px"} <= set(g.columns):
+        return np.sqrt(g["bbox_w_px"].to_numpy(float) * g["bbox_h_px"].to_numpy(float))
+    return None
 
 
 def merge_tracks(parts: list[RayTrack]) -> RayTrack:
@@ -205,4 +269,5 @@ def merge_tracks(parts: list[RayTrack]) -> RayTrack:
                                          else p.track_id for p in parts),
                     np.concatenate([p.t_s for p in parts]),
                     np.concatenate([p.rays_enu for p in parts]),
-                    np.concatenate([p.sigma_rad for p in parts]))
+                    np.concatenate([p.sigma_rad for p in parts]),
+                    np.concatenate([p.sigma_corr_rad for p in parts]))

@@ -1,0 +1,254 @@
+"""Detection benchmarks (issue 4): speed, memory, accuracy. Prints figures for BENCHMARKS.md.
+
+    python bench/bench_detect.py speed  [--video V.mp4] [--frames N]
+    python bench/bench_detect.py memory [--seconds S]
+    python bench/bench_detect.py accuracy --sim DIR [--out OUT] [--mode diff]
+
+speed: one process pinned to one core, decoder and OpenCV single-threaded; frames/s (from
+the process's CPU time, the machine being shared; wall time printed beside) for
+decode only, decode + detect (the full per-video path: detection, crops, angles, Arrow rows)
+for each mode, and decode + OpenCV MOG2 for reference. Without --video a 960x960 H.264
+synthetic sky video is written (x264 "medium" preset, CABAC like a camera's encoder).
+memory: peak RSS sampled while detecting a long synthetic video, every 300 frames (flat =
+constant memory). accuracy: ``skyfix detect`` + ``skyfix evaluate detect`` on a simulator
+survey (run ``skyfix simulate atsugi -o DIR`` first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _pin_one_core() -> str:
+    try:
+        cpu = sorted(os.sched_getaffinity(0))[0]
+        os.sched_setaffinity(0, {cpu})
+        return f"pinned to CPU {cpu}"
+    except (AttributeError, OSError):
+        return "not pinned"
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def make_video(path: Path, n_frames: int, size: int = 960, preset: str = "medium",
+               seed: int = 0) -> None:
+    """A 960x960 sky video quickly: 8 precomputed noise fields cycled, two moving objects."""
+    from skyfix.detect.synthetic import SynthObject, _draw, sky_image
+    from skyfix.survey import write_frames_csv
+    from skyfix.video import VideoWriter
+
+    c = (size - 1) / 2
+    base = sky_image(size, size, c, c, 0.47 * size)
+    rng = np.random.default_rng(seed)
+    noise = [rng.normal(0, 1.8, base.shape).astype(np.float32) for _ in range(8)]
+    objs = [SynthObject(150.0, 300.0, 1.7, 0.3, 9.0, 4.0, -45.0),
+            SynthObject(700.0, 700.0, -0.4, -0.9, 3.0, 3.0, -30.0)]
+    with VideoWriter(path, size, size, bitrate_bps=3_000_000, preset=preset) as w:
+        for i in range(n_frames):
+            img = base + noise[i % 8]
+            for o in objs:
+                u, v = o.center(i % 300)
+                _draw(img, o, u, v)
+            w.write(np.clip(img, 0, 255).astype(np.uint8))
+    write_frames_csv(path.with_suffix(".frames.csv"), 1.7e9 + np.arange(n_frames) / 30.0)
+
+
+def _camera_for(video: Path):
+    from skyfix.camera import Camera, Equidistant, load_camera_toml
+    from skyfix.video import VideoReader
+
+    cam_toml = video.parent / "camera.toml"
+    if cam_toml.is_file():
+        try:
+            return load_camera_toml(cam_toml)
+        except Exception:  # noqa: BLE001 - fall back to a generic camera
+            pass
+    with VideoReader(video) as r:
+        W, H = r.width_px, r.height_px
+    return Camera(Equidistant(0.47 * W / 95.0, (W - 1) / 2, (H - 1) / 2), W, H)
+
+
+def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "background"),
+                reps: int = 3, mog2_ref: bool = True, config: Path | None = None) -> None:
+    import cv2
+
+    from skyfix.detect import DetectConfig
+    from skyfix.detect.video_detect import iter_video_detections
+    from skyfix.survey import VideoSegment, frames_csv_for
+    from skyfix.video import VideoReader
+
+    cv2.setNumThreads(1)
+    pin = _pin_one_core()
+    tmp = None
+    if video is None:
+        tmp = tempfile.TemporaryDirectory()
+        video = Path(tmp.name) / "sky960.mp4"
+        make_video(video, n_frames)
+    seg = VideoSegment(video, frames_csv_for(video))
+    cam = _camera_for(video)
+    print(f"video {video} ({cam.width_px}x{cam.height_px}); {pin}; cv2 threads 1, "
+          f"decoder threads 1")
+
+    def decode_only():
+        n = 0
+        with VideoReader(video, threads=1) as r:
+            for _f in r:
+                n += 1
+        return n
+
+    def best_of(fn, reps=reps):
+        # CPU time of this (single-threaded) process: the machine is shared, so wall time
+        # measures the other users' load; CPU time is what one core spends on this work
+        best, wall, n = 1e9, 1e9, 0
+        for _ in range(reps):
+            t, w = time.process_time(), time.perf_counter()
+            n = fn()
+            best = min(best, time.process_time() - t)
+            wall = min(wall, time.perf_counter() - w)
+        best_of.wall = wall
+        return n, best
+
+    n, td = best_of(decode_only)
+    print(f"decode only        : {n / td:7.1f} frames/s  ({1e3 * td / n:.2f} ms/frame CPU; "
+          f"wall {n / best_of.wall:.1f} frames/s)")
+    from dataclasses import replace
+
+    base_cfg = DetectConfig.from_toml(config) if config else DetectConfig()
+    for mode in modes:
+        cfg = replace(base_cfg, mode=mode)
+
+        def full():
+            rows = 0
+            for t in iter_video_detections(seg, cam, "A", cfg):
+                rows += t.num_rows
+            full.rows = rows
+            return n
+
+        _, tt = best_of(full)
+        print(f"decode + {mode:10s}: {n / tt:7.1f} frames/s  (+{100 * (tt - td) / td:5.1f}% "
+              f"over decode; {full.rows / n:.2f} detections/frame; wall "
+              f"{n / best_of.wall:.1f} frames/s)")
+
+    def mog2():
+        m = cv2.createBackgroundSubtractorMOG2()
+        k = 0
+        with VideoReader(video, threads=1) as r:
+            for f in r:
+                m.apply(f.gray)
+                k += 1
+        return k
+
+    if not mog2_ref:
+        return
+    _, tm = best_of(mog2, reps=1)
+    print(f"decode + MOG2 (ref): {n / tm:7.1f} frames/s  (+{100 * (tm - td) / td:5.1f}% over "
+          "decode; background subtraction alone, no blobs)")
+    if tmp:
+        tmp.cleanup()
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_memory(seconds: float) -> None:
+    import resource
+
+    from skyfix.detect import DetectConfig
+    from skyfix.detect.video_detect import iter_video_detections
+    from skyfix.survey import VideoSegment, frames_csv_for
+
+    with tempfile.TemporaryDirectory() as d:
+        video = Path(d) / "long.mp4"
+        n = int(seconds * 30)
+        make_video(video, n, preset="ultrafast")
+        seg = VideoSegment(video, frames_csv_for(video))
+        cam = _camera_for(video)
+        samples = []
+        cfg = DetectConfig(chunk_frames=300)
+        base = _rss_mb()
+        frames = [0]
+
+        def progress(k):
+            frames[0] += k
+            samples.append((frames[0], _rss_mb()))
+
+        rows = 0
+        for t in iter_video_detections(seg, cam, "A", cfg, progress=progress):
+            rows += t.num_rows  # the table is dropped, as the Parquet writer does
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"{n} frames ({seconds:g} s at 30 fps) 960x960, {rows} detections; RSS before "
+              f"{base:.0f} MB, peak {peak:.0f} MB (includes writing the video)")
+        print("frames  RSS_MB")
+        for k, r in samples:
+            print(f"{k:6d}  {r:6.1f}")
+        first, last = samples[0][1], samples[-1][1]
+        print(f"growth from first sample to last: {last - first:+.1f} MB")
+
+
+def bench_accuracy(sim: Path, out: Path, mode: str) -> None:
+    from skyfix.detect import DetectConfig, detect_survey
+    from skyfix.detect.evaluate import evaluate_detections
+
+    t = time.perf_counter()
+    detect_survey(sim / "survey.toml", out, config=DetectConfig(mode=mode), progress=False)
+    print(f"detect ({mode}) {time.perf_counter() - t:.1f} s")
+    ev = evaluate_detections(out, sim / "truth")
+    print(ev.format())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="what", required=True)
+    s = sub.add_parser("speed")
+    s.add_argument("--video", type=Path)
+    s.add_argument("--frames", type=int, default=300)
+    s.add_argument("--modes", default="diff,lag,background")
+    s.add_argument("--reps", type=int, default=3)
+    s.add_argument("--no-mog2", action="store_true")
+    s.add_argument("--config", type=Path, help="detect.toml (e.g. with the site's tree masks)")
+    m = sub.add_parser("memory")
+    m.add_argument("--seconds", type=float, default=60.0)
+    a = sub.add_parser("accuracy")
+    a.add_argument("--sim", type=Path, required=True)
+    a.add_argument("--out", type=Path)
+    a.add_argument("--mode", default="diff")
+    args = ap.parse_args()
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {cpu_model()}; "
+          f"{os.cpu_count()} CPUs; python {sys.version.split()[0]}")
+    if args.what == "speed":
+        bench_speed(args.video, args.frames, tuple(args.modes.split(",")), args.reps,
+                    not args.no_mog2, args.config)
+    elif args.what == "memory":
+        bench_memory(args.seconds)
+    else:
+        out = args.out or Path(tempfile.mkdtemp()) / "out"
+        bench_accuracy(args.sim, out, args.mode)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""Detection quality against simulator truth: recall, precision, centroid error.
+
+Matching, per site and frame: every (detection, visible truth object) pair closer than
+``max(match_min_px, match_size_factor * size_px)`` is a candidate; pairs are taken nearest
+first, one-to-one. Then
+
+- recall (aircraft): matched visible aircraft labels / visible aircraft labels;
+- precision (aircraft): detections matched to an aircraft / (those + false detections); false
+  = matched to no truth object and not inside any truth object's box, or a second (partial)
+  detection inside an aircraft's box. Detections of birds, insects, cars and trees (matched,
+  or inside their drawn box) are real moving objects (the identify stage's job), so they
+  count neither way;
+- centroid error: distance from the detection's barycentre to the truth barycentre
+  (``centroid_u_px, centroid_v_px`` when the labels have them, else ``u_px, v_px``); the RMS
+  is over aircraft spanning >= ``min_size_px``.
+
+Recall and centroid error are binned by slant range and by the truth contrast (the paper's
+"detection limit", its issue 3).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from skyfix.errors import DataError
+
+__all__ = ["DetectionEvaluation", "evaluate_detections", "match_detections",
+           "DEFAULT_RANGE_BINS_M", "DEFAULT_CONTRAST_BINS"]
+
+DEFAULT_RANGE_BINS_M = (0.0, 250.0, 500.0, 1000.0, 2000.0, 5000.0, math.inf)
+DEFAULT_CONTRAST_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, math.inf)  # grey levels
+
+
+@dataclass
+class DetectionEvaluation:
+    """Results of :func:`evaluate_detections`.
+
+    overall : dict (recall, precision, centroid_rms_px, counts)
+    by_range, by_contrast : DataFrames with one row per bin
+    matches : the aircraft labels with matched detection columns (``det_id``, ``err_px``)
+    """
+
+    overall: dict
+    by_range: pd.DataFrame
+    by_contrast: pd.DataFrame
+    matches: pd.DataFrame
+
+    def format(self) -> str:
+        o = self.overall
+        lines = [f"aircraft labels {o['n_truth']}, matched {o['n_matched']}, "
+                 f"recall {_pct(o['recall'])}, precision {_pct(o['precision'])} "
+                 f"({o['n_false']} false detections of which {o['n_parts']} second parts of an "
+                 f"aircraft; {o['n_other']} of other moving objects)",
+                 f"centroid error (aircraft >= {o['min_size_px']:g} px): RMS "
+                 f"{_f(o['centroid_rms_px'])} px, median {_f(o['centroid_median_px'])} px "
+                 f"over {o['n_centroid']}", ""]
+        for title, df in (("slant range (m)", self.by_range),
+                          ("contrast (grey)", self.by_contrast)):
+            lines.append(f"{title:>18} {'labels':>7} {'recall':>7} {'rms_px':>7} "
+                         f"{'rms>=5px':>8} {'median':>7}")
+            for _, r in df.iterrows():
+                lines.append(f"{r['bin']:>18} {int(r['n_truth']):>7} {_pct(r['recall']):>7} "
+                             f"{_f(r['rms_px']):>7} {_f(r['rms_large_px']):>8} "
+                             f"{_f(r['median_px']):>7}")
+            lines.append("")
+        return "\n".join(lines)
+
+
+def _pct(x) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{100 * x:.1f}%"
+
+
+def _f(x) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.3f}"
+
+
+def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *, match_min_px: float = 3.0,
+                     match_size_factor: float = 0.75) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """One-to-one nearest-first matching of detections and visible labels of one site.
+
+    Returns (labels with ``det_id``, ``err_px``, ``du_px``, ``dv_px`` (NaN/-1 unmatched),
+    detections with ``truth_class`` ("" when unmatched)).
+    """
+    lab = labels[labels["visible"].astype(bool)].reset_index(drop=True).copy()
+    lab["_li"] = np.arange(len(lab))
+    tu = "centroid_u_px" if "centroid_u_px" in lab else "u_px"
+    tv = "centroid_v_px" if "centroid_v_px" in lab else "v_px"
+    keys = ["frame_index"]
+    if "video" in lab and "video" in dets and lab["video"].notna().all():
+        keys = ["video", "frame_index"]
+    d = dets[keys + ["det_id", "u_px", "v_px"]].rename(columns={"u_px": "du", "v_px": "dv"})
+    pairs = d.merge(lab[keys + ["_li", tu, tv, "size_px"]], on=keys)
+    pairs["dist"] = np.hypot(pairs["du"] - pairs[tu], pairs["dv"] - pairs[tv])
+    lim = np.maximum(match_min_px, match_size_factor * pairs["size_px"].to_numpy(float))
+    pairs = pairs[pairs["dist"].to_numpy() <= lim].sort_values("dist", kind="stable")
+    taken_d, taken_l, rows = set(), set(), []
+    for det_id, li, dist, du, dv, u, v in zip(pairs["det_id"], pairs["_li"], pairs["dist"],
+                                              pairs["du"], pairs["dv"], pairs[tu], pairs[tv]):
+        if det_id in taken_d or li in taken_l:
+            continue
+        taken_d.add(det_id)
+        taken_l.add(li)
+        rows.append((li, det_id, dist, du - u, dv - v))
+    m = pd.DataFrame(rows, columns=["_li", "det_id", "err_px", "du_px", "dv_px"])
+    out = lab.merge(m, on="_li", how="left").drop(columns="_li")
+    out["det_id"] = out["det_id"].fillna(-1).astype(np.int64)
+    cls = dict(zip(out.loc[out["det_id"] >= 0, "det_id"], out.loc[out["det_id"] >= 0, "class"]))
+    dets = dets.copy()
+    dets["truth_class"] = [cls.get(k, "") for k in dets["det_id"]]
+    # unmatched detections inside the drawn box of a distractor (a swaying tree, a walking
+    # person: large objects whose moving part is not their reference point) are "other"
+    # objects; inside an aircraft's box they are "aircraft-part" (a second, partial
+    # detection of one aircraft: counted as false in the precision)
+    free = dets[dets["truth_class"] == ""]
+    if len(free) and {"bbox_x_px", "bbox_w_px"} <= set(lab.columns):
+        b = free[keys + ["det_id", "u_px", "v_px"]].merge(
+            lab[keys + ["class", "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]], on=keys)
+        inside = ((b.u_px >= b.bbox_x_px - 2) & (b.u_px <= b.bbox_x_px + b.bbox_w_px + 2)
+                  & (b.v_px >= b.bbox_y_px - 2) & (b.v_px <= b.bbox_y_px + b.bbox_h_px + 2))
+        b = b[inside].copy()
+        b["c"] = np.where(b["class"] == "aircraft", "aircraft-part", b["class"])
+        b = b.sort_values("c").drop_duplicates("det_id")  # "aircraft-part" sorts first
+        part = dict(zip(b["det_id"], b["c"]))
+        sel = dets["truth_class"] == ""
+        dets.loc[sel, "truth_class"] = [part.get(k, "") for k in dets.loc[sel, "det_id"]]
+    return out, dets
+
+
+def _bin_table(m: pd.DataFrame, col: str, edges, min_size_px: float) -> pd.DataFrame:
+    rows = []
+    x = m[col].to_numpy(float) if col in m else np.full(len(m), np.nan)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (x >= lo) & (x < hi)
+        sub = m[sel]
+        hit = sub[sub["det_id"] >= 0]
+        big = hit[hit["size_px"] >= min_size_px]
+        label = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">={lo:g}"
+        rows.append({"bin": label, "lo": lo, "hi": hi, "n_truth": len(sub),
+                     "recall": len(hit) / len(sub) if len(sub) else np.nan,
+                     "rms_px": float(np.sqrt(np.mean(hit["err_px"] ** 2))) if len(hit) else np.nan,
+                     "rms_large_px": (float(np.sqrt(np.mean(big["err_px"] ** 2)))
+                                      if len(big) else np.nan),
+                     "median_px": float(np.median(hit["err_px"])) if len(hit) else np.nan})
+    return pd.DataFrame(rows)
+
+
+def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=None,
+                        range_bins_m=DEFAULT_RANGE_BINS_M, contrast_bins=DEFAULT_CONTRAST_BINS,
+                        min_size_px: float = 5.0, match_min_px: float = 3.0,
+                        match_size_factor: float = 0.75,
+                        aircraft_class: str = "aircraft") -> DetectionEvaluation:
+    """Compare ``OUT/detect`` with ``DIR/truth/<site>/labels.parquet`` (see module doc).
+
+    Parameters
+    ----------
+    out_dir : the run folder OUT (after ``skyfix detect``)
+    truth_dir : the simulator's ``DIR/truth``
+    sites : site names (default: every site with both detections and labels)
+    range_bins_m, contrast_bins : bin edges
+    min_size_px : centroid RMS over aircraft at least this large (truth size_px)
+    """
+    from skyfix.detect.survey_run import read_detections
+
+    out_dir, truth_dir = Path(out_dir), Path(truth_dir)
+    if not truth_dir.is_dir():
+        raise DataError(truth_dir, "not a truth folder (expected DIR/truth from skyfix simulate)")
+    if sites is None:
+        sites = sorted(p.parent.name for p in truth_dir.glob("*/labels.parquet")
+                       if (out_dir / "detect" / p.parent.name).is_dir())
+        if not sites:
+            raise DataError(out_dir, f"no site has both detections here and labels in {truth_dir}")
+    all_m, all_d = [], []
+    for site in sites:
+        lp = truth_dir / site / "labels.parquet"
+        if not lp.is_file():
+            raise DataError(lp, "missing (truth labels of this site)")
+        labels = pd.read_parquet(lp)
+        need = {"frame_index", "class", "u_px", "v_px", "size_px", "visible", "range_m"}
+        missing = need - set(labels.columns)
+        if missing:
+            raise DataError(lp, f"missing columns {sorted(missing)}")
+        dets = read_detections(out_dir, site, columns=[
+            "video", "frame_index", "det_id", "u_px", "v_px", "contrast"])
+        m, d = match_detections(dets, labels, match_min_px=match_min_px,
+                                match_size_factor=match_size_factor)
+        m["site"] = site
+        d["site"] = site
+        all_m.append(m)
+        all_d.append(d)
+    m = pd.concat(all_m, ignore_index=True)
+    d = pd.concat(all_d, ignore_index=True)
+    air = m[m["class"] == aircraft_class].reset_index(drop=True)
+    hit = air[air["det_id"] >= 0]
+    big = hit[hit["size_px"] >= min_size_px]
+    n_tp = int((d["truth_class"] == aircraft_class).sum())
+    n_fp = int(((d["truth_class"] == "") | (d["truth_class"] == "aircraft-part")).sum())
+    overall = {
+        "sites": list(sites), "n_truth": len(air), "n_matched": len(hit),
+        "recall": len(hit) / len(air) if len(air) else float("nan"),
+        "precision": n_tp / (n_tp + n_fp) if n_tp + n_fp else float("nan"),
+        "n_detections": len(d), "n_false": n_fp,
+        "n_parts": int((d["truth_class"] == "aircraft-part").sum()),
+        "n_other": int((~d["truth_class"].isin(["", aircraft_class, "aircraft-part"])).sum()),
+        "min_size_px": min_size_px, "n_centroid": len(big),
+        "centroid_rms_px": (float(np.sqrt(np.mean(big["err_px"] ** 2))) if len(big)
+                            else float("nan")),
+        "centroid_median_px": float(np.median(big["err_px"])) if len(big) else float("nan"),
+    }
+    return DetectionEvaluation(overall, _bin_table(air, "range_m", range_bins_m, min_size_px),
+                               _bin_table(air, "contrast", contrast_bins, min_size_px), air)

@@ -1,0 +1,113 @@
+"""skyfix.pipeline (locate, demo) and the `skyfix locate` / `skyfix demo` commands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from skyfix.cli import main
+from skyfix.errors import SkyfixError
+from skyfix.pipeline import _stage, demo, locate
+
+
+def _mini_survey(tmp_path, n_sites=2):
+    lines = ['name = "mini"', "[origin]", "lat_deg = 35.0", "lon_deg = 139.0", "alt_m = 50.0"]
+    for k, name in enumerate("AB"[:n_sites]):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "camera.toml").write_text('model = "equidistant"\npx_per_deg = 4.8\n'
+                                       "center_px = [479.5, 479.5]\nwidth_px = 960\n"
+                                       "height_px = 960\nheading_deg = 0.0\n")
+        (d / "seg-0001.mp4").write_bytes(b"")
+        (d / "seg-0001.frames.csv").write_text("frame_index,t_unix_s\n0,100.0\n1,100.033\n")
+        lines += ["[[sites]]", f'name = "{name}"', f"lat_deg = {35.0 + 0.001 * k}",
+                  "lon_deg = 139.0", "alt_m = 50.0", f'camera = "{name}/camera.toml"',
+                  f'videos = ["{name}/*.mp4"]']
+    p = tmp_path / "survey.toml"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_locate_cli_missing_survey(tmp_path, capsys):
+    rc = main(["locate", str(tmp_path / "nope.toml"), "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "nope.toml" in err and "Traceback" not in err
+
+
+def test_locate_cli_bad_workers(tmp_path, capsys):
+    p = _mini_survey(tmp_path)
+    rc = main(["locate", str(p), "-o", str(tmp_path / "out"), "--workers", "0"])
+    assert rc == 2
+    assert "--workers" in capsys.readouterr().err
+
+
+def test_locate_cli_unknown_and_too_few_sites(tmp_path, capsys):
+    p = _mini_survey(tmp_path)
+    rc = main(["locate", str(p), "-o", str(tmp_path / "out"), "--sites", "A", "Z"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "'Z'" in err
+    rc = main(["locate", str(p), "-o", str(tmp_path / "out"), "--sites", "A"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "at least two sites" in err
+
+
+def test_locate_needs_two_sites(tmp_path):
+    p = _mini_survey(tmp_path, n_sites=1)
+    with pytest.raises(SkyfixError, match="at least two sites"):
+        locate(p, tmp_path / "out", progress=False)
+
+
+def test_demo_cli_bad_seed(capsys):
+    assert main(["demo", "--seed", "-1"]) == 2
+    assert "--seed" in capsys.readouterr().err
+
+
+def test_missing_stage_is_a_clear_error():
+    with pytest.raises(SkyfixError, match="not available"):
+        _stage("skyfix.no_such_stage", "run")
+
+
+@pytest.mark.slow
+def test_locate_tiny_end_to_end_and_reuse(tmp_path):
+    from skyfix.fuse.evaluate import evaluate_trajectory
+    from skyfix.simulate import load_scenario, read_truth, simulate
+    from skyfix.trajectory import read_trajectory_csv
+
+    sim = simulate(load_scenario("tiny"), tmp_path / "survey", seed=0)
+    out = tmp_path / "run"
+    res = locate(sim.survey_path, out, workers=1, progress=False)
+    for f in ("trajectory.csv", "trajectory.geojson", "trajectory.kml", "summary.txt",
+              "fuse/clock_offsets.csv", "identify/A.parquet", "identify/B.parquet"):
+        assert (out / f).is_file(), f
+    traj = read_trajectory_csv(out / "trajectory.csv")
+    assert traj.track_id.nunique() == 1 and len(traj) > 50
+    truth = read_truth(sim.truth_dir)
+    from skyfix.survey import load_survey
+
+    survey = load_survey(sim.survey_path)
+    ev = evaluate_trajectory(traj, truth, sites_enu=survey.sites_enu,
+                             time_offset_s=truth.clock_offsets_s["A"])
+    assert ev.iloc[-1].n == len(traj)
+    assert ev.iloc[-1].rms_3d_m < 3.0
+    off = pd.read_csv(out / "fuse" / "clock_offsets.csv").set_index("site")
+    true_rel = truth.clock_offsets_s["B"] - truth.clock_offsets_s["A"]
+    assert abs(off.loc["B", "offset_s"] - true_rel) < 0.01
+    # a second run reuses detect and identify and gives the same trajectory
+    res2 = locate(sim.survey_path, out, workers=1, progress=False)
+    assert res2.reused["identify"] is True
+    assert np.allclose(res2.trajectory[["east_m", "north_m", "up_m"]].to_numpy(),
+                       res.trajectory[["east_m", "north_m", "up_m"]].to_numpy())
+
+
+@pytest.mark.slow
+def test_demo_on_tiny_reports_both_methods(tmp_path, capsys):
+    res = demo(tmp_path / "demo", scenario="tiny", progress=False, workers=1)
+    out = capsys.readouterr().out
+    assert "paper's two-site formula" in out and "clock offsets" in out
+    assert (tmp_path / "demo" / "run" / "demo_report.txt").is_file()
+    assert res.errors.iloc[-1].n > 50
+    assert np.isfinite(res.errors.iloc[-1].rms_3d_m)
+    b = res.clock.set_index("site").loc["B"]
+    assert abs(b.error_ms) < 10
