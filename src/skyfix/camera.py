@@ -17,7 +17,6 @@ dataclasses behind :class:`LensModel`; :class:`Camera` adds orientation and imag
 from __future__ import annotations
 
 import math
-import tomllib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -377,13 +376,10 @@ def camera_from_dict(d: dict, file: str | Path | None = None,
 
 def load_camera_toml(path: str | Path, center_px: tuple[float, float] | None = None) -> Camera:
     """Load and validate a camera.toml file."""
+    from skyfix.fsutil import load_toml
+
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            d = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
-    return camera_from_dict(d, path, center_px)
+    return camera_from_dict(load_toml(path), path, center_px)
 
 
 def camera_to_toml(camera: Camera) -> str:

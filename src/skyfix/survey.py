@@ -20,7 +20,6 @@ from __future__ import annotations
 import glob
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +28,7 @@ import numpy as np
 from skyfix.camera import Camera, camera_from_dict
 from skyfix.errors import ConfigError, DataError
 from skyfix.frames import Geodetic, Runway, geodetic_to_enu
+from skyfix.fsutil import load_toml
 
 __all__ = ["Survey", "Site", "VideoSegment", "load_survey", "read_frames_csv",
            "write_frames_csv", "frames_csv_for", "video_frame_count", "SITE_NAME_RE"]
@@ -193,11 +193,7 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
     check_videos : also count each video's frames and compare with its frames.csv (slower)
     """
     path = Path(path).resolve()
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    doc = load_toml(path)
     root = path.parent
     name = doc.get("name", path.parent.name)
     if not isinstance(name, str):
@@ -230,11 +226,7 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
         cam_path = (root / cam_rel).resolve()
         if not cam_path.is_file():
             raise ConfigError(path, f"{where}.camera", "an existing camera.toml file", str(cam_path))
-        try:
-            with cam_path.open("rb") as fh:
-                cam_dict = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(cam_path, None, f"valid TOML ({exc})") from None
+        cam_dict = load_toml(cam_path)
         camera = camera_from_dict(cam_dict, cam_path) if "center_px" in cam_dict else None
         if camera is None:  # still validate everything but the centre
             camera_from_dict(cam_dict, cam_path, center_px=(0.0, 0.0))

@@ -37,10 +37,10 @@ Paths are relative to the file's folder.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from skyfix.fsutil import load_toml
 from skyfix.errors import ConfigError
 from skyfix.frames import Geodetic
 from skyfix.noise.analysis import Atmosphere, NoiseOptions, Receiver
@@ -152,11 +152,7 @@ def parse_options(a: dict, file) -> tuple[NoiseOptions, int, float, tuple[float,
 def load_noise_config(path: str | Path) -> NoiseConfig:
     """Load and validate a noise.toml; reads (and for WAV files analyses) every recording."""
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    doc = load_toml(path)
     a = doc.get("atmosphere", {})
     if not isinstance(a, dict):
         raise ConfigError(path, "atmosphere", "a table [atmosphere]")

@@ -11,13 +11,13 @@ it (:mod:`skyfix.ops.adsb_match`). :func:`write_survey_outputs` writes ``flights
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from skyfix.fsutil import load_toml
 from skyfix.errors import ConfigError, DataError
 from skyfix.frames import Geodetic, Runway, enu_to_runway, geodetic_to_enu
 from skyfix.ops.adsb_match import AdsbTracks, MatchParams, match_flight
@@ -70,11 +70,7 @@ def runway_from_survey(path: str | Path, length_m: float | None = None,
     Only the table is read, so the survey's videos need not be on this machine.
     """
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    doc = load_toml(path)
     r = doc.get("runway")
     if not isinstance(r, dict):
         raise ConfigError(path, "runway", "a [runway] table with lat_deg, lon_deg, alt_m, "

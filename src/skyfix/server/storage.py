@@ -27,6 +27,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from skyfix.fsutil import atomic_write_bytes, fsync_dir
+
 from skyfix.errors import DataError
 from skyfix.survey import SITE_NAME_RE
 
@@ -90,24 +92,6 @@ def _sha256(path: Path) -> str:
         while chunk := fh.read(1 << 20):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def validate_manifest(segment: str, body, limits: Limits) -> dict:
@@ -212,7 +196,7 @@ class Storage:
             for k in ("t_start_unix_s", "t_end_unix_s", "n_frames"):
                 if isinstance(body.get(k), (int, float)) and not isinstance(body.get(k), bool):
                     manifest[k] = body[k]
-            _atomic_write(d / "manifest.json", json.dumps(manifest).encode())
+            atomic_write_bytes(d / "manifest.json", json.dumps(manifest).encode())
             return 201, {"state": "uploading", "site": site, "name": name,
                          "received": {f["name"]: 0 for f in manifest["files"]}}
 
@@ -318,7 +302,7 @@ class Storage:
             for fname, src in final.items():
                 if src.parent != dest:
                     os.replace(src, dest / fname)
-            _fsync_dir(dest)
+            fsync_dir(dest)
             timing = meta.get("timing") if isinstance(meta.get("timing"), dict) else {}
             dropped = timing.get("dropped_frames")
             fps = meta.get("fps_nominal")

@@ -19,12 +19,13 @@ when the store is opened (the PNG bytes are in the row).
 from __future__ import annotations
 
 import fcntl
-import os
 import sqlite3
 import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
+
+from skyfix.fsutil import atomic_write_bytes, fsync_dir
 
 __all__ = ["LABELS", "LabelStore", "LabelConflict"]
 
@@ -38,24 +39,6 @@ class LabelConflict(Exception):
         super().__init__(detail)
         self.detail = detail
         self.current = current
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 class LabelStore:
@@ -109,10 +92,10 @@ class LabelStore:
         for lab in LABELS:
             p = self.path(lab, run, crop_id)
             if lab == label:
-                _atomic_write(p, png)
+                atomic_write_bytes(p, png)
             elif p.exists():
                 p.unlink()
-                _fsync_dir(p.parent)
+                fsync_dir(p.parent)
 
     def get(self, run: str, crop_id: str) -> dict | None:
         with self._tlock:
