@@ -25,7 +25,7 @@ from skyfix.errors import GeometryError
 from skyfix.frames import as_vectors
 
 __all__ = ["TriangulationFlag", "Triangulation", "triangulate", "predicted_sigma_m",
-           "paper_forward_intersection", "inv3_sym"]
+           "paper_forward_intersection"]
 
 
 class TriangulationFlag(enum.IntFlag):
@@ -64,25 +64,6 @@ class Triangulation:
     def sigma_m(self) -> np.ndarray:
         """1-sigma 3D error sqrt(trace(cov)), metres."""
         return np.sqrt(np.trace(self.cov_enu, axis1=-2, axis2=-1))
-
-
-def inv3_sym(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse and determinant of symmetric (..., 3, 3) matrices by the adjugate (fast)."""
-    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
-    d, e, f = A[..., 1, 1], A[..., 1, 2], A[..., 2, 2]
-    c00 = d * f - e * e
-    c01 = c * e - b * f
-    c02 = b * e - c * d
-    c11 = a * f - c * c
-    c12 = b * c - a * e
-    c22 = a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_det = 1.0 / det
-    inv = np.stack([np.stack([c00, c01, c02], -1),
-                    np.stack([c01, c11, c12], -1),
-                    np.stack([c02, c12, c22], -1)], -2) * inv_det[..., None, None]
-    return inv, det
 
 
 _CHUNK = 4096  # epochs per chunk (measured: 4096 fastest of 4096..all at once)
@@ -171,19 +152,18 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
     w = np.where(ok, 1.0 / np.where(ok, sig, 1.0) ** 2, 0.0)
 
     # linear closest point: sum_i w_i (I - d d^T)(X - o_i) = 0, then reweighted by 1/range^2
-    for reweight in (False, True):
-        if reweight:
-            vx, vy, vz = X[0] - ox, X[1] - oy, X[2] - oz
-            r2 = vx * vx + vy * vy + vz * vz
-            w_lin = w / np.where(ok & (r2 > 0), r2, 1.0)
-        else:
-            w_lin = w
+    def linear_point(w_lin):
         a, b, c, dd, e, f = _normal_matrix(w_lin, dx, dy, dz)
         po = dx * ox + dy * oy + dz * oz
         g0 = (w_lin * (ox - dx * po)).sum(0)
         g1 = (w_lin * (oy - dy * po)).sum(0)
         g2 = (w_lin * (oz - dz * po)).sum(0)
-        X, inv, det = _sym3_solve(a, b, c, dd, e, f, g0, g1, g2)
+        return _sym3_solve(a, b, c, dd, e, f, g0, g1, g2)[0]
+
+    X = linear_point(w)
+    vx, vy, vz = X[0] - ox, X[1] - oy, X[2] - oz
+    r2 = vx * vx + vy * vy + vz * vz
+    X = linear_point(w / np.where(ok & (r2 > 0), r2, 1.0))
 
     # Gauss-Newton on angular residuals. With the tangent basis b1, b2 of each ray, the
     # residual Jacobians satisfy J1 J1^T + J2 J2^T = P_u (I - d d^T) P_u / rho^2.
@@ -258,12 +238,11 @@ def predicted_sigma_m(points_enu, sites_enu, sigma_rad: float) -> np.ndarray:
     """
     p = as_vectors(points_enu, "points_enu")
     s = as_vectors(sites_enu, "sites_enu")
-    v = p[..., None, :] - s
-    rho = np.linalg.norm(v, axis=-1)
-    u = v / rho[..., None]
-    P = (np.eye(3) - u[..., :, None] * u[..., None, :]) / (rho ** 2 * sigma_rad ** 2)[..., None, None]
-    inv, _ = inv3_sym(P.sum(-3))
-    return np.sqrt(np.trace(inv, axis1=-2, axis2=-1))
+    v = np.moveaxis(p[..., None, :] - s, (-1, -2), (0, 1))  # (3, N, ...)
+    rho2 = (v ** 2).sum(0)
+    u = v / np.sqrt(rho2)
+    _, inv, _ = _sym3_solve(*_normal_matrix(1.0 / (rho2 * sigma_rad ** 2), *u), 0.0, 0.0, 0.0)
+    return np.sqrt(inv[0] + inv[3] + inv[5])
 
 
 def paper_forward_intersection(site_a_enu, site_b_enu, azimuth_a_deg, elevation_a_deg,
