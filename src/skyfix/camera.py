@@ -11,7 +11,9 @@ Tilt: ``R_enu_cam = R_tilt @ R_heading``; R_tilt turns +z by ``tilt_deg`` toward
 ``tilt_azimuth_deg``.
 
 A lens model maps camera-frame unit rays (..., 3) to pixels and back. Models are small frozen
-dataclasses behind :class:`LensModel`; :class:`Camera` adds orientation and image size.
+dataclasses behind :class:`LensModel`; :class:`Camera` adds orientation and image size. A new
+model (double sphere, an OCamCalib import) is one more subclass registered in ``LENS_MODELS``:
+it brings its own ``from_dict``/``to_dict`` for camera.toml, and no caller changes.
 """
 
 from __future__ import annotations
@@ -78,6 +80,12 @@ class LensModel(ABC):
     @abstractmethod
     def to_dict(self) -> dict:
         """camera.toml keys of this model (without orientation and image size)."""
+
+    @classmethod
+    @abstractmethod
+    def from_dict(cls, d: dict, file, cx_px: float, cy_px: float,
+                  max_theta_deg: float) -> "LensModel":
+        """Build the model from its camera.toml keys; ConfigError naming ``file`` and key."""
 
     def with_center(self, cx_px: float, cy_px: float) -> "LensModel":
         return replace(self, cx_px=float(cx_px), cy_px=float(cy_px))
@@ -150,6 +158,17 @@ class Equidistant(LensModel):
         raw1, raw0 = self._raw_from_true_deg(th + h), self._raw_from_true_deg(th - h)
         return self.px_per_deg * (raw1 - raw0) / (2 * h) * 180.0 / np.pi
 
+    @classmethod
+    def from_dict(cls, d, file, cx_px, cy_px, max_theta_deg):
+        corr = d.get("theta_correction", [])
+        if not isinstance(corr, list) or not all(
+                isinstance(r, list) and len(r) == 2
+                and all(isinstance(x, (int, float)) for x in r) for r in corr):
+            raise ConfigError(file, "theta_correction", "[[theta_deg, add_deg], ...]", corr)
+        return cls(px_per_deg=_number(d, "px_per_deg", file, positive=True), cx_px=cx_px,
+                   cy_px=cy_px, theta_correction=tuple((float(a), float(b)) for a, b in corr),
+                   max_theta_deg=max_theta_deg)
+
     def to_dict(self) -> dict:
         d = {"model": self.name, "px_per_deg": self.px_per_deg,
              "center_px": [self.cx_px, self.cy_px]}
@@ -215,6 +234,16 @@ class KannalaBrandt(LensModel):
 
     def radial_scale_px_per_rad(self, theta_rad):
         return np.sqrt(self.fx * self.fy) * self._ddist(np.asarray(theta_rad, float))
+
+    @classmethod
+    def from_dict(cls, d, file, cx_px, cy_px, max_theta_deg):
+        k = d.get("k", [0.0, 0.0, 0.0, 0.0])
+        if (not isinstance(k, list) or len(k) != 4
+                or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in k)):
+            raise ConfigError(file, "k", "[k1, k2, k3, k4], four finite numbers", k)
+        return cls(fx=_number(d, "fx", file, positive=True), fy=_number(d, "fy", file, positive=True),
+                   cx_px=cx_px, cy_px=cy_px, k=tuple(float(x) for x in k),
+                   max_theta_deg=max_theta_deg)
 
     def to_dict(self) -> dict:
         return {"model": self.name, "fx": self.fx, "fy": self.fy,
@@ -348,24 +377,7 @@ def camera_from_dict(d: dict, file: str | Path | None = None,
         raise ConfigError(file, "center_px", "[cx, cy] (or let detect find the lens circle)")
     max_theta = _number(d, "max_theta_deg", file, positive=True, default=110.0)
     try:
-        if model == "equidistant":
-            corr = d.get("theta_correction", [])
-            if not isinstance(corr, list) or not all(
-                    isinstance(r, list) and len(r) == 2
-                    and all(isinstance(x, (int, float)) for x in r) for r in corr):
-                raise ConfigError(file, "theta_correction", "[[theta_deg, add_deg], ...]", corr)
-            lens: LensModel = Equidistant(
-                px_per_deg=_number(d, "px_per_deg", file, positive=True), cx_px=cx, cy_px=cy,
-                theta_correction=tuple((float(a), float(b)) for a, b in corr),
-                max_theta_deg=max_theta)
-        else:
-            k = d.get("k", [0.0, 0.0, 0.0, 0.0])
-            if (not isinstance(k, list) or len(k) != 4
-                    or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in k)):
-                raise ConfigError(file, "k", "[k1, k2, k3, k4], four finite numbers", k)
-            lens = KannalaBrandt(fx=_number(d, "fx", file, positive=True),
-                                 fy=_number(d, "fy", file, positive=True), cx_px=cx, cy_px=cy,
-                                 k=tuple(float(x) for x in k), max_theta_deg=max_theta)
+        lens = LENS_MODELS[model].from_dict(d, file, cx, cy, max_theta)
     except GeometryError as exc:
         raise ConfigError(file, None, f"a valid {model} lens ({exc})") from None
     tilt = _number(d, "tilt_deg", file, default=0.0)
