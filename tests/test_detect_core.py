@@ -193,3 +193,35 @@ def test_lag_mode_detects_from_the_second_frame():
     obj = SynthObject(100, 150, 2.0, 0.0, 3.0, 3.0, -60.0)
     _, out = run([obj], DetectConfig(mode="lag", lag_frames=20), n=10)
     assert [i for i, b, _ in out if b] == list(range(1, 10))
+
+
+def test_extended_two_tone_object_gets_its_area_centroid():
+    # a 60 x 16 px object, its left half darker (-80 grey levels) than its right (-60): the
+    # contrast-weighted barycentre is pulled ~1.4 px toward the dark half; an extended
+    # object's weights are capped at its interior contrast (its silhouette's area centroid)
+    from skyfix.detect.core import _coverage_weights
+
+    rng = np.random.default_rng(3)
+    sky = np.full((H, W), 150.0)
+    x0, y0, w, h = 120, 150, 60, 16
+    cur = sky.copy()
+    cur[y0:y0 + h, x0:x0 + w // 2] -= 80
+    cur[y0:y0 + h, x0 + w // 2:x0 + w] -= 60
+    frames = [np.clip(f + rng.normal(0, 1.5, f.shape), 0, 255).astype(np.uint8)
+              for f in (sky, cur)]
+    det = FrameDetector(circle_mask(), DetectConfig(mode="diff"))
+    det.process(frames[0])
+    blobs = det.process(frames[1])
+    big = max(blobs, key=lambda b: b.area_px)
+    u_true = x0 + (w - 1) / 2
+    assert abs(big.u_px - u_true) < 0.8, big
+    assert abs(big.v_px - (y0 + (h - 1) / 2)) < 0.3, big
+    # what plain contrast weighting gives on the same pixels
+    a = np.concatenate([np.full(w // 2, 80.0), np.full(w // 2, 60.0)])
+    xs = np.arange(w, dtype=float)
+    u_contrast = x0 + (xs * a).sum() / a.sum()
+    assert abs(u_contrast - u_true) > 1.3
+    assert abs(big.u_px - u_true) < 0.6 * abs(u_contrast - u_true)
+    # a small blurred dot (no interior) keeps its contrast weights (sub-pixel estimator)
+    dot = np.array([10.0, 40.0, 80.0, 41.0, 9.0])
+    assert np.array_equal(_coverage_weights(dot), dot)

@@ -404,3 +404,22 @@ def test_fuse_run_without_aircraft_writes_empty_results(tmp_path):
     back = pd.read_csv(tmp_path / "trajectory.csv")
     assert len(back) == 0 and "sigma_m" in back.columns
     assert "located tracks: 0" in (tmp_path / "summary.txt").read_text()
+
+
+
+def test_centroid_wander_scales_with_the_blob_extent_not_sqrt_area():
+    # a thin airframe: a 100 x 10 px box of which 300 px are covered; its centroid wanders
+    # over its 100 px length (sqrt(area) = 17 px would understate that 6 times)
+    from skyfix.fuse.synthetic import _camera
+
+    n = 40
+    t = T0_UNIX_S + np.arange(n) / 30
+    df = pd.DataFrame({"t_unix_s": t, "track_id": 1, "class": "aircraft", "confidence": 0.9,
+                       "u_px": 300 + 2 * np.arange(n), "v_px": np.full(n, 400.0),
+                       "bbox_w_px": 100, "bbox_h_px": 10, "area_px": 300.0})
+    cam = _camera(0.0)
+    df[["ray_e", "ray_n", "ray_u"]] = cam.pixel_to_ray_enu(df.u_px.to_numpy(), df.v_px.to_numpy())
+    (tr,) = tracks_from_table(df, "A", cam, FuseConfig(sigma_size_fraction=0.08))
+    want = cam.angular_sigma_rad(df.u_px.to_numpy(), df.v_px.to_numpy(), 8.0)
+    np.testing.assert_allclose(tr.sigma_corr_rad, want, rtol=1e-9)
+    assert np.all(tr.sigma_rad >= tr.sigma_corr_rad)

@@ -10,7 +10,8 @@ Per frame, on the grey luma plane:
    of ``join_px`` cells so that only the sparse set of changed pixels is ever touched;
 4. per blob, at full resolution in the *current* frame: fit the local sky (a plane on the
    border of the blob's box), keep pixels that differ from it by more than
-   ``object_k_sigma`` local sigmas, and take their contrast-weighted barycentre. This
+   ``object_k_sigma`` local sigmas, and take their contrast-weighted barycentre (weights
+   capped at the interior's contrast for extended objects: their area centroid). This
    removes the ghost of the previous position that biases a difference-image centroid by half
    the motion per frame, and rejects blobs with no object in the current frame (ghosts).
 
@@ -151,6 +152,27 @@ def _plane(A: np.ndarray, z: np.ndarray) -> np.ndarray:
         return np.linalg.solve(AtA, A.T @ z)
     except np.linalg.LinAlgError:
         return np.array([float(np.median(z)), 0.0, 0.0])
+
+
+COVERAGE_MIN_PX = 25
+
+
+def _coverage_weights(a: np.ndarray) -> np.ndarray:
+    """Barycentre weights of an object's pixels from their contrast ``a`` (grey levels).
+
+    A small object (a blurred dot) is weighted by its contrast: that is the sub-pixel
+    estimator of a point's position. An extended object (at least ``COVERAGE_MIN_PX`` pixels
+    above half its peak contrast) has an interior of fully covered pixels whose contrast
+    follows the paint and the shading (a dark fuselage and engines, lighter wings), not the
+    geometry: the weights are capped at the contrast of its faintest covered parts (the lower
+    quartile of the pixels above half the peak), so that each covered pixel counts once (the
+    silhouette's area centroid) and edge pixels count by their partial coverage.
+    """
+    peak = float(a.max()) if a.size else 0.0
+    core = a[a > 0.5 * peak]
+    if core.size < COVERAGE_MIN_PX:
+        return a
+    return np.minimum(a, float(np.quantile(core, 0.25)))
 
 
 def _overlap(a: Blob, b: Blob) -> bool:
@@ -350,6 +372,7 @@ class FrameDetector:
             return None
         ys, xs = np.nonzero(obj)
         wgt = a[ys, xs]
+        wgt = _coverage_weights(wgt)
         sw = float(wgt.sum())
         u = X0 + float((xs * wgt).sum()) / sw
         v = Y0 + float((ys * wgt).sum()) / sw

@@ -32,6 +32,8 @@ class FuseConfig:
     sigma_px_floor: float = 0.1
     sigma_px_default: float = 1.0
     sigma_size_fraction: float = 0.08
+    # correlation time of that centroid wander (the smoother's weighting of it)
+    corr_time_s: float = 2.0
     noise_window: int = 31
     # interpolation of ray tracks onto common epochs
     max_gap_s: float = 0.35

@@ -266,11 +266,19 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         pos, vel = X.copy(), np.full_like(X, np.nan)
         q_used = float("nan")
         if cfg.smoother == "rts":
+            # the smoother takes its measurements as independent: the time-correlated part
+            # of their error (centroid wander) enters with its variance times the number of
+            # epochs it spans (``corr_time_s / step``), so that a run of epochs sharing one
+            # error counts as one measurement of it, not as many
+            k_corr = max(1.0, cfg.corr_time_s / step)
+            Cm = C + (k_corr - 1.0) * Ccorr
             for a, b in _segments(tk, cfg.split_gap_s):
-                sm = rts_smooth(tk[a:b], X[a:b], C[a:b], cfg.process_noise_grid)
+                sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], cfg.process_noise_grid)
                 pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
                 q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
-            P[:, :3, :3] += Cclk + Ccorr
+            # the correlated part: in the smoother's measurements (corr_time_s > 0), else
+            # added in full (as if one error were shared by the whole track)
+            P[:, :3, :3] += Cclk + (Ccorr if k_corr <= 1.0 else 0.0)
         else:
             P[:] = np.nan
             P[:, :3, :3] = C + Cclk

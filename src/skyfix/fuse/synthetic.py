@@ -136,7 +136,7 @@ def make_scene(spec: SceneSpec, seed: int = 0):
             size_px = np.maximum(size / rng_m[idx] * 275.0, 1.0)
             if spec.centroid_wander_fraction and kind == "aircraft":
                 phi = rng.uniform(0, 2 * np.pi) + rng.uniform(0.1, 0.4) * tt[idx]
-                amp = spec.centroid_wander_fraction * np.sqrt(0.3) * size_px
+                amp = spec.centroid_wander_fraction * size_px  # of the extent (bbox side)
                 u = u + amp * np.cos(phi)
                 v = v + amp * np.sin(phi)
             if spec.outlier_fraction and kind == "aircraft":

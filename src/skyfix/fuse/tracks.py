@@ -6,7 +6,7 @@ Cartesian components, renormalized: no azimuth wrap, no pole at the zenith. Drop
 are bridged; gaps longer than ``max_gap_s`` give invalid samples.
 
 Per-ray noise is measured from the track itself (plus ``sigma_size_fraction`` of the blob's
-linear size, for extended objects whose visual centroid wanders over the body): the robust scatter of each pixel sample
+linear extent, the larger side of its box, for extended objects whose visual centroid wanders over the body): the robust scatter of each pixel sample
 about the line through its two neighbours (second differences; the aircraft's own motion
 curves a 30 fps track by hundredths of a pixel), in a sliding window, so a ray's sigma
 follows the detection quality along the track (small far blobs, clouds, large near blobs).
@@ -253,11 +253,19 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
 
 
 def _blob_size_px(g: pd.DataFrame) -> np.ndarray | None:
-    """Linear size of each detection's blob, px (sqrt of its area or of its bbox)."""
+    """Linear extent of each detection's blob, px: the larger side of its bounding box.
+
+    The visual centroid of an extended object wanders over the object's extent (its length
+    or span, as the aspect changes), not over ``sqrt(area)``: a thin airframe seen from
+    below fills ~15 % of its box, so ``sqrt(area)`` understates its extent 2-3 times.
+    Measured on the atsugi simulation (2026-12-12): blobs 170-180 px across at 45-100 m had
+    their centroid 11-17 px (6-9 % of the extent) from the aircraft's reference point.
+    Falls back to ``sqrt(area_px)`` when the table has no bounding box.
+    """
+    if {"bbox_w_px", "bbox_h_px"} <= set(g.columns):
+        return np.maximum(g["bbox_w_px"].to_numpy(float), g["bbox_h_px"].to_numpy(float))
     if "area_px" in g.columns:
         return np.sqrt(np.clip(g["area_px"].to_numpy(float), 0, None))
-    if {"bbox_w_px", "bbox_h_px"} <= set(g.columns):
-        return np.sqrt(g["bbox_w_px"].to_numpy(float) * g["bbox_h_px"].to_numpy(float))
     return None
 
 
