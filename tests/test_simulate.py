@@ -118,6 +118,11 @@ def test_tiny_is_a_valid_survey_with_truth(tiny):
         lab = truth.labels[site.name]
         assert cols <= set(lab.columns)
         assert set(lab["class"]) <= {"aircraft", "bird", "insect", "ground", "tree"}
+        # occlusion: a visible fraction per row; visible only when mostly unhidden
+        f = lab["visible_fraction"].to_numpy()
+        assert np.all((f >= 0) & (f <= 1))
+        assert np.all(f[lab.visible.to_numpy()] >= 0.2)
+        assert np.all(lab.loc[f == 0, "bbox_w_px"] == 0)
         stamps = site.videos[0].timestamps()
         assert lab.frame_index.max() == len(stamps) - 1
         # clock convention: stamp = true time + offset (+ jitter)

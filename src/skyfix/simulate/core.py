@@ -37,7 +37,8 @@ __all__ = ["simulate", "SimulationResult", "read_truth", "Truth", "site_frame_ti
 
 LABEL_COLUMNS = ("frame_index", "video", "t_true_unix_s", "object_id", "class", "fine_class",
                  "u_px", "v_px", "size_px", "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px",
-                 "visible", "range_m", "centroid_u_px", "centroid_v_px", "contrast")
+                 "visible", "range_m", "centroid_u_px", "centroid_v_px", "contrast",
+                 "visible_fraction")
 TRAJECTORY_TRUTH_COLUMNS = ("object_id", "kind", "t_unix_s", "east_m", "north_m", "up_m",
                             "lat_deg", "lon_deg", "alt_m", "ve_mps", "vn_mps", "vu_mps")
 
@@ -233,7 +234,7 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
     import cv2
 
     from skyfix.video import VideoWriter
-    from skyfix.simulate.objects import AircraftObject, Canvas, make_distractors
+    from skyfix.simulate.objects import AircraftObject, Canvas, make_distractors, render_objects
     from skyfix.simulate.paths import make_path
     from skyfix.simulate.sky import NoiseBank, SkyRenderer, exposure_gain
 
@@ -263,10 +264,8 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
         if hasattr(d, "draw_trunk"):
             d.draw_trunk(sky)
     objs += distractors
-    sky_objs = [o for o in objs if o.layer == "sky"]        # behind everything (birds)
-    ground_objs = [o for o in objs if o.layer == "ground"]  # trees, people, cars
-    air_objs = [o for o in objs if o.layer == "air"]        # aircraft, through occluders
-    lens_objs = [o for o in objs if o.layer == "lens"]      # insects at the lens
+    # open sky (1) / ground ring, skyline, trunks, lens surround (0): hides air objects
+    sky_frac = sky.sky_mask.astype(np.float32) * np.float32(1.0 / 255.0)
 
     sdir = out / site.name
     sdir.mkdir(parents=True, exist_ok=True)
@@ -297,20 +296,11 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
             seg_start = k
         t = float(t_rel[k])
         Y, U, V = sky.sky_planes(t)
-        occ = sky.ground_mask.copy()
-        for o in ground_objs:
-            o.occlude(k, occ)
-        canvas = Canvas(Y, U, V, occ)
-        frame_labels = []
-        for o in sky_objs:
-            frame_labels.append(o.draw(k, canvas))
-        sky.compose(Y, U, V)
-        for o in ground_objs:
-            frame_labels.append(o.draw(k, canvas))
-        for o in air_objs:
-            frame_labels.append(o.draw(k, canvas))
-        for o in lens_objs:
-            frame_labels.append(o.draw(k, canvas))
+        canvas = Canvas(Y, U, V, None, sky_frac=sky_frac)
+        # every object in depth order: labels count only what nothing nearer hides; objects
+        # sample the bare sky, then the ground ring goes on, then they are drawn
+        frame_labels = render_objects(objs, k, canvas,
+                                      before_draw=lambda: sky.compose(Y, U, V))
         if gain[k] != 1.0:
             cv2.convertScaleAbs(Y, dst=Y, alpha=float(gain[k]))
         noise.apply(Y)
@@ -338,7 +328,8 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
         df = pd.DataFrame({c: [] for c in LABEL_COLUMNS + ("k",)})
     df = df[list(LABEL_COLUMNS)].astype({
         "frame_index": "int64", "object_id": "int64", "bbox_x_px": "int32",
-        "bbox_y_px": "int32", "bbox_w_px": "int32", "bbox_h_px": "int32", "visible": "bool"})
+        "bbox_y_px": "int32", "bbox_w_px": "int32", "bbox_h_px": "int32", "visible": "bool",
+        "visible_fraction": "float64"})
     df.to_parquet(tdir / "labels.parquet", index=False)
     return {"site": site.name, "n_frames": len(t_true), "dropped": dropped, "phase": phase,
             "t_true": t_true, "init_s": t_loop0 - t_init0, "loop_s": t_loop1 - t_loop0,

@@ -1,12 +1,18 @@
 """Objects drawn in the video: aircraft, birds, insects, ground objects (people, cars), trees.
 
 Each object precomputes, for all frame times of its site at once (vectorized), the pixel
-coordinates of its 3D outline through the true camera; per frame it only draws. Layers:
-``sky`` objects are drawn before the ground ring is put on top (so the skyline hides them),
-``ground`` objects after it, ``lens`` objects (insects at the lens) last.
+coordinates of its 3D outline through the true camera; per frame it only draws.
 
-Each ``draw`` returns the truth label of the object in that frame (a dict of the
-``labels.parquet`` columns) or None when the object is not present.
+Per frame (:func:`render_objects`): every object present makes its coverage patch
+(:class:`Layer`, ``prepare``); the patches are taken nearest first to find what part of each
+is visible (not covered by nearer objects; ``air`` objects - aircraft, birds - are also hidden
+by the ground ring, the skyline, tree trunks and the lens surround); then they are drawn
+farthest first (painter's order), so the pixels and the labels agree. Labels describe the
+visible part: ``visible_fraction``, centroid, bbox and size.
+
+``draw`` (one object alone on a canvas, hidden where ``Canvas.occ`` is non-zero) returns the
+truth label of the object in that frame (a dict of the ``labels.parquet`` columns) or None
+when the object is not present.
 """
 
 from __future__ import annotations
@@ -20,8 +26,14 @@ from skyfix.camera import Camera
 from skyfix.simulate.paths import AircraftPath, body_axes
 from skyfix.simulate.shapes import aircraft_silhouette, bird_points
 
-__all__ = ["Canvas", "AircraftObject", "BirdObject", "InsectObject", "GroundObject",
-           "TreeObject", "make_distractors"]
+__all__ = ["Canvas", "Layer", "AircraftObject", "BirdObject", "InsectObject", "GroundObject",
+           "TreeObject", "make_distractors", "render_objects", "VISIBLE_MIN_FRACTION",
+           "VISIBLE_MIN_AREA_PX"]
+
+#: an object is ``visible`` when at least this fraction of its silhouette's coverage ...
+VISIBLE_MIN_FRACTION = 0.2
+#: ... and at least this many pixels of coverage are unhidden
+VISIBLE_MIN_AREA_PX = 0.25
 
 _SHIFT = 4
 _ONE = 1 << _SHIFT
@@ -40,15 +52,21 @@ _CLOTHES_YUV = [_yuv(*c) for c in ((40, 40, 40), (120, 80, 50), (200, 200, 200),
 
 
 class Canvas:
-    """I420 planes being drawn: Y (H, W), U, V (H/2, W/2) uint8, and the occluder mask.
+    """I420 planes being drawn: Y (H, W), U, V (H/2, W/2) uint8.
 
-    ``occ`` (H, W) uint8 is non-zero where something nearer than the sky hides it: the
-    ground ring, the lens surround, tree crowns, people and cars of this frame.
+    ``occ`` (H, W) uint8 or None: for ``draw`` of one object alone, non-zero where something
+    hides it. ``sky_y``: the sky's luma before anything was drawn (default ``Y``).
+    ``sky_frac`` (H, W) float32 or None: 1 on open sky, 0 on the ground ring (which hides air
+    objects: aircraft, birds). :func:`render_objects` uses ``sky_frac``, not ``occ``.
     """
 
-    def __init__(self, Y, U, V, occ):
+    def __init__(self, Y, U, V, occ=None, sky_y=None, sky_frac=None):
         self.Y, self.U, self.V, self.occ = Y, U, V, occ
         self.H, self.W = Y.shape
+        # the sky's luma before anything is drawn (objects' colours are fractions of it)
+        self.sky_y = Y if sky_y is None else sky_y
+        # (H, W) float32, 1 where the sky is open, 0 on the ground ring (hides air objects)
+        self.sky_frac = sky_frac
 
     def fill(self, polys, yuv, aa=True):
         """Fill polygons (list of (n, 2) float pixel arrays), sub-pixel, anti-aliased."""
@@ -108,7 +126,164 @@ def _label(obj, k, u, v, size, bbox, visible, range_m, cu=math.nan, cv=math.nan,
             "bbox_x_px": bbox[0], "bbox_y_px": bbox[1], "bbox_w_px": bbox[2],
             "bbox_h_px": bbox[3], "visible": bool(visible), "range_m": float(range_m),
             "centroid_u_px": float(cu), "centroid_v_px": float(cv),
-            "contrast": float(contrast)}
+            "contrast": float(contrast), "visible_fraction": 1.0 if visible else 0.0}
+
+
+class Layer:
+    """One object's coverage in one frame: ``alpha`` (h, w) float32 at (x0, y0), its range.
+
+    ``air``: hidden by the ground ring (the skyline, trunks, the lens surround). ``vis`` is
+    set by :func:`render_objects` (the part not hidden by anything nearer).
+    """
+
+    __slots__ = ("obj", "k", "range_m", "x0", "y0", "alpha", "air", "vis", "lab", "extra",
+                 "paint", "_rect", "lazy")
+
+    def __init__(self, obj, k, range_m, x0, y0, alpha, air, lab, extra=None, paint=None,
+                 rect=None, lazy=None):
+        self.obj, self.k, self.range_m = obj, k, float(range_m)
+        self.x0, self.y0, self.alpha, self.air = int(x0), int(y0), alpha, air
+        self.vis, self.lab, self.extra, self.paint = None, lab, extra, paint
+        self._rect = rect
+        # lazy: (make_alpha(), full-visibility stats (cov, cu, cv, bbox x0, y0, x1, y1)) of a
+        # large polygon whose coverage is computed only when something overlaps it
+        self.lazy = lazy
+
+    def draw_alpha(self, c: "Canvas") -> np.ndarray:
+        """Coverage to paint with: all of it, less the ground ring for air objects."""
+        if self.air and c.sky_frac is not None:
+            x0, y0, x1, y1 = self.rect
+            return self.alpha * c.sky_frac[y0:y1, x0:x1]
+        return self.alpha
+
+    @property
+    def rect(self):
+        if self._rect is not None:
+            return self._rect
+        h, w = self.alpha.shape
+        return self.x0, self.y0, self.x0 + w, self.y0 + h
+
+
+def _finish(layer: Layer) -> dict:
+    """Fill the label's visible-part columns from ``layer.vis``."""
+    lab = layer.lab
+    vis = layer.vis
+    outline_size = lab["size_px"]
+    if vis is None:           # a lazy layer nothing overlaps: all of it is visible
+        cov, cu, cv_, bx0, by0, bx1, by1 = layer.lazy[1]
+        frac = 1.0
+    else:
+        m = cv2.moments(vis)
+        cov = float(m["m00"])
+        tot = cov if vis is layer.alpha else float(layer.alpha.sum())
+        frac = min(1.0, cov / tot) if tot > 1e-9 else 0.0
+        if cov <= 1e-6:
+            return _hidden_label(lab)
+        x0, y0 = layer.x0, layer.y0
+        cu = x0 + float(m["m10"]) / cov
+        cv_ = y0 + float(m["m01"]) / cov
+        bx, by, bw, bh = cv2.boundingRect((vis > 0.02).view(np.uint8))
+        if bw > 0 and bh > 0:
+            bx0, by0, bx1, by1 = x0 + bx, y0 + by, x0 + bx + bw - 1, y0 + by + bh - 1
+        else:
+            bx0 = bx1 = int(round(cu))
+            by0 = by1 = int(round(cv_))
+    lab["visible_fraction"] = frac
+    extra_box = layer.extra  # a tree's trunk box (x0, y0, x1, y1), static, drawn with it
+    if extra_box is not None:
+        bx0, by0 = min(bx0, extra_box[0]), min(by0, extra_box[1])
+        bx1, by1 = max(bx1, extra_box[2]), max(by1, extra_box[3])
+    bw, bh = bx1 - bx0 + 1, by1 - by0 + 1
+    size = outline_size if frac >= 0.999 else min(outline_size, float(max(bw, bh)))
+    lab.update(bbox_x_px=bx0, bbox_y_px=by0, bbox_w_px=bw, bbox_h_px=bh, size_px=float(size),
+               centroid_u_px=cu, centroid_v_px=cv_,
+               visible=bool(frac >= VISIBLE_MIN_FRACTION and cov >= VISIBLE_MIN_AREA_PX))
+    return lab
+
+
+def _hidden_label(lab: dict) -> dict:
+    lab.update(bbox_x_px=0, bbox_y_px=0, bbox_w_px=0, bbox_h_px=0, visible=False, size_px=0.0,
+               centroid_u_px=math.nan, centroid_v_px=math.nan, visible_fraction=0.0)
+    return lab
+
+
+def render_objects(objs, k: int, c: Canvas, before_draw=None) -> list[dict]:
+    """Draw the objects present in frame k on ``c`` with depth order; return their labels.
+
+    Visibility: nearest first, each patch's coverage minus what nearer patches cover (and,
+    for air objects, minus the ground ring: ``c.sky_frac``). Drawing: farthest first.
+    ``before_draw()``, when given, runs after every object has sampled the sky (``c.Y``
+    still the bare sky) and before anything is drawn: the ground ring is composed there.
+    """
+    labels, layers = [], []
+    for o in objs:
+        lab, layer = o.prepare(k, c)
+        if layer is not None:
+            layers.append(layer)
+        elif lab is not None:
+            labels.append(lab)
+    if before_draw is not None:
+        before_draw()
+    layers.sort(key=lambda L: L.range_m)
+    n = len(layers)
+    if n:
+        R = np.array([L.rect for L in layers])            # (n, 4) x0, y0, x1, y1
+        ov = ((np.minimum(R[:, None, 2], R[None, :, 2]) > np.maximum(R[:, None, 0], R[None, :, 0]))
+              & (np.minimum(R[:, None, 3], R[None, :, 3]) > np.maximum(R[:, None, 1],
+                                                                      R[None, :, 1])))
+        ov &= np.tri(n, k=-1, dtype=bool)                 # only nearer ones (j < i) hide i
+        any_ov = ov.any(1)
+        hides = ov.any(0)
+    for i, L in enumerate(layers):
+        x0, y0, x1, y1 = L.rect
+        if L.alpha is None:   # lazy: coverage only when it is hidden or hides something
+            if not any_ov[i] and not hides[i]:
+                continue
+            L.alpha = L.lazy[0]()
+        occ = None
+        for j in (np.nonzero(ov[i])[0] if any_ov[i] else ()):
+            M = layers[j]
+            mx0, my0, mx1, my1 = M.rect
+            ix0, iy0, ix1, iy1 = max(x0, mx0), max(y0, my0), min(x1, mx1), min(y1, my1)
+            if ix0 >= ix1 or iy0 >= iy1:
+                continue
+            if occ is None:
+                occ = np.zeros(L.alpha.shape, np.float32)
+            occ[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] += M.vis[iy0 - my0:iy1 - my0,
+                                                                ix0 - mx0:ix1 - mx0]
+        vis = L.alpha
+        if L.air and c.sky_frac is not None:
+            vis = vis * c.sky_frac[y0:y1, x0:x1]
+        if occ is not None:
+            np.minimum(occ, 1.0, out=occ)
+            vis = vis * (1.0 - occ)
+        L.vis = vis
+    for L in reversed(layers):
+        L.obj.render(L, c)
+    for L in layers:
+        labels.append(_finish(L))
+    labels.sort(key=lambda d: d["object_id"])
+    return labels
+
+
+class _Drawn:
+    """Base of drawable objects: ``draw`` = prepare + visibility by ``c.occ`` + render."""
+
+    def draw(self, k: int, c: Canvas):
+        lab, L = self.prepare(k, c)
+        if L is None:
+            return lab
+        if L.alpha is None:
+            L.alpha = L.lazy[0]()
+        x0, y0, x1, y1 = L.rect
+        vis = L.alpha
+        if L.air and c.sky_frac is not None:
+            vis = vis * c.sky_frac[y0:y1, x0:x1]
+        if c.occ is not None:
+            vis = vis * (c.occ[y0:y1, x0:x1] == 0)
+        L.vis = vis
+        self.render(L, c)
+        return _finish(L)
 
 
 def _in_lens(cam: Camera, d_enu: np.ndarray) -> np.ndarray:
@@ -117,7 +292,7 @@ def _in_lens(cam: Camera, d_enu: np.ndarray) -> np.ndarray:
     return th <= math.radians(cam.lens.max_theta_deg)
 
 
-class _Projected:
+class _Projected(_Drawn):
     """Base: pixel coordinates (T, P, 2) of outline points and of the reference point (T, 2)."""
 
     layer = "sky"
@@ -142,8 +317,8 @@ class _Projected:
 class AircraftObject(_Projected):
     """An aircraft silhouette along its path, drawn with supersampled exact coverage.
 
-    Drawn after the ground ring and the trees, through the occluder mask, so that what is
-    hidden is neither drawn nor counted in its label's coverage and centroid.
+    Drawn in depth order with the other objects (:func:`render_objects`) and hidden by the
+    ground ring; its label's coverage, centroid and bbox count only the unhidden part.
     """
 
     layer = "air"
@@ -189,22 +364,23 @@ class AircraftObject(_Projected):
             self._c0 = c0
         return self._chunk[k - c0]
 
-    def draw(self, k: int, c: Canvas):
+    def prepare(self, k: int, c: Canvas):
+        """(label, Layer) of frame k; Layer None when nothing can be drawn."""
         if not self.active[k]:
-            return None
+            return None, None
         u, v = self.ref[k]
         pts = self.outline_px(k)
         rng_m = self.range_m[k]
         W, H = c.W, c.H
         no = (0, 0, 0, 0)
         if not self.in_lens[k] or not np.all(np.isfinite(pts)):
-            return _label(self, k, u, v, 0.0, no, False, rng_m)
+            return _hidden_label(_label(self, k, u, v, 0.0, no, False, rng_m)), None
         umin, vmin = pts.min(0)
         umax, vmax = pts.max(0)
         size = float(max(umax - umin, vmax - vmin))
         patch = _even_patch(umin, umax, vmin, vmax, W, H)
         if patch is None or size > 2 * max(W, H):
-            return _label(self, k, u, v, size, no, False, rng_m)
+            return _hidden_label(_label(self, k, u, v, size, no, False, rng_m)), None
         x0, y0, x1, y1 = patch
         w, h = x1 - x0, y1 - y0
         s = 4 if max(w, h) <= 160 else 2 if max(w, h) <= 480 else 1
@@ -229,20 +405,25 @@ class AircraftObject(_Projected):
         else:
             alpha = m1.astype(np.float32)
         alpha *= 1.0 / 255.0
-        vis_alpha = alpha * (c.occ[y0:y1, x0:x1] == 0)
-        cov = float(vis_alpha.sum())
-        if cov <= 1e-6:
-            return _label(self, k, u, v, size, no, False, rng_m)
-        xs = np.arange(x0, x1, dtype=np.float32)
-        ys = np.arange(y0, y1, dtype=np.float32)
-        cu = float((vis_alpha.sum(0) * xs).sum() / cov)
-        cv_ = float((vis_alpha.sum(1) * ys).sum() / cov)
-        # colour: a fraction of the local sky luma, fading with range (extinction)
+        tot = float(alpha.sum())
+        if tot <= 1e-6:
+            return _hidden_label(_label(self, k, u, v, size, no, False, rng_m)), None
+        # colour: a fraction of the local sky luma (before anything is drawn), fading with
+        # range (extinction); sampled at the centroid of the whole silhouette
+        cu = float((alpha.sum(0) * np.arange(x0, x1)).sum() / tot)
+        cv_ = float((alpha.sum(1) * np.arange(y0, y1)).sum() / tot)
         iu = int(min(max(round(cu), 0), W - 1))
         iv = int(min(max(round(cv_), 0), H - 1))
-        sky_y = float(c.Y[iv, iu])
+        sky_y = float(c.sky_y[iv, iu])
         ce = self.contrast * math.exp(-rng_m / self.visibility_m)
         lum = min(255.0, max(0.0, sky_y * (1 - ce)))
+        lab = _label(self, k, u, v, size, no, True, rng_m, cu, cv_, sky_y - lum)
+        return lab, Layer(self, k, rng_m, x0, y0, alpha, True, lab,
+                          paint=(polys, origin, sky_y, ce))
+
+    def render(self, L: Layer, c: Canvas) -> None:
+        polys, origin, sky_y, ce = L.paint
+        h, w = L.alpha.shape
         # shading: each part's contrast scaled by its shade (drawn at 1x; coverage is exact)
         shade = np.ones((h, w), np.float32)
         for j in [j for j, sh in enumerate(self.shades) if sh != 1.0] + [
@@ -250,16 +431,7 @@ class AircraftObject(_Projected):
             q = np.rint((polys[j] - origin) * _ONE).astype(np.int32)
             cv2.fillPoly(shade, [q], float(self.shades[j]), cv2.LINE_8, _SHIFT)
         lum_map = np.clip(sky_y * (1 - ce * shade), 0, 255)
-        c.blend(x0, y0, alpha, (lum_map, 128 + self.tint[0], 128 + self.tint[1]))
-        nz = np.nonzero(vis_alpha > 0.02)
-        if len(nz[0]):
-            bx0, bx1 = x0 + int(nz[1].min()), x0 + int(nz[1].max())
-            by0, by1 = y0 + int(nz[0].min()), y0 + int(nz[0].max())
-            bbox = (bx0, by0, bx1 - bx0 + 1, by1 - by0 + 1)
-        else:
-            bbox = no
-        visible = cov >= 0.25
-        return _label(self, k, u, v, size, bbox, visible, rng_m, cu, cv_, sky_y - lum)
+        c.blend(L.x0, L.y0, L.draw_alpha(c), (lum_map, 128 + self.tint[0], 128 + self.tint[1]))
 
 
 class BirdObject(_Projected):
@@ -315,24 +487,34 @@ class BirdObject(_Projected):
         self._project(cam, pts - cam_origin, P)
         self.lum = rng.uniform(25, 80)
 
-    def draw(self, k: int, c: Canvas):
+    def prepare(self, k: int, c: Canvas):
         pts = self.px[k]
         u, v = self.ref[k]
         umin, vmin = pts.min(0)
         umax, vmax = pts.max(0)
-        bbox = _bbox_from_extent(umin, umax, vmin, vmax, c.W, c.H)
-        size = max(umax - umin, vmax - vmin)
-        if not self._ref_in_image(k) or c.occ[int(round(v)), int(round(u))] != 0:
-            return _label(self, k, u, v, size, bbox, False, self.range_m[k])
-        sky_y = float(c.Y[int(round(v)), int(round(u))])
-        c.fill([pts], (self.lum, 128, 128))
-        m = cv2.moments(pts.astype(np.float32))
-        cu, cv_ = ((m["m10"] / m["m00"], m["m01"] / m["m00"]) if m["m00"] > 1e-9 else (u, v))
-        return _label(self, k, u, v, size, bbox, True, self.range_m[k], cu, cv_,
-                      sky_y - self.lum)
+        size = float(max(umax - umin, vmax - vmin))
+        no = (0, 0, 0, 0)
+        patch = _even_patch(umin, umax, vmin, vmax, c.W, c.H)
+        if not self._ref_in_image(k) or patch is None:
+            return _hidden_label(_label(self, k, u, v, size, no, False, self.range_m[k])), None
+        sky_y = float(c.sky_y[int(round(v)), int(round(u))])
+        lab = _label(self, k, u, v, size, no, True, self.range_m[k], u, v, sky_y - self.lum)
+        # anti-aliased fill (as Canvas.fill draws it: a bird of a pixel or two stays a
+        # visible speck), blended through the ground ring
+        L = _aa_layer(self, k, [pts], c, True, lab)
+        if L is None:
+            return _hidden_label(lab), None
+        return lab, L
+
+    def render(self, L: Layer, c: Canvas) -> None:
+        x0, y0, x1, y1 = L.rect
+        if c.sky_frac is None or c.sky_frac[y0:y1, x0:x1].min() >= 1.0:
+            c.fill([self.px[L.k]], (self.lum, 128, 128))      # open sky: the same, faster
+        else:
+            c.blend(x0, y0, L.draw_alpha(c), (self.lum, 128, 128))
 
 
-class InsectObject:
+class InsectObject(_Drawn):
     """An insect centimetres from the lens: large, defocus-blurred, fast and erratic."""
 
     layer = "lens"
@@ -380,20 +562,20 @@ class InsectObject:
                                                       / (self.radius_px + self.blur_px)) ** 2)
         self.lum = rng.uniform(10, 50)
 
-    def draw(self, k: int, c: Canvas):
+    def prepare(self, k: int, c: Canvas):
         if not self.active[k]:
-            return None
+            return None, None
         u, v = self.ref[k]
         r, b = float(self.radius_px[k]), float(self.blur_px[k])
         k0 = max(k - 1, 0)
         du, dv = (self.ref[k] - self.ref[k0]) * 0.5   # motion blur over half a frame
         ext = r + 3 * b + abs(du) + abs(dv) + 2
-        bbox = _bbox_from_extent(u - r - b, u + r + b, v - r - b, v + r + b, c.W, c.H)
+        no = (0, 0, 0, 0)
         if not (self.in_lens[k] and 0 <= u < c.W and 0 <= v < c.H):
-            return _label(self, k, u, v, 2 * r, bbox, False, self.range_m[k])
+            return _hidden_label(_label(self, k, u, v, 2 * r, no, False, self.range_m[k])), None
         patch = _even_patch(u - ext, u + ext, v - ext, v + ext, c.W, c.H, pad=0)
         if patch is None:
-            return _label(self, k, u, v, 2 * r, bbox, False, self.range_m[k])
+            return _hidden_label(_label(self, k, u, v, 2 * r, no, False, self.range_m[k])), None
         x0, y0, x1, y1 = patch
         # defocus blur: draw and blur at a reduced scale q (a wide Gaussian is smooth)
         q = max(1, int(b // 1.5))
@@ -409,13 +591,14 @@ class InsectObject:
         if q > 1:
             a = cv2.resize(a, (wq * q, hq * q), interpolation=cv2.INTER_LINEAR)
         a = np.ascontiguousarray(a[:y1 - y0, :x1 - x0])
-        sky_y = float(c.Y[int(v), int(u)])
-        c.blend(x0, y0, a, (self.lum, 128, 128))
-        cov = max(float(a.sum()), 1e-9)
-        cu = float((a.sum(0) * np.arange(x0, x1)).sum() / cov)
-        cv_ = float((a.sum(1) * np.arange(y0, y1)).sum() / cov)
-        return _label(self, k, u, v, 2 * r, bbox, True, self.range_m[k], cu, cv_,
-                      sky_y - self.lum)
+        if float(a.sum()) <= 1e-6:
+            return _hidden_label(_label(self, k, u, v, 2 * r, no, False, self.range_m[k])), None
+        sky_y = float(c.sky_y[int(v), int(u)])
+        lab = _label(self, k, u, v, 2 * r, no, True, self.range_m[k], u, v, sky_y - self.lum)
+        return lab, Layer(self, k, self.range_m[k], x0, y0, a, False, lab)
+
+    def render(self, L: Layer, c: Canvas) -> None:
+        c.blend(L.x0, L.y0, L.alpha, (self.lum, 128, 128))
 
 
 class GroundObject(_Projected):
@@ -452,17 +635,25 @@ class GroundObject(_Projected):
         self._project(cam, pts, P)
         self.pts_in_lens = _in_lens(cam, pts)
 
-    def draw(self, k: int, c: Canvas):
+    def prepare(self, k: int, c: Canvas):
         pts = self.px[k]
         u, v = self.ref[k]
         umin, vmin = pts.min(0)
         umax, vmax = pts.max(0)
-        size = max(umax - umin, vmax - vmin)
-        bbox = _bbox_from_extent(umin, umax, vmin, vmax, c.W, c.H)
-        if not (self._ref_in_image(k) and self.pts_in_lens[k].all()) or size > c.W / 3:
-            return _label(self, k, u, v, size, (0, 0, 0, 0), False, self.range_m[k])
-        c.fill([self._hull(k)], self.yuv)
-        return _label(self, k, u, v, size, bbox, True, self.range_m[k], u, v)
+        size = float(max(umax - umin, vmax - vmin))
+        no = (0, 0, 0, 0)
+        if not self._drawn(k):
+            return _hidden_label(_label(self, k, u, v, size, no, False, self.range_m[k])), None
+        hull = self._hull(k)
+        L = _aa_layer(self, k, [hull], c, False, _label(self, k, u, v, size, no, True,
+                                                        self.range_m[k], u, v), lazy=True)
+        if L is None:
+            return _hidden_label(_label(self, k, u, v, size, no, False, self.range_m[k])), None
+        L.paint = hull
+        return L.lab, L
+
+    def render(self, L: Layer, c: Canvas) -> None:
+        c.fill([L.paint], self.yuv)
 
     def _drawn(self, k) -> bool:
         pts = self.px[k]
@@ -472,15 +663,10 @@ class GroundObject(_Projected):
     def _hull(self, k):
         return cv2.convexHull(self.px[k].astype(np.float32))[:, 0, :].astype(float)
 
-    def occlude(self, k: int, occ: np.ndarray) -> None:
-        """Mark this object's pixels in the occluder mask (before the sky objects draw)."""
-        if self._drawn(k):
-            cv2.fillPoly(occ, [np.rint(self._hull(k) * _ONE).astype(np.int32)], 255,
-                         cv2.LINE_8, _SHIFT)
 
 
 class TreeObject(_Projected):
-    """A tree crown near the horizon swaying in the wind (its trunk is in the ground layer)."""
+    """A tree crown near the horizon swaying in the wind (its trunk is in the ground ring)."""
 
     layer = "ground"
     cls = "tree"
@@ -491,11 +677,8 @@ class TreeObject(_Projected):
         self.object_id = object_id
         d = rng.uniform(20, 80)
         az = rng.uniform(0, 2 * math.pi)
-        if free_sector_deg is not None:  # keep a sector (e.g. the approach) clear of trees
-            lo, hi = free_sector_deg
-            width = (hi - lo) % 360.0
-            if width > 0:
-                az = math.radians((hi + rng.uniform(0, 360.0 - width)) % 360.0)
+        if free_sector_deg is not None:  # keep sectors (e.g. the approach) clear of trees
+            az = math.radians(_free_azimuth_deg(free_sector_deg, rng.uniform(0, 1)))
         R = rng.uniform(2.0, 5.0)
         hc = rng.uniform(5, 12)
         e_r = np.array([math.sin(az), math.cos(az), 0.0])
@@ -549,24 +732,87 @@ class TreeObject(_Projected):
         sky.sky_mask[:] = 255 - sky.ground_mask
         sky.sky_mask_uv[:] = 255 - sky.ground_mask_uv
 
-    def draw(self, k: int, c: Canvas):
+    def prepare(self, k: int, c: Canvas):
         pts = self.px[k]
         u, v = self.ref[k]
         ext = pts if self.trunk_px is None else np.concatenate([pts, self.trunk_px])
         umin, vmin = ext.min(0)   # the tree's extent includes its (static) trunk
         umax, vmax = ext.max(0)
-        size = max(umax - umin, vmax - vmin)
-        bbox = _bbox_from_extent(umin, umax, vmin, vmax, c.W, c.H)
+        size = float(max(umax - umin, vmax - vmin))
+        no = (0, 0, 0, 0)
         if not self._ref_in_image(k):
-            return _label(self, k, u, v, size, (0, 0, 0, 0), False, self.range_m[k])
-        c.fill([pts], self.yuv)
-        return _label(self, k, u, v, size, bbox, True, self.range_m[k], u, v)
+            return _hidden_label(_label(self, k, u, v, size, no, False, self.range_m[k])), None
+        L = _aa_layer(self, k, [pts], c, False, _label(self, k, u, v, size, no, True,
+                                                       self.range_m[k], u, v), lazy=True)
+        if L is None:
+            return _hidden_label(_label(self, k, u, v, size, no, False, self.range_m[k])), None
+        if self.trunk_px is not None:
+            t0, t1 = self.trunk_px.min(0), self.trunk_px.max(0)
+            bx, by, bw, bh = _bbox_from_extent(t0[0], t1[0], t0[1], t1[1], c.W, c.H)
+            if bw > 0 and bh > 0:
+                L.extra = (bx, by, bx + bw - 1, by + bh - 1)
+        L.paint = pts
+        return L.lab, L
 
-    def occlude(self, k: int, occ: np.ndarray) -> None:
-        """Mark the crown's pixels in the occluder mask (before the sky objects draw)."""
-        if self._ref_in_image(k):
-            cv2.fillPoly(occ, [np.rint(self.px[k] * _ONE).astype(np.int32)], 255,
-                         cv2.LINE_AA, _SHIFT)
+    def render(self, L: Layer, c: Canvas) -> None:
+        c.fill([L.paint], self.yuv)
+
+
+def _tree_sectors(free) -> list[tuple[float, float]]:
+    """[from, to] or [[from, to], ...] (degrees, clockwise) -> list of (from, to)."""
+    if len(free) and np.ndim(free[0]) == 0:
+        free = [free]
+    return [(float(a), float(b)) for a, b in free]
+
+
+def _free_azimuth_deg(free, x: float) -> float:
+    """The azimuth (deg) at fraction x in [0, 1) of the length of the azimuths outside
+    every sector of ``free`` (trees' ``tree_free_azimuth_deg``); uniform for uniform x."""
+    sectors = _tree_sectors(free)
+    if len(sectors) == 1:   # one sector: from its end, clockwise
+        lo, hi = sectors[0]
+        width = (hi - lo) % 360.0
+        return (hi + x * (360.0 - width)) % 360.0 if width > 0 else 360.0 * x
+    grid = (np.arange(3600) + 0.5) / 10.0        # 0.1-degree bins
+    free_bin = np.ones(3600, bool)
+    for lo, hi in sectors:
+        free_bin &= ~(((grid - lo) % 360.0) <= ((hi - lo) % 360.0))
+    idx = np.nonzero(free_bin)[0]
+    if not len(idx):
+        return 360.0 * x
+    f = x * len(idx)
+    i = min(int(f), len(idx) - 1)
+    return float((idx[i] + (f - i)) / 10.0) % 360.0
+
+
+def _aa_layer(obj, k, polys, c: Canvas, air: bool, lab: dict, lazy: bool = False):
+    """Layer of polygons drawn with ``Canvas.fill`` (anti-aliased): the same coverage."""
+    allp = polys[0] if len(polys) == 1 else np.concatenate(polys)
+    lo, hi = allp.min(0), allp.max(0)
+    patch = _even_patch(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), c.W, c.H)
+    if patch is None:
+        return None
+    x0, y0, x1, y1 = patch
+
+    def make_alpha():
+        m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        off = np.array([x0, y0], float)
+        cv2.fillPoly(m, [np.rint((p - off) * _ONE).astype(np.int32) for p in polys], 255,
+                     cv2.LINE_AA, _SHIFT)
+        return np.multiply(m, np.float32(1.0 / 255.0), dtype=np.float32)
+
+    if lazy and len(polys) == 1 and not air:
+        # large ground-layer polygons: when nothing overlaps them their label comes from the
+        # polygon itself (area centroid, extent box), the coverage is never rasterized
+        mo = cv2.moments(polys[0].astype(np.float32))
+        if mo["m00"] > 4.0 and lo[0] >= 0 and lo[1] >= 0 and hi[0] <= c.W - 1 \
+                and hi[1] <= c.H - 1:
+            bx, by, bw, bh = _bbox_from_extent(lo[0], hi[0], lo[1], hi[1], c.W, c.H)
+            stats = (float(mo["m00"]), float(mo["m10"] / mo["m00"]),
+                     float(mo["m01"] / mo["m00"]), bx, by, bx + bw - 1, by + bh - 1)
+            return Layer(obj, k, obj.range_m[k], x0, y0, None, air, lab,
+                         rect=(x0, y0, x1, y1), lazy=(make_alpha, stats))
+    return Layer(obj, k, obj.range_m[k], x0, y0, make_alpha(), air, lab)
 
 
 def make_distractors(dis, cam: Camera, t_s: np.ndarray, rng: np.random.Generator,

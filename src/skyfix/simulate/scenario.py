@@ -185,7 +185,8 @@ class DistractorSpec:
     ground: int = 3
     trees: int = 6
     bird_range_m: tuple[float, float] = (20.0, 250.0)
-    tree_free_azimuth_deg: tuple[float, float] | None = None  # [from, to] clockwise: no trees
+    # [from, to] clockwise, or a tuple of such sectors: no trees there
+    tree_free_azimuth_deg: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -392,6 +393,26 @@ def _path(t: _T, scen_runway: RunwaySpec | None, origin: Geodetic, base_dir, dur
     return p
 
 
+def _sectors(k: "_T", key: str):
+    """[from, to] (degrees, clockwise) or a list of such pairs."""
+    v = k.raw(key)
+    if isinstance(v, list) and v and all(isinstance(x, list) for x in v):
+        out = []
+        for x in v:
+            if (len(x) != 2 or not all(isinstance(y, (int, float)) and not isinstance(y, bool)
+                                       and math.isfinite(y) for y in x)):
+                raise ConfigError(k.file, k.key(key),
+                                  "[from_deg, to_deg] or a list of [from_deg, to_deg]", v)
+            out.append((float(x[0]), float(x[1])))
+        return tuple(out)
+    if (not isinstance(v, list) or len(v) != 2 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            for x in v)):
+        raise ConfigError(k.file, k.key(key), "[from_deg, to_deg] or a list of [from_deg, to_deg]",
+                          v)
+    return (float(v[0]), float(v[1]))
+
+
 def scenario_from_dict(doc: dict, *, source: str = "<scenario>", text: str = "",
                        base_dir: str | Path | None = None) -> Scenario:
     """Validate a parsed scenario document (see :func:`load_scenario`)."""
@@ -504,7 +525,7 @@ def scenario_from_dict(doc: dict, *, source: str = "<scenario>", text: str = "",
             birds=k.int("birds", dis.birds, 0, 200), insects=k.int("insects", dis.insects, 0, 50),
             ground=k.int("ground", dis.ground, 0, 100), trees=k.int("trees", dis.trees, 0, 100),
             bird_range_m=k.vec("bird_range_m", 2, list(dis.bird_range_m)),
-            tree_free_azimuth_deg=(k.vec("tree_free_azimuth_deg", 2)
+            tree_free_azimuth_deg=(_sectors(k, "tree_free_azimuth_deg")
                                    if k.has("tree_free_azimuth_deg") else None))
         if not 1 <= dis.bird_range_m[0] < dis.bird_range_m[1]:
             raise ConfigError(source, k.key("bird_range_m"), "[near_m, far_m], 1 <= near < far",

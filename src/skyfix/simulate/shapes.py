@@ -1,10 +1,14 @@
 """3D silhouettes of aircraft and birds: planar polygons in the body frame.
 
 Body frame: x forward, y left, z up, metres, origin at the reference point (the point the
-truth trajectory gives). A solid is approximated by a few planar polygons (planform of wings
-and tail, top and side outlines of the fuselage, fin); the union of their projections is
-its silhouette from any aspect. Edges are subdivided so that projecting them point by point
-through a fish-eye lens bends them correctly.
+truth trajectory gives). Aircraft models are centred so that the reference point is the
+contrast-weighted centroid of the planform seen from below (each part weighted by its shade
+and opacity, as drawn): the point a camera's brightness-weighted blob centroid converges to
+for an aircraft overhead (x, y), and the centroid of the side outline in height (z). A solid
+is approximated by a few planar polygons (planform of wings and tail, top and side outlines
+of the fuselage, fin); the union of their projections is its silhouette from any aspect.
+Edges are subdivided so that projecting them point by point through a fish-eye lens bends
+them correctly.
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Silhouette", "aircraft_silhouette", "subdivide", "bird_points"]
+__all__ = ["Silhouette", "aircraft_silhouette", "subdivide", "bird_points",
+           "planform_centroid"]
 
 
 @dataclass(frozen=True)
@@ -147,8 +152,66 @@ def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhou
             shades[i] = 1.15 if kind == "jet" else 1.0   # nacelles; prop disc
     else:
         shades[2] = shades[3] = 0.9    # tail boom
-    polys = tuple(subdivide(np.asarray(p, float), seg) for p in polys)
+    polys = [subdivide(np.asarray(p, float), seg) for p in polys]
+    ref = planform_centroid(polys, alphas, shades)
+    polys = tuple(p - ref for p in polys)
     return Silhouette(polys, tuple(alphas), tuple(shades))
+
+
+def _weighted_view(polys, alphas, shades, axes, n_px: int = 512):
+    """Contrast weight (alpha x shade) of the union of the polygons projected on two body axes.
+
+    Composed as the renderer composes a silhouette (opaque parts: union; translucent parts:
+    maximum; shades painted non-1 first, then the opaque parts of shade 1). Returns the
+    weight raster and the (2,) origin and pixel size (m) of its grid.
+    """
+    import cv2
+
+    pts2 = [np.asarray(p)[:, axes] for p in polys]
+    allp = np.concatenate(pts2)
+    lo = allp.min(0)
+    step = float(np.ptp(allp, axis=0).max()) / (n_px - 8)
+    lo = lo - 4 * step
+    q = [np.rint((p - lo) / step * 16 - 8).astype(np.int32) for p in pts2]  # pixel centres
+    opaque = np.zeros((n_px, n_px), np.uint8)
+    alpha = np.zeros((n_px, n_px), np.float32)
+    for qi, a in zip(q, alphas):
+        if a >= 1.0:
+            cv2.fillPoly(opaque, [qi[:, ::-1]], 255, cv2.LINE_8, 4)
+        else:
+            tmp = np.zeros((n_px, n_px), np.float32)
+            cv2.fillPoly(tmp, [qi[:, ::-1]], float(a), cv2.LINE_8, 4)
+            np.maximum(alpha, tmp, out=alpha)
+    alpha[opaque > 0] = 1.0
+    shade = np.ones((n_px, n_px), np.float32)
+    order = [j for j, sh in enumerate(shades) if sh != 1.0] + [
+        j for j, sh in enumerate(shades) if sh == 1.0 and alphas[j] >= 1]
+    for j in order:
+        cv2.fillPoly(shade, [q[j][:, ::-1]], float(shades[j]), cv2.LINE_8, 4)
+    return alpha * shade, lo, step
+
+
+def planform_centroid(polys, alphas, shades) -> np.ndarray:
+    """Reference point (3,) of a silhouette in its body frame (m); see the module docstring.
+
+    x, y: centroid of the planform seen from below (projection on the body x-y plane),
+    weighted by each part's opacity and shade (its contrast, as drawn); z: the same for the
+    side outline (x-z plane). Rows of the raster are the first axis, columns the second.
+    """
+    ref = np.zeros(3)
+    for axes in ((0, 1), (0, 2)):
+        w, lo, step = _weighted_view(polys, alphas, shades, axes)
+        tot = float(w.sum())
+        if tot <= 0:
+            continue
+        i = np.arange(w.shape[0], dtype=float)
+        c0 = (float((w.sum(1) * i).sum() / tot) + 0.5) * step + lo[0]
+        c1 = (float((w.sum(0) * i).sum() / tot) + 0.5) * step + lo[1]
+        if axes == (0, 1):
+            ref[0], ref[1] = c0, c1
+        else:
+            ref[2] = c1
+    return ref
 
 
 def bird_points(span_m: float, flap: np.ndarray) -> np.ndarray:
