@@ -326,6 +326,43 @@ def test_nees_of_smoothed_positions_is_consistent(wander, size_fraction):
     assert lo < np.mean(nees) < 6.0, nees
 
 
+def _binned_sigma_check(config, seeds=range(3)):
+    """Pooled over seeds, per range bin: (rms 3D error / rms sigma_m, mean NEES)."""
+    out = {}
+    rows = []
+    for seed in seeds:
+        spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, false_tracks_per_site=0,
+                         clock_offsets_s={"A": 0.02, "B": -0.02}, max_range_m=1500)
+        res, _, truth, _ = run(spec, seed=20 + seed, config=config)
+        e, ft = errors(res, truth, 0.02)
+        P = truth_at(truth, 0, ft.t_s - 0.02)
+        rng = np.linalg.norm(P[:, None, :] - np.array(list(ATSUGI_SITES.values()))[None],
+                             axis=-1).max(-1)
+        rows.append((rng, (e ** 2).sum(1), np.trace(ft.cov_p, axis1=1, axis2=2),
+                     np.einsum("ei,eij,ej->e", e, np.linalg.inv(ft.cov_p), e)))
+    rng, e2, s2, nees = (np.concatenate(c) for c in zip(*rows))
+    for lo, hi in [(0, 500), (500, 1000), (1000, 1600)]:
+        m = (rng > lo) & (rng <= hi)
+        out[hi] = (float(np.sqrt(e2[m].mean() / s2[m].mean())), float(nees[m].mean()))
+    return out
+
+
+def test_sigma_is_neither_much_smaller_nor_much_larger_than_the_error_per_range_bin():
+    # white centroid noise (0.5 px): the reported sigma_m must match the actual 3D error in
+    # every range bin (ratio of RMS error to RMS sigma near 1, NEES near 3), not only on
+    # average over the track
+    for hi, (ratio, nees) in _binned_sigma_check(FuseConfig(sigma_size_fraction=0.0)).items():
+        assert 0.5 < ratio < 2.0, (hi, ratio, nees)
+        assert 1.2 < nees < 7.0, (hi, ratio, nees)
+
+
+def test_sigma_check_detects_an_inflated_model():
+    # the same check fails when the model adds a centroid wander the rays do not have
+    # (the end-to-end symptom before 2026-12-12: sigma_m 4-20x the error)
+    res = _binned_sigma_check(FuseConfig(sigma_size_fraction=0.08), seeds=range(1))
+    assert min(r for r, _ in res.values()) < 0.5, res
+
+
 # --- run folder -------------------------------------------------------------------------
 
 def _write_run(tmp_path, spec, seed=0, runway=None):

@@ -31,9 +31,16 @@ class FuseConfig:
     # per-ray noise: measured per track from second differences of the pixel track
     sigma_px_floor: float = 0.1
     sigma_px_default: float = 1.0
-    sigma_size_fraction: float = 0.08
-    # correlation time of that centroid wander (the smoother's weighting of it)
-    corr_time_s: float = 2.0
+    # per-axis 1-sigma of an extended object's centroid wander, as a fraction of its blob's
+    # extent (larger bbox side). Measured on simulator truth after the area-centroid
+    # detection (2026-12-12, atsugi seeds 0 and 1, both sites): 5-6 % on the close pass
+    # (< 100 m, 180 px blobs), ~1 % at 100-250 m, ~3 % (0.3-0.4 px) beyond; 0.08 (the
+    # figure before that detection change) made sigma_m 4-10x the actual error
+    sigma_size_fraction: float = 0.03
+    # correlation time of that centroid wander (the smoother's weighting of it). Measured:
+    # the autocorrelation of the centroid error against truth is ~0.5 at 0.33 s on the close
+    # pass and 0.2-0.5 at 1 s farther out (2 s made the smoother's sigma ~2x too large)
+    corr_time_s: float = 1.0
     noise_window: int = 31
     # interpolation of ray tracks onto common epochs
     max_gap_s: float = 0.35

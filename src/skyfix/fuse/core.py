@@ -195,6 +195,29 @@ def _drop_ground_objects(members, site_names, o, cfg):
     return keep, dropped
 
 
+def _ml_process_noise(t, X, R, k_corr: float, grid) -> tuple:
+    """The process noise density of highest innovation likelihood, judged on epochs one
+    correlation time apart (``k_corr`` epochs) with their full covariance ``R``.
+
+    The likelihood assumes independent measurement errors; a centroid error correlated over
+    ``k_corr`` epochs looks like motion at the full rate and pulls ``q`` up (less smoothing,
+    measured: 0.25 -> 0.79 m within 500 m on atsugi). At one epoch per correlation time the
+    errors are about independent. Falls back to the full grid with few epochs."""
+    stride = max(1, int(round(k_corr)))
+    if len(grid) < 2 or stride <= 1 or len(t) // stride < 8:
+        return tuple(grid)
+    best = None
+    for phase in range(0, stride, max(1, stride // 4)):
+        sl = slice(phase, None, stride)
+        if len(t[sl]) < 8:
+            continue
+        ll = rts_smooth(t[sl], X[sl], R[sl], grid).loglik
+        best = ll if best is None else best + ll
+    if best is None:
+        return tuple(grid)
+    return (float(np.asarray(grid, float)[int(np.argmax(best))]),)
+
+
 def _segments(t: np.ndarray, gap_s: float):
     cuts = np.flatnonzero(np.diff(t) > gap_s) + 1
     return list(zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(t)]])))
@@ -273,7 +296,9 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
             k_corr = max(1.0, cfg.corr_time_s / step)
             Cm = C + (k_corr - 1.0) * Ccorr
             for a, b in _segments(tk, cfg.split_gap_s):
-                sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], cfg.process_noise_grid)
+                grid = _ml_process_noise(tk[a:b], X[a:b], C[a:b] + Ccorr[a:b], k_corr,
+                                         cfg.process_noise_grid)
+                sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], grid)
                 pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
                 q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
             # the correlated part: in the smoother's measurements (corr_time_s > 0), else
