@@ -65,8 +65,19 @@ class DecisionConfig:
     at least ``net_min_duration_s``; net_ratio: a pass moves on, a tree sways back)
     (lengths_per_s: body lengths per second, range-free: aircraft ~1-4, birds 5-30);
     aircraft when sigmoid(z) >= 0.5, confidence sigmoid(z) (or 1 - it for other).
-    Untracked detections are aircraft only when their own CNN probability >=
-    ``untracked_min_prob``.
+    Untracked detections are aircraft when their own CNN probability >=
+    ``untracked_min_prob`` (1, the default: never by the CNN alone, which calls birds
+    aircraft; only on an aircraft track's gated path).
+
+    Gated path (``extend_*``): the class of an aircraft track is given to every other
+    detection (in another track, a part, or untracked) whose blob contains the track's
+    direction at that frame: inside the track's span its direction interpolated between
+    its own detections; beyond its ends (up to ``extend_s``) its direction extrapolated at
+    the rate fitted over its last/first ``extend_fit_s``, within a radius
+    ``extend_sigma_deg + extend_rate_fraction * rate * dt + extend_accel_deg_s2 * dt^2 / 2``
+    (the growth at most ``extend_max_deg``; beyond it the extrapolation stops) plus half the
+    track's blob size; the extrapolation stops after ``extend_coast_s`` without such a
+    detection, and where another of the aircraft tracks is present. ``extend_s = 0`` turns it off.
     """
 
     prior_logit: float = 0.0
@@ -85,7 +96,14 @@ class DecisionConfig:
     net_tolerance: float = 0.7
     w_net: float = 5.0
     net_min_duration_s: float = 2.0
-    untracked_min_prob: float = 0.99
+    untracked_min_prob: float = 1.0
+    extend_s: float = 3.0
+    extend_coast_s: float = 0.5
+    extend_fit_s: float = 1.0
+    extend_rate_fraction: float = 0.15
+    extend_accel_deg_s2: float = 2.0
+    extend_sigma_deg: float = 0.75
+    extend_max_deg: float = 3.0
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where="decision") -> "DecisionConfig":

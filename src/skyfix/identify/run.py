@@ -19,11 +19,11 @@ from skyfix.errors import ConfigError, DataError
 from skyfix.identify.classify import Classifier
 from skyfix.identify.config import IdentifyConfig, load_identify_config
 from skyfix.identify.screen import hue_histograms, hue_screen
-from skyfix.identify.track import rays_of, track_detections, track_features
+from skyfix.identify.track import blob_size_rad, rays_of, track_detections, track_features
 
 log = logging.getLogger(__name__)
 
-__all__ = ["identify_site", "identify_run", "decide_tracks", "REQUIRED_COLUMNS"]
+__all__ = ["identify_site", "identify_run", "decide_tracks", "gated_path", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("t_unix_s", "ray_e", "ray_n", "ray_u")
 
@@ -85,6 +85,124 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     f["class"] = np.where(prob >= 0.5, "aircraft", "other")
     f["confidence"] = np.where(prob >= 0.5, prob, 1 - prob)
     return f
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (rad) between unit vectors, stable for small angles."""
+    return 2 * np.arcsin(np.clip(np.linalg.norm(a - b, axis=-1) / 2, 0, 1))
+
+
+def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
+               track_id: np.ndarray, tracks, config) -> np.ndarray:
+    """Detections of other tracks (or none) whose blob contains a track's direction.
+
+    Parameters
+    ----------
+    t_unix_s : (N,) detection times
+    rays : (N, 3) unit ENU rays
+    size_rad : (N,) blob angular sizes
+    track_id : (N,) tracker output (-1: no track)
+    tracks : ids of the tracks whose path is followed (the aircraft tracks)
+    config : DecisionConfig (``extend_*`` fields)
+
+    Returns
+    -------
+    (N,) int64: the track whose gated path claims the detection, -1 where none. Inside a
+    track's span its direction is interpolated between its detections; beyond its ends it
+    is extrapolated at the rate fitted over ``extend_fit_s`` for up to ``extend_s``,
+    stopping after ``extend_coast_s`` without a claimed detection. The radius is
+    ``extend_sigma_deg + extend_rate_fraction * rate * dt + extend_accel_deg_s2 * dt^2 / 2``
+    (dt from the nearest own detection) plus half the sizes of both blobs.
+    """
+    c = config
+    t = np.asarray(t_unix_s, float)
+    owner = np.full(len(t), -1, np.int64)
+    if c.extend_s <= 0 or len(t) == 0:
+        return owner
+    sig = np.radians(c.extend_sigma_deg)
+    acc = np.radians(c.extend_accel_deg_s2)
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    tracks = [int(k) for k in tracks]
+    busy = {int(k): np.unique(t[track_id == k]) for k in tracks}
+    for k in tracks:
+        idx = np.nonzero(track_id == k)[0]
+        if len(idx) < 2:
+            continue
+        idx = idx[np.argsort(t[idx], kind="stable")]
+        tk, rk, sk = t[idx], rays[idx], size_rad[idx]
+        # inside the span: interpolate between the track's own detections
+        lo, hi = np.searchsorted(ts, tk[0], "left"), np.searchsorted(ts, tk[-1], "right")
+        cand = order[lo:hi]
+        cand = cand[(track_id[cand] != k) & (owner[cand] < 0)]
+        if len(cand):
+            j = np.clip(np.searchsorted(tk, t[cand]), 1, len(tk) - 1)
+            step = np.maximum(tk[j] - tk[j - 1], 1e-9)
+            w = np.clip((t[cand] - tk[j - 1]) / step, 0, 1)
+            pred = _unit(rk[j - 1] * (1 - w)[:, None] + rk[j] * w[:, None])
+            rate = _angle(rk[j - 1], rk[j]) / step
+            dt = np.minimum(t[cand] - tk[j - 1], tk[j] - t[cand]).clip(0)
+            ps = sk[j - 1] * (1 - w) + sk[j] * w
+            grow = np.minimum(c.extend_rate_fraction * rate * dt + 0.5 * acc * dt ** 2,
+                              np.radians(c.extend_max_deg))
+            r = sig + grow + 0.5 * ps
+            # across a longer gap the interpolation is no better than an extrapolation
+            ok = (_angle(rays[cand], pred) <= r) & (step <= c.extend_coast_s)
+            owner[cand[ok]] = k
+        # beyond the ends: extrapolate at the fitted rate
+        for forward in (True, False):
+            end = tk[-1] if forward else tk[0]
+            m = tk >= end - c.extend_fit_s if forward else tk <= end + c.extend_fit_s
+            if m.sum() < 2 or np.ptp(tk[m]) <= 0:
+                continue
+            A = np.column_stack([np.ones(m.sum()), tk[m] - end])
+            coef = np.linalg.lstsq(A, rk[m], rcond=None)[0]
+            p0, v = coef[0], coef[1]
+            n0 = np.linalg.norm(p0)
+            if n0 <= 0:
+                continue
+            rate = np.linalg.norm(v - (v @ p0) / n0 ** 2 * p0) / n0
+            s_end = float(np.min(sk[m]))
+            # where another of the tracks is present (the other half of a split pass), it
+            # is the object's direction: the extrapolation stops there
+            others = [busy[o] for o in tracks if o != k]
+            others = np.unique(np.concatenate(others)) if others else np.zeros(0)
+            if forward:
+                a, b = np.searchsorted(ts, end, "right"), np.searchsorted(ts, end + c.extend_s,
+                                                                          "right")
+            else:
+                a, b = np.searchsorted(ts, end - c.extend_s, "left"), np.searchsorted(ts, end,
+                                                                                      "left")
+            rows = order[a:b]
+            if not len(rows):
+                continue
+            ft, inv = np.unique(t[rows], return_inverse=True)
+            seq = range(len(ft)) if forward else range(len(ft) - 1, -1, -1)
+            last = 0.0
+            for i in seq:
+                dt = abs(ft[i] - end)
+                if dt - last > c.extend_coast_s:
+                    break
+                if len(others) and np.any(np.isclose(others, ft[i], rtol=0, atol=1e-6)):
+                    break
+                rr = rows[inv == i]
+                rr = rr[(track_id[rr] != k) & (owner[rr] < 0)]
+                if not len(rr):
+                    continue
+                pred = _unit(p0 + v * (ft[i] - end))
+                grow = c.extend_rate_fraction * rate * dt + 0.5 * acc * dt ** 2
+                if grow > np.radians(c.extend_max_deg):
+                    break  # the prediction no longer says where the object is
+                r = sig + grow + 0.5 * s_end
+                ok = _angle(rays[rr], pred[None, :]) <= r
+                if ok.any():
+                    owner[rr[ok]] = k
+                    last = dt
+    return owner
 
 
 def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
@@ -199,9 +317,27 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
             conf[m] = tconf[k]
         u = (tid < 0) & (part < 0)
         pu = np.nan_to_num(prob_all[u], nan=0.0)
-        air = pu >= config.decision.untracked_min_prob
+        # (untracked_min_prob >= 1: off, untracked detections are aircraft only on the
+        # gated path of an aircraft track, below)
+        air = (pu >= config.decision.untracked_min_prob) & (config.decision.untracked_min_prob < 1)
         cls[np.nonzero(u)[0][air]] = "aircraft"
         conf[u] = np.where(air, pu, np.where(np.isfinite(prob_all[u]), 1 - pu, 0.5))
+        # the aircraft's gated path: blobs of other tracks (a tree it passes over, the other
+        # half of a split close pass) or none that contain its direction become its parts
+        air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
+        owner = gated_path(t, rays, blob_size_rad(tr), tid, air_k, config.decision)
+        take = (owner >= 0) & (tid >= 0) & np.isin(tid, air_k, invert=True)
+        take |= (owner >= 0) & (tid < 0) & ((part < 0) | np.isin(part, air_k, invert=True))
+        if take.any():
+            tid = tid.copy()
+            part = part.copy()
+            tid[take] = -1
+            part[take] = owner[take]
+            cls[take] = "aircraft"
+            conf[take] = [tconf[k] for k in owner[take]]
+            tr = tr.copy()
+            tr["track_id"] = tid
+            tr["part_of_track"] = part
     out = tr.copy()
     out["class"] = pd.Series(cls, index=out.index, dtype="string")
     out["confidence"] = np.clip(conf, 0, 1)

@@ -1,0 +1,76 @@
+"""The gated path of an aircraft track (skyfix.identify.run.gated_path)."""
+
+import numpy as np
+
+from skyfix.frames import az_el_to_unit_enu
+from skyfix.identify.config import DecisionConfig
+from skyfix.identify.run import gated_path
+
+
+def _ray(az_deg, el_deg):
+    r = az_el_to_unit_enu(np.radians(az_deg), np.radians(el_deg))
+    return np.asarray(r, float).reshape(-1, 3)
+
+
+def _scene():
+    """An aircraft track at 10 deg/s in azimuth (el 20) for t in [0, 2] s at 10 fps, then
+    three seconds on: the same motion seen only inside a stationary tree track's blobs
+    (centroids ON the path until t = 3 s), a stationary tree 8 deg off the path, and a
+    bird 20 deg away."""
+    t, rays, size, tid = [], [], [], []
+    for i in range(21):  # the aircraft's own track, id 1
+        t.append(i / 10)
+        rays.append(_ray(100 + 10 * i / 10, 20))
+        size.append(np.radians(1.0))
+        tid.append(1)
+    for i in range(21, 51):
+        ti = i / 10
+        if ti <= 3.0:  # merged with tree 2: centroid near the aircraft's direction
+            t.append(ti)
+            rays.append(_ray(100 + 10 * ti + 0.2, 20.1))
+            size.append(np.radians(6.0))
+            tid.append(2)
+        t.append(ti)  # tree 3: stationary, well off the path
+        rays.append(_ray(130, 12))
+        size.append(np.radians(6.0))
+        tid.append(3)
+        t.append(ti)  # a bird far away
+        rays.append(_ray(150, 40))
+        size.append(np.radians(0.3))
+        tid.append(-1)
+    for ti in (3.6, 3.7):  # on the predicted path again, but after a gap > extend_coast_s
+        t.append(ti)
+        rays.append(_ray(100 + 10 * ti, 20))
+        size.append(np.radians(1.0))
+        tid.append(-1)
+    return (np.asarray(t), np.vstack(rays), np.asarray(size), np.asarray(tid))
+
+
+def test_extrapolated_path_claims_blobs_on_it_only():
+    t, rays, size, tid = _scene()
+    owner = gated_path(t, rays, size, tid, [1], DecisionConfig())
+    on_path = (tid == 2)
+    assert np.all(owner[on_path] == 1)  # the merged tree blobs on the aircraft's path
+    assert np.all(owner[tid == 3] == -1)  # the tree off the path
+    assert np.all(owner[(tid == -1) & (np.abs(rays[:, 2] - _ray(150, 40)[0, 2]) < 1e-9)] == -1)
+    late = (tid == -1) & (t > 3.5) & (size > np.radians(0.5))
+    assert late.sum() == 2 and np.all(owner[late] == -1)  # extrapolation stopped at the gap
+    assert np.all(owner[tid == 1] == -1)  # its own detections are not "claimed"
+
+
+def test_off_and_split_pass():
+    t, rays, size, tid = _scene()
+    assert np.all(gated_path(t, rays, size, tid, [1], DecisionConfig(extend_s=0)) == -1)
+    # when the continuation is another aircraft track (a split pass), it is not claimed
+    owner = gated_path(t, rays, size, tid, [1, 2], DecisionConfig())
+    assert np.all(owner[tid == 2] == -1)
+
+
+def test_interpolated_inside_span():
+    # a second blob between two of the track's detections, on the interpolated direction
+    t = np.array([0.0, 0.4, 0.2, 0.2])
+    rays = np.vstack([_ray(0, 30), _ray(4, 30), _ray(2, 30.05), _ray(10, 30)])
+    size = np.radians([1.0, 1.0, 0.5, 0.5])
+    tid = np.array([5, 5, -1, 7])
+    owner = gated_path(t, rays, size, tid, [5], DecisionConfig())
+    assert owner.tolist() == [-1, -1, 5, -1]
