@@ -225,3 +225,32 @@ def test_extended_two_tone_object_gets_its_area_centroid():
     # a small blurred dot (no interior) keeps its contrast weights (sub-pixel estimator)
     dot = np.array([10.0, 40.0, 80.0, 41.0, 9.0])
     assert np.array_equal(_coverage_weights(dot), dot)
+
+
+def test_fast_median_and_quantile_equal_numpy_to_the_bit():
+    """The per-blob sky fit and coverage weights use partition-based _median / _quantile25;
+    they must give numpy's values exactly (detections unchanged by the speed-up)."""
+    from skyfix.detect.core import _median, _quantile25
+
+    rng = np.random.default_rng(7)
+    for t in range(3000):
+        n = int(rng.integers(1, 300))
+        x = rng.normal(0.0, float(rng.choice([0.3, 5.0, 80.0])), n)
+        if t % 4 == 0:
+            x = np.round(x)  # ties, as in integer grey levels
+        assert _median(x.copy()) == float(np.median(x))
+        x32 = np.abs(x).astype(np.float32)
+        assert _quantile25(x32.copy()) == float(np.quantile(x32, 0.25))
+
+
+def test_band_cache_matches_the_border_band():
+    from skyfix.detect.core import _band
+
+    for hh, ww in [(12, 12), (13, 40), (60, 7)]:
+        ys, xs, A = _band(hh, ww)
+        band = np.zeros((hh, ww), bool)
+        band[:2] = band[-2:] = True
+        band[:, :2] = band[:, -2:] = True
+        ey, ex = np.nonzero(band)
+        assert np.array_equal(ys, ey) and np.array_equal(xs, ex)
+        assert np.array_equal(A, np.stack([np.ones(len(ex)), ex, ey], 1))

@@ -154,6 +154,44 @@ def _plane(A: np.ndarray, z: np.ndarray) -> np.ndarray:
         return np.array([float(np.median(z)), 0.0, 0.0])
 
 
+def _median(x: np.ndarray) -> float:
+    """``float(np.median(x))`` of a non-empty 1-D float64 array, without np.median's overhead.
+
+    Same partition and the same arithmetic (mean of the two middle values), hence the same
+    result to the bit; the per-blob sky fit calls it 2-4 times on ~100-element arrays.
+    """
+    n = x.size
+    k = n >> 1
+    if n & 1:
+        return float(np.partition(x, k)[k])
+    p = np.partition(x, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
+
+
+_BAND_PX = 2
+_ARANGE_F32 = np.arange(2048, dtype=np.float32)  # ROI coordinates (larger ROIs: np.arange)
+_BAND_CACHE: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row-major (ys, xs) of the ``_BAND_PX`` border band of an (hh, ww) ROI and its plane
+    design matrix ``[1, x, y]`` (float64), cached per ROI shape (ROIs repeat shapes a lot)."""
+    key = (hh, ww)
+    hit = _BAND_CACHE.get(key)
+    if hit is None:
+        b = _BAND_PX
+        band = np.zeros((hh, ww), bool)
+        band[:b] = band[-b:] = True
+        band[:, :b] = band[:, -b:] = True
+        ys, xs = np.nonzero(band)
+        A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
+        hit = (ys, xs, A)
+        if len(_BAND_CACHE) > 4096:
+            _BAND_CACHE.clear()
+        _BAND_CACHE[key] = hit
+    return hit
+
+
 COVERAGE_MIN_PX = 25
 
 
@@ -172,7 +210,23 @@ def _coverage_weights(a: np.ndarray) -> np.ndarray:
     core = a[a > 0.5 * peak]
     if core.size < COVERAGE_MIN_PX:
         return a
-    return np.minimum(a, float(np.quantile(core, 0.25)))
+    return np.minimum(a, _quantile25(core))
+
+
+def _quantile25(x: np.ndarray) -> float:
+    """``float(np.quantile(x, 0.25))`` (method "linear") of a non-empty 1-D array, without
+    np.quantile's overhead: the same two order statistics and numpy's own interpolation
+    formula (``_lerp``, in the array's dtype), hence the same value to the bit."""
+    n = x.size
+    vi = (n - 1) * 0.25
+    i = int(vi)
+    if i + 1 >= n:
+        return float(x.max())
+    g = vi - i
+    p = np.partition(x, (i, i + 1))
+    a, b = p[i], p[i + 1]
+    d = b - a
+    return float(b - d * (1 - g)) if g >= 0.5 else float(a + d * g)
 
 
 def _overlap(a: Blob, b: Blob) -> bool:
@@ -388,31 +442,39 @@ class FrameDetector:
         cur = gray[Y0:Y1, X0:X1].astype(np.float32)
         m = self.mask[Y0:Y1, X0:X1] > 0
         hh, ww = cur.shape
-        band = np.zeros((hh, ww), bool)
-        b = 2
-        band[:b] = band[-b:] = True
-        band[:, :b] = band[:, -b:] = True
-        ring = band & m
-        if ring.sum() < 6:
+        bys, bxs, bA = _band(hh, ww)
+        inside = m[bys, bxs]
+        n_ring = int(np.count_nonzero(inside))
+        if n_ring == len(bys):  # the usual case: the whole band is unmasked
+            ys, xs, A = bys, bxs, bA
+        elif n_ring >= 6:
+            ys, xs, A = bys[inside], bxs[inside], bA[inside]
+        else:
             ring = m & ~self._inner(hh, ww, X0, Y0, x0, y0, x1, y1)
             if ring.sum() < 6:
                 return None
-        ys, xs = np.nonzero(ring)
+            ys, xs = np.nonzero(ring)
+            A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
         vals = cur[ys, xs]
         # local sky: least-squares plane on the ring, once refitted without outliers
-        A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
         coef = _plane(A, vals)
         r = vals - A @ coef
-        med = float(np.median(r))
-        sigma = max(0.5, 1.4826 * float(np.median(np.abs(r - med))))
+        med = _median(r)
+        sigma = max(0.5, 1.4826 * _median(np.abs(r - med)))
         ok = np.abs(r - med) <= 3 * sigma
         if 6 <= ok.sum() < len(r):
             coef = _plane(A[ok], vals[ok])
             r = vals[ok] - A[ok] @ coef
-            sigma = max(0.5, 1.4826 * float(np.median(np.abs(r - np.median(r)))))
-        sky = (coef[0] + coef[1] * np.arange(ww, dtype=np.float32)[None, :]
-               + coef[2] * np.arange(hh, dtype=np.float32)[:, None])
-        a = np.abs(cur - sky.astype(np.float32))
+            sigma = max(0.5, 1.4826 * _median(np.abs(r - _median(r))))
+        # the plane in float64 (row + column terms, as (c0 + c1 x) + c2 y), rounded once to
+        # float32 on output; then |cur - sky| in one OpenCV pass (same float32 arithmetic)
+        xr = _ARANGE_F32[:ww] if ww <= _ARANGE_F32.size else np.arange(ww, dtype=np.float32)
+        yr = _ARANGE_F32[:hh] if hh <= _ARANGE_F32.size else np.arange(hh, dtype=np.float32)
+        row = coef[0] + coef[1] * xr
+        col = coef[2] * yr
+        sky = np.empty((hh, ww), np.float32)
+        np.add(row[None, :], col[:, None], out=sky, casting="unsafe")
+        a = cv2.absdiff(cur, sky)
         thr = max(cfg.object_k_sigma * sigma, 0.5 * cfg.min_threshold)
         # seed: pixels above half the object's peak contrast (in the changed box), so that
         # cloud texture next to a contrasty aircraft does not join it; then grow the seed by
@@ -424,27 +486,25 @@ class FrameDetector:
         if peak <= 1.5 * thr:  # at least one pixel at 1.5x the noise threshold (4.5 sigma)
             return None
         seed = ((a > max(thr, 0.5 * peak)) & m).view(np.uint8)
-        n, lab, st, _ = cv2.connectedComponentsWithStats(seed, connectivity=8)
-        inner_labels = np.unique(lab[by0:by1, bx0:bx1])
-        inner_labels = inner_labels[inner_labels > 0]
-        if inner_labels.size == 0:
-            return None
+        n, lab = cv2.connectedComponents(seed, connectivity=8, ltype=cv2.CV_32S)
         lut = np.zeros(n, np.uint8)
-        lut[inner_labels] = 1
-        grown = cv2.dilate(lut[lab], _K3) > 0
-        obj = (grown & allowed).view(np.uint8)
-        n, lab, st, _ = cv2.connectedComponentsWithStats(obj, connectivity=8)
-        keep = np.flatnonzero(st[1:, cv2.CC_STAT_AREA] >= max(2, cfg.min_area_px)) + 1
-        if keep.size == 0:
+        lut[lab[by0:by1, bx0:bx1].ravel()] = 1  # the seed pieces that reach into the box
+        lut[0] = 0
+        if not lut.any():
             return None
-        lut = np.zeros(n, bool)
-        lut[keep] = True
-        sel = lut[lab]
-        L, T_, Wd, Hd = (st[keep, cv2.CC_STAT_LEFT], st[keep, cv2.CC_STAT_TOP],
-                         st[keep, cv2.CC_STAT_WIDTH], st[keep, cv2.CC_STAT_HEIGHT])
-        touches = bool(((L == 0) & (X0 > 0)).any() or ((T_ == 0) & (Y0 > 0)).any()
-                       or ((L + Wd == ww) & (X1 < self.shape[1])).any()
-                       or ((T_ + Hd == hh) & (Y1 < self.shape[0])).any())
+        grown = cv2.dilate(np.take(lut, lab), _K3) > 0
+        obj = (grown & allowed).view(np.uint8)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(obj, connectivity=8,
+                                                         ltype=cv2.CV_32S)
+        lut = st[:, cv2.CC_STAT_AREA] >= max(2, cfg.min_area_px)
+        lut[0] = False
+        if not lut.any():
+            return None
+        sel = np.take(lut, lab)  # np.take: ~3x faster than lut[lab] on a 2-D label image
+        # a kept piece touches an ROI side iff one of its pixels lies on that side
+        touches = bool((X0 > 0 and sel[:, 0].any()) or (Y0 > 0 and sel[0].any())
+                       or (X1 < self.shape[1] and sel[:, -1].any())
+                       or (Y1 < self.shape[0] and sel[-1].any()))
         return sel, a, touches
 
     @staticmethod
