@@ -65,3 +65,94 @@ def test_lens_circle_json_round_trip(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(DataError, match="bad.json"):
         read_lens_circle_json(tmp_path / "bad.json")
+
+
+def test_fit_circle_ransac_survives_many_outliers_on_corner_arcs():
+    # rim seen only in the four corners of a square frame (a cropped 220-degree circle),
+    # 35% of the points on a second, smaller circle (the horizon edge)
+    rng = np.random.default_rng(1)
+    a = np.concatenate([rng.uniform(np.radians(q + 27), np.radians(q + 63), 40)
+                        for q in (0, 90, 180, 270)])
+    rim = np.c_[479.5 + 529 * np.cos(a), 479.5 + 529 * np.sin(a)] + rng.normal(0, 0.15, (160, 2))
+    b = rng.uniform(0, 2 * np.pi, 86)
+    hor = np.c_[485 + 427 * np.cos(b), 474 + 427 * np.sin(b)]
+    cx, cy, r, rms, keep = fit_circle(np.r_[rim, hor])
+    assert abs(cx - 479.5) < 0.1 and abs(cy - 479.5) < 0.1 and abs(r - 529) < 0.1
+    assert keep[:160].mean() > 0.95 and not keep[160:].any()
+
+
+def test_one_corner_arc_is_not_trusted():
+    # the circle covers three corners: only one arc of rim (~55 degrees) is seen, which
+    # fits well but does not fix the centre: the edge fit must refuse it
+    with pytest.raises(DataError, match="largest gap in the rim"):
+        find_lens_circle(frames(480, 480, 20.0, 20.0, 480.0))
+
+
+_CROPPED_SCENE = """
+name = "lens_circle_cropped"
+start_unix_s = 1653030000.0
+duration_s = 1.0
+fps = 30.0
+width_px = 480
+height_px = 480
+[origin]
+lat_deg = 35.4665
+lon_deg = 139.4497
+alt_m = 100.0
+[sky]
+overcast = 0.3
+cloud_cover = 0.5
+[distractors]
+birds = 1
+insects = 0
+ground = 1
+trees = 4
+[[sites]]
+name = "A"
+east_m = 0.0
+north_m = 0.0
+up_m = 1.5
+[sites.camera]
+model = "equidistant"
+px_per_deg = 2.4035
+heading_deg = 0.0
+[sites.install_error]
+center_dx_px = 3.3
+center_dy_px = -2.6
+tilt_deg = 4.0
+tilt_azimuth_deg = 60.0
+[[aircraft]]
+object_id = 1
+kind = "jet"
+wingspan_m = 20.0
+contrast = 0.5
+[aircraft.path]
+type = "level"
+start_enu_m = [40.0, -110.0, 150.0]
+heading_deg = 5.0
+speed_mps = 60.0
+"""
+
+
+def test_simulated_cropped_circle_finds_the_rim_not_the_horizon(tmp_path):
+    # 480x480 with the 220-degree circle (r = 110 * 2.4035 = 264.4 px) cropped by the frame:
+    # only corner arcs of the rim are visible; the tilted camera moves the horizon (a strong
+    # sky/ground edge at r ~ 215 px) off the lens centre, which must not be fitted
+    import tomllib
+
+    from skyfix.calibrate.center import read_gray_frames
+    from skyfix.simulate import simulate
+
+    scen = tmp_path / "scene.toml"
+    scen.write_text(_CROPPED_SCENE)
+    simulate(scen, tmp_path / "sim", seed=0, workers=1)
+    truth = tomllib.loads((tmp_path / "sim" / "truth" / "sites.toml").read_text())
+    cam = truth["sites"]["A"]["camera_true"]
+    cx, cy = cam["center_px"]
+    R = 110.0 * cam["px_per_deg"]
+    assert (cx, cy) != (239.5, 239.5)
+    c = find_lens_circle(read_gray_frames(tmp_path / "sim" / "A" / "seg-0001.mp4", 30))
+    assert c.method == "edge-fit"
+    assert np.hypot(c.cx_px - cx, c.cy_px - cy) < 1.0
+    assert abs(c.radius_px - R) < 2.0
+    assert c.residual_px < 0.5

@@ -1,16 +1,20 @@
 """The fish-eye image circle: Hough transform (the paper), edge-fit fallback, trust check.
 
-:func:`find_lens_circle` averages a few grey frames (moving objects and noise average out),
-then
+:func:`find_lens_circle` averages a few grey frames (moving objects and noise average out;
+the rim does not move, the scene does), then
 
-1. measures the rim: along 360 rays from the bright disk's centroid, the outermost sub-pixel
-   crossing of the level half-way between the dark rim and the sky (Otsu's threshold);
+1. measures the rim, the edge of the image against the black lens surround (never the
+   sky/ground edge, which moves with the camera's tilt): along 360 rays from the centroid of
+   the non-surround region, on each ray that ends in the surround, the sub-pixel crossing of
+   the level half-way between the surround and the image just inside the outermost
+   non-surround sample;
 2. runs ``cv2.HoughCircles`` for a circle that fits in the frame; the candidate is
    trusted when the rim points lie on it (RMS residual <= ``max_residual_px``);
-3. otherwise fits a circle to the rim points by least squares with outlier rejection (works
-   when the circle is cut by the frame edges, where the Hough search does not look);
-4. raises :class:`skyfix.errors.DataError` when neither is trustworthy (no dark rim, too few
-   rim points, large residual).
+3. otherwise fits a circle to the rim points (RANSAC, then least squares with outlier
+   rejection): works when the circle is cut by the frame, e.g. a 220-degree lens on a square
+   sensor whose rim shows only in the four corners;
+4. raises :class:`skyfix.errors.DataError` when neither is trustworthy (no dark surround, too
+   few rim points, large residual, rim seen on too short an arc).
 """
 
 from __future__ import annotations
@@ -57,72 +61,117 @@ def _mean_frame(frames_gray: list[np.ndarray]) -> np.ndarray:
     return acc / len(frames_gray)
 
 
-def rim_points(img: np.ndarray, n_rays: int = 360) -> tuple[np.ndarray, float, float]:
-    """Sub-pixel rim points (N, 2) [u, v] of the bright disk, and the (dark, bright) levels.
+def _surround_level(img: np.ndarray) -> tuple[float, float]:
+    """Grey level of the black lens surround (the darkest 1% of the frame) and a step above it
+    that counts as "not surround" (noise level, at least 3 grey levels)."""
+    dark = float(np.percentile(img, 1.0))
+    low = img[img <= dark + 3.0]
+    sd = float(np.std(low)) if low.size > 10 else 0.0
+    return dark, dark + max(3.0, 5.0 * sd)
 
-    Rays start at the centroid of the bright region; on each, the outermost crossing of the
-    mid level from bright to dark is kept. Rays that reach the frame edge while still bright
-    (a circle cut by the frame) give no point.
+
+def rim_points(img: np.ndarray, n_rays: int = 360) -> tuple[np.ndarray, float, float, int]:
+    """Sub-pixel points (N, 2) [u, v] of the lens rim: the edge of the image against the black
+    surround; also the (surround, image) levels and the number of rays that end in the surround.
+
+    Rays start at the centroid of the non-surround region. On each ray that ends (at the frame
+    edge) in the surround, the outermost sample above the surround is found, and the rim is the
+    sub-pixel crossing of the level half-way between the surround and the image just inside
+    (that ray's own levels: vignetting and the ground ring are darker than the sky). Only this
+    last image-to-surround step counts, so the sky/ground (horizon) edge, which moves with the
+    camera's tilt, is never taken for the rim. Rays that reach the frame edge still inside the
+    image (a circle cut by the frame) give no point.
     """
     img = np.asarray(img, np.float32)
     H, W = img.shape
-    u8 = np.clip(img, 0, 255).astype(np.uint8)
-    otsu, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    bright = img > otsu
-    if bright.sum() < 100 or (~bright).sum() < 100:
-        return np.empty((0, 2)), 0.0, 0.0
-    dark_level = float(np.median(img[~bright]))
-    bright_level = float(np.median(img[bright]))
-    level = 0.5 * (dark_level + bright_level)
-    m = cv2.moments(bright.astype(np.uint8), binaryImage=True)
+    dark, t_lo = _surround_level(img)
+    body = img > t_lo
+    if body.sum() < 100 or (~body).sum() < 100:
+        return np.empty((0, 2)), dark, dark, 0
+    bright_level = float(np.median(img[body]))
+    m = cv2.moments(body.astype(np.uint8), binaryImage=True)
     cu, cv_ = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    step = 0.5
     ang = np.linspace(0, 2 * np.pi, n_rays, endpoint=False)
-    r = np.arange(0, math.hypot(W, H), 0.5, dtype=np.float32)
+    r = np.arange(0, math.hypot(W, H), step, dtype=np.float32)
     uu = (cu + np.cos(ang)[:, None] * r[None, :]).astype(np.float32)
     vv = (cv_ + np.sin(ang)[:, None] * r[None, :]).astype(np.float32)
     inside = (uu >= 0) & (uu <= W - 1) & (vv >= 0) & (vv <= H - 1)
-    prof = cv2.remap(img, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=-1.0)
+    prof = cv2.remap(img, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    w_in = (int(round(2.0 / step)), int(round(6.0 / step)))   # image level: 2-6 px inside
+    n_tail = int(round(1.0 / step))                            # >= 1 px of surround beyond
     pts = []
+    n_dark_rays = 0
     for i in range(n_rays):
         ok = inside[i]
-        last = int(np.flatnonzero(ok)[-1]) if ok.any() else -1
-        if last < 2:
+        if not ok.any():
             continue
+        last = int(np.flatnonzero(ok)[-1])
         p = prof[i, :last + 1]
-        above = p > level
-        # outermost bright->dark crossing; the ray must end dark (else the circle is cut)
-        if above[-1]:
+        if p[-1] > t_lo:          # ray ends in the image: circle cut by the frame here
             continue
-        idx = np.flatnonzero(above[:-1] & ~above[1:])
-        if idx.size == 0:
+        n_dark_rays += 1
+        above = np.flatnonzero(p > t_lo)
+        if above.size == 0:
             continue
-        j = int(idx[-1])
-        # refine on the ray's own levels (a sky gradient shifts a global mid level)
-        lo_i, hi_i = max(0, j - 4), min(len(p) - 1, j + 5)
-        loc = 0.5 * (p[lo_i] + p[hi_i])
-        win = p[lo_i:hi_i + 1] > loc
-        cross = np.flatnonzero(win[:-1] & ~win[1:])
-        if cross.size:
-            j = lo_i + int(cross[-1])
-            level_j = loc
-        else:
-            level_j = level
-        f = (p[j] - level_j) / max(p[j] - p[j + 1], 1e-6)
-        rr = r[j] + f * (r[j + 1] - r[j])
+        j0 = int(above[-1])       # outermost sample brighter than the surround
+        if j0 - w_in[1] < 0 or last - j0 < n_tail:
+            continue
+        img_level = float(np.median(p[j0 - w_in[1]:j0 - w_in[0] + 1]))
+        tail = p[j0 + 1 + w_in[0]:j0 + 1 + w_in[1]]
+        dark_level = float(np.median(tail)) if tail.size >= 3 else dark
+        if img_level - dark_level < 2.0 * (t_lo - dark):
+            continue              # too faint a step to place half-way
+        level = 0.5 * (img_level + dark_level)
+        seg = p[j0 - w_in[1]:]
+        cross = np.flatnonzero((seg[:-1] > level) & (seg[1:] <= level))
+        if cross.size == 0:
+            continue
+        j = j0 - w_in[1] + int(cross[-1])
+        f = (p[j] - level) / max(p[j] - p[j + 1], 1e-6)
+        rr = r[j] + f * step
         pts.append((cu + math.cos(ang[i]) * rr, cv_ + math.sin(ang[i]) * rr))
-    return np.asarray(pts, float).reshape(-1, 2), dark_level, bright_level
+    return np.asarray(pts, float).reshape(-1, 2), dark, bright_level, n_dark_rays
 
 
-def fit_circle(pts: np.ndarray, n_iter: int = 5, k: float = 3.0):
-    """Least-squares circle (Kasa, then geometric refinement) with MAD outlier rejection.
+def _ransac_circle(pts: np.ndarray, tol_px: float = 2.0, n_iter: int = 300, seed: int = 0):
+    """Inlier mask of the circle through 3 points that most points lie on (within ``tol_px``)."""
+    n = len(pts)
+    if n < 6:
+        return np.ones(n, bool)
+    rng = np.random.default_rng(seed)
+    idx = np.array([rng.choice(n, 3, replace=False) for _ in range(n_iter)])
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    # circumcentre of each triple (vectorized)
+    d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1])
+             + c[:, 0] * (a[:, 1] - b[:, 1]))
+    good = np.abs(d) > 1e-9
+    if not good.any():
+        return np.ones(n, bool)
+    a, b, c, d = a[good], b[good], c[good], d[good]
+    sa, sb, sc = (a ** 2).sum(1), (b ** 2).sum(1), (c ** 2).sum(1)
+    ux = (sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1])) / d
+    uy = (sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])) / d
+    rad = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+    res = np.abs(np.hypot(pts[None, :, 0] - ux[:, None], pts[None, :, 1] - uy[:, None])
+                 - rad[:, None])
+    score = (res <= tol_px).sum(1)
+    best = int(np.argmax(score))
+    return res[best] <= tol_px
+
+
+def fit_circle(pts: np.ndarray, n_iter: int = 5, k: float = 3.0, ransac: bool = True):
+    """Least-squares circle (Kasa, then geometric refinement) with MAD outlier rejection,
+    started from a RANSAC inlier set (robust to a large share of outliers).
 
     Returns (cx, cy, r, rms_residual_px, inlier mask).
     """
     from scipy.optimize import least_squares
 
     pts = np.asarray(pts, float)
-    keep = np.ones(len(pts), bool)
+    keep = _ransac_circle(pts) if ransac else np.ones(len(pts), bool)
+    if keep.sum() < 3:
+        keep = np.ones(len(pts), bool)
     cx = cy = r = float("nan")
     for _ in range(n_iter):
         p = pts[keep]
@@ -147,6 +196,13 @@ def fit_circle(pts: np.ndarray, n_iter: int = 5, k: float = 3.0):
     return cx, cy, r, rms, keep
 
 
+def _max_angle_gap_deg(pts: np.ndarray, cx: float, cy: float) -> float:
+    if len(pts) < 2:
+        return 360.0
+    a = np.sort(np.degrees(np.arctan2(pts[:, 1] - cy, pts[:, 0] - cx)))
+    return float(np.max(np.diff(np.r_[a, a[0] + 360.0])))
+
+
 def _hough(img: np.ndarray):
     H, W = img.shape
     u8 = cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (5, 5), 1.5)
@@ -161,15 +217,19 @@ def _hough(img: np.ndarray):
 
 def find_lens_circle(frames_gray: list[np.ndarray], *, max_residual_px: float = 1.5,
                      min_rim_fraction: float = 0.4, min_rim_contrast: float = 20.0,
-                     method: str = "auto", source: str | Path | None = None) -> LensCircle:
+                     max_gap_deg: float = 150.0, method: str = "auto",
+                     source: str | Path | None = None) -> LensCircle:
     """Find the fish-eye image circle in grey frames (a few, e.g. the first 30).
 
     Parameters
     ----------
     frames_gray : list of (H, W) uint8 grey frames of one video
     max_residual_px : RMS distance of the rim points from the circle to trust it
-    min_rim_fraction : fraction of the 360 rays that must find a rim crossing
-    min_rim_contrast : grey levels between the sky and the rim
+    min_rim_fraction : fraction of the rays that end in the dark surround (all 360 when the
+        circle fits in the frame) that must find a rim crossing (and at least 10% of all)
+    min_rim_contrast : grey levels between the image (median) and the dark surround
+    max_gap_deg : largest angle around the centre without rim points for an edge fit (a cut
+        circle is fitted to the arcs that remain; one short arc does not fix a circle)
     method : "auto" (Hough, else edge fit), "hough" or "edge-fit"
     source : file named in errors
 
@@ -178,13 +238,18 @@ def find_lens_circle(frames_gray: list[np.ndarray], *, max_residual_px: float = 
     DataError : when neither method gives a trustworthy circle.
     """
     img = _mean_frame(frames_gray)
-    pts, dark, bright = rim_points(img)
+    n_rays = 360
+    pts, dark, bright, n_dark = rim_points(img, n_rays)
     if bright - dark < min_rim_contrast:
-        raise DataError(source, f"no lens circle: sky and rim differ by {bright - dark:.1f} grey "
-                        f"levels (need >= {min_rim_contrast}); set center_px in camera.toml")
-    if len(pts) < min_rim_fraction * 360:
-        raise DataError(source, f"no lens circle: a dark rim was found on only {len(pts)} of 360 "
-                        f"rays (need {int(min_rim_fraction * 360)}); set center_px in camera.toml")
+        raise DataError(source, f"no lens circle: image and dark surround differ by "
+                        f"{bright - dark:.1f} grey levels (need >= {min_rim_contrast}); "
+                        "set center_px in camera.toml")
+    # a circle cut by the frame shows its rim only on the rays that end in the surround
+    need = max(min_rim_fraction * n_dark, 0.1 * n_rays)
+    if len(pts) < need:
+        raise DataError(source, f"no lens circle: a dark rim was found on only {len(pts)} of "
+                        f"{n_rays} rays ({n_dark} end in a dark surround; need {math.ceil(need)}); "
+                        "set center_px in camera.toml")
     reasons = []
     if method in ("auto", "hough"):
         hc = _hough(img)
@@ -192,7 +257,7 @@ def find_lens_circle(frames_gray: list[np.ndarray], *, max_residual_px: float = 
             # refine the Hough circle with the rim points near it (sub-pixel), keep its label
             d = np.abs(np.hypot(pts[:, 0] - hc[0], pts[:, 1] - hc[1]) - hc[2])
             near = pts[d < 3.0]
-            if len(near) >= min_rim_fraction * 360:
+            if len(near) >= need:
                 cx, cy, r, rms, keep = fit_circle(near)
                 if rms <= max_residual_px and math.hypot(cx - hc[0], cy - hc[1]) < 3.0:
                     return LensCircle(cx, cy, r, rms, "hough", int(keep.sum()))
@@ -203,9 +268,11 @@ def find_lens_circle(frames_gray: list[np.ndarray], *, max_residual_px: float = 
             reasons.append("Hough found no circle inside the frame")
     if method in ("auto", "edge-fit"):
         cx, cy, r, rms, keep = fit_circle(pts)
-        if keep.sum() >= min_rim_fraction * 360 and rms <= max_residual_px:
+        gap = _max_angle_gap_deg(pts[keep], cx, cy)
+        if keep.sum() >= need and rms <= max_residual_px and gap <= max_gap_deg:
             return LensCircle(cx, cy, r, rms, "edge-fit", int(keep.sum()))
-        reasons.append(f"edge fit residual {rms:.2f} px on {int(keep.sum())} points")
+        reasons.append(f"edge fit residual {rms:.2f} px on {int(keep.sum())} points, "
+                       f"largest gap in the rim {gap:.0f} deg (need <= {max_gap_deg:g})")
     raise DataError(source, "no trustworthy lens circle (" + "; ".join(reasons)
                     + f"; need residual <= {max_residual_px} px); set center_px in camera.toml")
 
