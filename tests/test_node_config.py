@@ -53,7 +53,7 @@ def test_errors_name_file_and_key(tmp_path, body, key):
 def test_bad_toml_and_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="valid TOML"):
         load_node_config(write(tmp_path, "site = \n"))
-    with pytest.raises(ConfigError, match="existing node.toml"):
+    with pytest.raises(ConfigError, match="nope.toml: expected an existing TOML file"):
         load_node_config(tmp_path / "nope.toml")
 
 

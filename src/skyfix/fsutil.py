@@ -42,10 +42,14 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 
 def load_toml(path: str | Path) -> dict:
-    """Parse a TOML file; a syntax error is a ConfigError naming the file and the line."""
+    """Parse a TOML file; a missing file or a syntax error is a ConfigError naming the file."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(path, None, "an existing TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    except OSError as exc:
+        raise ConfigError(path, None, f"a readable file ({exc.strerror})") from None

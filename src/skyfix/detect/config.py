@@ -19,7 +19,6 @@ the difference image inside the mask, re-estimated every ``noise_update_frames``
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -178,15 +177,10 @@ class DetectConfig:
     @classmethod
     def from_toml(cls, path: str | Path) -> "DetectConfig":
         """Load a detect.toml (see module docstring); errors name the file and key."""
+        from skyfix.fsutil import load_toml
+
         path = Path(path)
-        try:
-            with path.open("rb") as fh:
-                d = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(path, None, f"valid TOML ({exc})") from None
-        except OSError as exc:
-            raise ConfigError(path, None, f"a readable file ({exc.strerror})") from None
-        return cls.from_dict(d, path)
+        return cls.from_dict(load_toml(path), path)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}

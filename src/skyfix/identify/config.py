@@ -32,10 +32,10 @@ TOML (``--config identify.toml``, or an ``[identify]`` table in survey.toml)::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from skyfix.fsutil import load_toml
 from skyfix.errors import ConfigError
 from skyfix.identify.screen import BoundaryBand
 from skyfix.identify.track import TrackerConfig
@@ -225,13 +225,7 @@ def _table(fn, v, file, key):
 def load_identify_config(path: str | Path) -> IdentifyConfig:
     """Read an identify TOML file (or a survey.toml's ``[identify]`` table)."""
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(path, None, "an existing TOML file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    doc = load_toml(path)
     if "identify" in doc and isinstance(doc["identify"], dict) and "origin" in doc:
         return IdentifyConfig.from_dict(doc["identify"], path, "identify")
     return IdentifyConfig.from_dict(doc, path)

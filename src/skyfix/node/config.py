@@ -51,10 +51,10 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from skyfix.fsutil import load_toml
 from skyfix.errors import ConfigError
 from skyfix.survey import SITE_NAME_RE
 
@@ -310,11 +310,5 @@ def node_config_from_dict(doc: dict, file: str | Path | None = None) -> NodeConf
 def load_node_config(path: str | Path) -> NodeConfig:
     """Load and validate a node.toml; raises ConfigError naming the file and key."""
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(path, None, "an existing node.toml file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    doc = load_toml(path)
     return node_config_from_dict(doc, path)
