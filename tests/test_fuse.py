@@ -172,6 +172,20 @@ def test_clock_offsets_recovered_two_sites(seed):
     assert sig < 5 * MS
 
 
+@pytest.mark.parametrize("true_b_s", [-0.027, 0.013])
+def test_clock_offset_between_scan_grid_points_is_refined(true_b_s):
+    # the scan runs on a 20 ms grid; the estimate must come off it (a line search on the
+    # rough raw cost used to reject every Gauss-Newton step and return the grid point)
+    spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, sigma_px=0.5,
+                     clock_offsets_s={"A": 0.0, "B": true_b_s})
+    res, *_ = run(spec, seed=3)
+    b = res.offsets.set_index("site").loc["B"]
+    assert b.status == "estimated"
+    err = b.offset_s - true_b_s
+    assert abs(err) < 3 * b.sigma_s + 0.5 * MS
+    assert abs(err) < 3 * MS
+
+
 def test_clock_offsets_three_sites_mean_reference():
     sites = {"A": (-40, 200, 1.5), "B": (90, 260, 1.5), "C": (30, 420, 1.5)}
     ac = Aircraft((-600, 1400, 180), (25, -66, -3.5), 0, 30)

@@ -264,37 +264,30 @@ def _weighted(J, weights):
 
 
 def _gauss_newton(fun, jac, x0: np.ndarray, lim: float, f_scale: float = 3.0,
-                  iterations: int = 12) -> np.ndarray:
-    """Robust (soft-L1 IRLS) Gauss-Newton for a few parameters with step halving and bounds
-    +-lim. ``jac`` gives the Jacobian of the clock signal (see _Problem.jacobian)."""
+                  iterations: int = 30, max_step_s: float = 0.01) -> np.ndarray:
+    """Robust (soft-L1 IRLS) Gauss-Newton for a few parameters, bounded to +-lim.
 
-    def cost(r):
-        return float(np.sum(2 * (np.sqrt(1 + (r / f_scale) ** 2) - 1)))
-
+    ``jac`` gives the Jacobian of the clock signal from the smoothed ray rates (see
+    _Problem.jacobian). The steps follow that smoothed signal; they are limited to
+    ``max_step_s`` (a trust region no wider than the scan grid) instead of a line search on
+    the raw cost, because the raw cost of linearly interpolated noisy rays is rough at the
+    millisecond scale: a line search on it rejected every step and left the estimate on the
+    20 ms scan grid.
+    """
     x = np.clip(np.asarray(x0, float), -lim, lim)
-    r = fun(x)
-    c = cost(r)
     for _ in range(iterations):
+        r = fun(x)
         J = jac(x)
         w = 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
-        A = J.T @ (J * w[:, None])
-        g = J.T @ (w * r)
         try:
-            step = -np.linalg.solve(A, g)
+            step = -np.linalg.solve(J.T @ (J * w[:, None]), J.T @ (w * r))
         except np.linalg.LinAlgError:
             break
-        for _half in range(8):
-            xn = np.clip(x + step, -lim, lim)
-            rn = fun(xn)
-            cn = cost(rn)
-            if cn <= c:
-                break
-            step = step / 2
-        else:
+        if not np.all(np.isfinite(step)):
             break
-        converged = np.all(np.abs(xn - x) < 2e-5)
-        x, r, c = xn, rn, cn
-        if converged:
+        step = np.clip(step, -max_step_s, max_step_s)
+        x = np.clip(x + step, -lim, lim)
+        if np.all(np.abs(step) < 2e-5):
             break
     return x
 
