@@ -276,13 +276,7 @@ def _pose_from_rays(X: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarra
         ab = (X - Xm) @ B
         P = np.c_[ab, np.ones(len(X))]                # (M, 3)
         # d x (H p) = 0 -> two rows per point
-        A = []
-        for (dx, dy, dz), p in zip(d, P):
-            z = np.zeros(3)
-            A.append(np.r_[z, -dz * p, dy * p])
-            A.append(np.r_[dz * p, z, -dx * p])
-        _, _, Vh = np.linalg.svd(np.asarray(A), full_matrices=False)
-        H = Vh[-1].reshape(3, 3)
+        H = _dlt_null_vector(d, P).reshape(3, 3)
         lam = 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1]))
         H = H * lam
         if np.sum(np.einsum("ij,ij->i", d, P @ H.T)) < 0:
@@ -297,13 +291,7 @@ def _pose_from_rays(X: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarra
         t = t0 - R @ Xm
     else:
         Ph = np.c_[X, np.ones(len(X))]
-        A = []
-        for (dx, dy, dz), p in zip(d, Ph):
-            z = np.zeros(4)
-            A.append(np.r_[z, -dz * p, dy * p])
-            A.append(np.r_[dz * p, z, -dx * p])
-        _, _, Vh = np.linalg.svd(np.asarray(A), full_matrices=False)
-        P = Vh[-1].reshape(3, 4)
+        P = _dlt_null_vector(d, Ph).reshape(3, 4)
         if np.sum(np.einsum("ij,ij->i", d, Ph @ P.T)) < 0:
             P = -P
         U, s, Wt = np.linalg.svd(P[:, :3])
@@ -554,6 +542,17 @@ def calibrate_checkerboard(cs: CornerSet, *, image_size: tuple[int, int] | None 
     return CheckerboardResult(lens, used, rms, dict(zip(cs.names, per)), sigmas, cv_rms, cv_per,
                               max_theta, len(cs), int(sum(len(p) for p in cs.image_points)),
                               info, notes)
+
+
+def _dlt_null_vector(d: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Least-squares null vector of the DLT system ``d x (M p) = 0`` (two rows per point).
+
+    ``d`` (M, 3) unit rays, ``P`` (M, k) homogeneous target points; returns M flattened (3k,).
+    """
+    z = np.zeros_like(P)
+    dx, dy, dz = d[:, :1], d[:, 1:2], d[:, 2:3]
+    A = np.vstack([np.hstack([z, -dz * P, dy * P]), np.hstack([dz * P, z, -dx * P])])
+    return np.linalg.svd(A, full_matrices=False)[2][-1]
 
 
 def _make_lens(intr, max_theta_deg, notes) -> KannalaBrandt:
