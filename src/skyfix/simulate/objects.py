@@ -98,6 +98,13 @@ class Canvas:
                 plane[sl2] = np.clip(q + 0.5, 0, 255).astype(np.uint8)
 
 
+def _extent(pts: np.ndarray) -> tuple[float, float, float, float, float]:
+    """(umin, vmin, umax, vmax, size_px) of image points (n, 2); size is the larger side."""
+    umin, vmin = pts.min(0)
+    umax, vmax = pts.max(0)
+    return umin, vmin, umax, vmax, float(max(umax - umin, vmax - vmin))
+
+
 def _even_patch(umin, umax, vmin, vmax, W, H, pad=2):
     """Even-aligned patch [x0, x1) x [y0, y1) covering the extents, clipped; None if empty."""
     x0 = max(0, (int(math.floor(umin)) - pad) & ~1)
@@ -375,9 +382,7 @@ class AircraftObject(_Projected):
         no = (0, 0, 0, 0)
         if not self.in_lens[k] or not np.all(np.isfinite(pts)):
             return _hidden_label(_label(self, k, u, v, 0.0, no, False, rng_m)), None
-        umin, vmin = pts.min(0)
-        umax, vmax = pts.max(0)
-        size = float(max(umax - umin, vmax - vmin))
+        umin, vmin, umax, vmax, size = _extent(pts)
         patch = _even_patch(umin, umax, vmin, vmax, W, H)
         if patch is None or size > 2 * max(W, H):
             return _hidden_label(_label(self, k, u, v, size, no, False, rng_m)), None
@@ -490,9 +495,7 @@ class BirdObject(_Projected):
     def prepare(self, k: int, c: Canvas):
         pts = self.px[k]
         u, v = self.ref[k]
-        umin, vmin = pts.min(0)
-        umax, vmax = pts.max(0)
-        size = float(max(umax - umin, vmax - vmin))
+        umin, vmin, umax, vmax, size = _extent(pts)
         no = (0, 0, 0, 0)
         patch = _even_patch(umin, umax, vmin, vmax, c.W, c.H)
         if not self._ref_in_image(k) or patch is None:
@@ -638,9 +641,7 @@ class GroundObject(_Projected):
     def prepare(self, k: int, c: Canvas):
         pts = self.px[k]
         u, v = self.ref[k]
-        umin, vmin = pts.min(0)
-        umax, vmax = pts.max(0)
-        size = float(max(umax - umin, vmax - vmin))
+        umin, vmin, umax, vmax, size = _extent(pts)
         no = (0, 0, 0, 0)
         if not self._drawn(k):
             return _hidden_label(_label(self, k, u, v, size, no, False, self.range_m[k])), None
