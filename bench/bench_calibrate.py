@@ -44,37 +44,45 @@ def errs(fit):
     dh = (fit.params["heading_deg"] - TRUE.heading_deg + 180) % 360 - 180
     dt = math.hypot(fit.params["tilt_e_deg"] - TRUE.tilt_deg * math.sin(a),
                     fit.params["tilt_n_deg"] - TRUE.tilt_deg * math.cos(a))
-    return abs(dh), dt, fit.sigmas["heading_deg"]
+    return abs(dh), dt, fit.sigmas["heading_deg"], fit.sigmas.get("tilt_deg", math.nan)
 
 
-def lens_circle_start(rng, sigma=0.1):
-    c = (TRUE.lens.cx_px + rng.normal(0, sigma), TRUE.lens.cy_px + rng.normal(0, sigma))
-    return NOMINAL.with_lens(NOMINAL.lens.with_center(*c))
+def lens_circle_prior(rng, prior_sigma, error_px=0.04):
+    """The centre prior as the workflow makes it: the lens circle (measured at 0.04 px from
+    simulator frames) with the stated sigma; the start camera keeps the written centre (4 px
+    off)."""
+    return (TRUE.lens.cx_px + rng.normal(0, error_px), TRUE.lens.cy_px + rng.normal(0, error_px),
+            prior_sigma)
 
 
-def adsb_trial(seed, adsb_noise_m=3.0):
+def _fit(obs, rng, prior_sigma):
+    """prior_sigma: float (rim prior), None (centre free, no prior)."""
+    if prior_sigma is None:
+        return fit_orientation(NOMINAL, obs, fit_center=True)
+    return fit_orientation(NOMINAL, obs, center_prior=lens_circle_prior(rng, prior_sigma))
+
+
+def adsb_trial(seed, adsb_noise_m=3.0, prior_sigma=0.2):
     rng = np.random.default_rng(seed)
     position, adsb = straight_pass(SITE, adsb_noise_m=adsb_noise_m, seed=seed)
     t = np.arange(3.0, 67.0, 1 / 15)
     p = position(t)
     vis = TRUE.in_view(p)
     u, v = TRUE.enu_to_pixel(p[vis])
+    # the CLI's default ADS-B sigmas (10 m horizontal and vertical, 0.05 s timing)
     obs = adsb_observations(t[vis] + 0.4, u + rng.normal(0, .5, u.size),
                             v + rng.normal(0, .5, u.size), adsb["t_s"], adsb["lat_deg"],
                             adsb["lon_deg"], adsb["alt_m"], SITE, sigma_px=0.5)
-    return errs(fit_orientation(lens_circle_start(rng), [obs], fit_center=True,
-                                center_sigma_px=0.2))
+    return errs(_fit([obs], rng, prior_sigma))
 
 
-def sun_trial(seed, free_centre=False):
+def sun_trial(seed, prior_sigma=0.2, step_s=120.0):
     rng = np.random.default_rng(seed)
-    t, d = sun_track(SITE, DAY0, step_s=120)
+    t, d = sun_track(SITE, DAY0, step_s=step_s)
     u, v = TRUE.enu_to_pixel(d)
     obs = sun_observations(t, u + rng.normal(0, .3, u.size), v + rng.normal(0, .3, u.size),
                            SITE, sigma_px=0.3)
-    start = NOMINAL if free_centre else lens_circle_start(rng)
-    return errs(fit_orientation(start, [obs], fit_center=True,
-                                center_sigma_px=None if free_centre else 0.2))
+    return errs(_fit([obs], rng, prior_sigma))
 
 
 def star_trial(seed):
@@ -92,7 +100,8 @@ def summarize(name, rows, t):
     within = np.mean((a[:, 0] < 0.05) & (a[:, 1] < 0.05))
     print(f"| {name} | {len(a)} | {np.median(a[:, 0]):.3f} / {np.percentile(a[:, 0], 95):.3f} "
           f"| {np.median(a[:, 1]):.3f} / {np.percentile(a[:, 1], 95):.3f} | "
-          f"{np.median(a[:, 2]):.3f} | {100 * within:.0f}% | {t / len(a) * 1000:.0f} ms |")
+          f"{np.median(a[:, 2]):.3f} / {np.median(a[:, 3]):.3f} | {100 * within:.0f}% | "
+          f"{t / len(a) * 1000:.0f} ms |", flush=True)
 
 
 RENDERED_SCENARIO = """
@@ -146,23 +155,30 @@ climb_mps = -2.0
 
 
 def rendered(workdir):
-    """skyfix simulate -> skyfix detect -> orientation from ADS-B made from the truth."""
+    """skyfix simulate -> skyfix detect -> orientation from ADS-B made from the truth.
+
+    An existing simulation and detect run in ``workdir`` are reused."""
     import subprocess
     import sys
     from pathlib import Path
 
     from skyfix.calibrate._io import read_table
+    from skyfix.calibrate.center import lens_center
+    from skyfix.calibrate.orientation import gate_observations
     from skyfix.frames import enu_to_geodetic
     from skyfix.simulate import read_truth
 
     w = Path(workdir)
     w.mkdir(parents=True, exist_ok=True)
-    (w / "scen.toml").write_text(RENDERED_SCENARIO)
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "skyfix", "simulate", str(w / "scen.toml"), "-o",
-                    str(w / "sim"), "--seed", "1"], check=True, capture_output=True)
-    subprocess.run([sys.executable, "-m", "skyfix", "detect", str(w / "sim" / "survey.toml"),
-                    "-o", str(w / "run"), "--no-progress"], check=True, capture_output=True)
+    det_path = w / "run" / "detect" / "A" / "seg-0001.parquet"
+    if not det_path.is_file():
+        (w / "scen.toml").write_text(RENDERED_SCENARIO)
+        subprocess.run([sys.executable, "-m", "skyfix", "simulate", str(w / "scen.toml"), "-o",
+                        str(w / "sim"), "--seed", "1"], check=True, capture_output=True)
+        subprocess.run([sys.executable, "-m", "skyfix", "detect",
+                        str(w / "sim" / "survey.toml"), "-o", str(w / "run"), "--no-progress"],
+                       check=True, capture_output=True)
     t_sim = time.perf_counter() - t
     truth = read_truth(w / "sim")
     true = truth.cameras["A"]
@@ -172,12 +188,16 @@ def rendered(workdir):
     origin = Geodetic(35.4665, 139.4497, 100.0)
     site = Geodetic(*[float(x) for x in enu_to_geodetic(
         np.asarray(truth.site_positions_enu()["A"], float), origin)])
-    det = read_table(w / "run" / "detect" / "A" / "seg-0001.parquet", ("t_unix_s", "u_px", "v_px"))
+    det = read_table(det_path, ("t_unix_s", "u_px", "v_px"))
     written = Camera(Equidistant(4.807, 479.5, 479.5), 960, 960)
+    circle = lens_center(w / "sim" / "A" / "seg-0001.mp4")
     print(f"\nrendered scene (skyfix simulate 960x960 4.807 px/deg, 50 s at 10 fps, jet pass "
-          f"400 m abeam; skyfix detect; {len(det['u_px'])} detections; {t_sim:.0f} s):")
-    print("| ADS-B | start centre | heading err (deg) | tilt err (deg) | offset_s (true 0.3) |")
-    print("|---|---|---|---|---|")
+          f"400 m abeam; skyfix detect; {len(det['u_px'])} detections; {t_sim:.0f} s); lens "
+          f"circle ({circle.cx_px:.2f}, {circle.cy_px:.2f}) ({circle.method}), true centre "
+          f"({true.lens.cx_px:.2f}, {true.lens.cy_px:.2f}):")
+    print("| ADS-B | centre | heading err (deg) | tilt err (deg) | tilt sigma (deg) | data-only "
+          "tilt sigma / centre-tilt corr | offset_s (true 0.3) |")
+    print("|---|---|---|---|---|---|---|")
     for noise in (0.0, 3.0):
         rng = np.random.default_rng(0)
         p = tr[["east_m", "north_m", "up_m"]].to_numpy()[sel]
@@ -186,21 +206,24 @@ def rendered(workdir):
         if noise:
             alt = np.round(alt / 7.62) * 7.62
         obs = adsb_observations(det["t_unix_s"], det["u_px"], det["v_px"], ts[sel], lat, lon,
-                                alt, site, sigma_px=0.5, sigma_pos_m=max(noise, 1.0))
-        for label, c in (("true centre", (true.lens.cx_px, true.lens.cy_px)),
-                         ("written (4 px off), free", None)):
-            start = written if c is None else written.with_lens(written.lens.with_center(*c))
-            from skyfix.calibrate.orientation import gate_observations
-
-            ob = gate_observations(obs, start, 80.0)
-            fit = fit_orientation(start, [ob], fit_center=True,
-                                  center_sigma_px=None if c is None else 0.2)
+                                alt, site, sigma_px=0.5, sigma_pos_m=max(noise, 1.0),
+                                sigma_alt_m=max(noise, 1.0))
+        ob = gate_observations(obs, written, 80.0)
+        for label, kw in (
+                ("rim prior (calibrate center) +-0.2 px",
+                 dict(center_prior=(circle.cx_px, circle.cy_px, 0.2))),
+                ("rim prior +-1 px", dict(center_prior=(circle.cx_px, circle.cy_px, 1.0))),
+                ("written (4 px off), free, no prior", dict(fit_center=True))):
+            fit = fit_orientation(written, [ob], **kw)
             a = math.radians(true.tilt_azimuth_deg)
             dh = fit.params["heading_deg"] - true.heading_deg
             dt = math.hypot(fit.params["tilt_e_deg"] - true.tilt_deg * math.sin(a),
                             fit.params["tilt_n_deg"] - true.tilt_deg * math.cos(a))
+            sep = fit.extra["separability"]
             print(f"| {noise:g} m | {label} | {dh:+.3f} (sigma {fit.sigmas['heading_deg']:.3f})"
-                  f" | {dt:.3f} | {fit.params['offset_s']:.3f} |")
+                  f" | {dt:.3f} | {fit.sigmas['tilt_deg']:.3f} | "
+                  f"{sep['tilt_sigma_data_only_deg']:.2f} / {sep['canonical_correlation']:.3f} "
+                  f"| {fit.params['offset_s']:.3f} |", flush=True)
 
 
 def main():
@@ -214,14 +237,23 @@ def main():
     print(f"# {time.strftime('%Y-%m-%d')} {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cpus, Python {platform.python_version()}")
     print("| orientation source | trials | heading err median / p95 (deg) | tilt err median / "
-          "p95 (deg) | reported heading sigma (deg) | both < 0.05 | time per fit |")
+          "p95 (deg) | reported sigma heading / tilt (deg) | both < 0.05 | time per fit |")
     print("|---|---|---|---|---|---|---|")
-    for name, fn in (("ADS-B pass, 3 m noise, centre from lens circle", adsb_trial),
-                     ("ADS-B pass, 1 m noise, centre from lens circle",
-                      lambda s: adsb_trial(s, 1.0)),
-                     ("sun, one day, centre from lens circle", sun_trial),
-                     ("sun, one day, centre free", lambda s: sun_trial(s, True)),
-                     ("stars, 3 images, centre free", star_trial)):
+    cases = []
+    for ps in (0.1, 0.2, 0.5, 1.0, None):
+        label = "centre free, no prior" if ps is None else f"rim prior +-{ps:g} px"
+        cases.append((f"ADS-B pass, 3 m noise, {label}",
+                      lambda s, ps=ps: adsb_trial(s, prior_sigma=ps)))
+    cases.append(("ADS-B pass, 1 m noise, rim prior +-0.2 px", lambda s: adsb_trial(s, 1.0)))
+    for ps in (0.1, 0.2, 0.5, None):
+        label = "centre free, no prior" if ps is None else f"rim prior +-{ps:g} px"
+        cases.append((f"sun, one day, {label}", lambda s, ps=ps: sun_trial(s, ps)))
+    for ps in (0.2, None):
+        label = "centre free, no prior" if ps is None else f"rim prior +-{ps:g} px"
+        cases.append((f"sun, one day every 30 s, {label}",
+                      lambda s, ps=ps: sun_trial(s, ps, 30.0)))
+    cases.append(("stars, 3 images, centre free", star_trial))
+    for name, fn in cases:
         t = time.perf_counter()
         rows = [fn(s) for s in range(n)]
         summarize(name, rows, time.perf_counter() - t)
@@ -255,7 +287,8 @@ def main():
           f"true cameras median {np.median([e.rms_true_m for e in ex]):.2f} m, written "
           f"(uncalibrated) {np.median([e.rms_written_m for e in ex]):.1f} m, recovered "
           f"{np.median([e.rms_recovered_m for e in ex]):.2f} m; ratio recovered/true median "
-          f"{np.median(ratios):.3f}, p90 {np.percentile(ratios, 90):.3f}, within 1.2 in "
+          f"{np.median(ratios):.3f}, p90 {np.percentile(ratios, 90):.3f}, max {ratios.max():.3f}, "
+          f"within 1.2 in "
           f"{100 * np.mean(ratios <= 1.2):.0f}% of {n} ({time.perf_counter() - t:.0f} s)")
 
 

@@ -110,6 +110,107 @@ def test_orientation_cli_from_adsb_pass(tmp_path):
     assert got.tilt_deg == pytest.approx(true.tilt_deg, abs=0.05)
 
 
+def _adsb_files(tmp_path, true, seed=2):
+    rng = np.random.default_rng(seed)
+    position, adsb = straight_pass(SITE, seed=seed)
+    t0 = 1653030000.0
+    tt = np.arange(3.0, 67.0, 1 / 15)
+    p = position(tt)
+    vis = true.in_view(p)
+    u, v = true.enu_to_pixel(p[vis])
+    pq.write_table(pa.table({"t_unix_s": t0 + tt[vis] + 0.3, "u_px": u + rng.normal(0, .5, u.size),
+                             "v_px": v + rng.normal(0, .5, u.size)}), tmp_path / "det.parquet")
+    a = tmp_path / "adsb.csv"
+    a.write_text("t_unix_s,lat_deg,lon_deg,alt_m\n" + "".join(
+        f"{t0 + ts},{la},{lo},{al}\n" for ts, la, lo, al in
+        zip(adsb["t_s"], adsb["lat_deg"], adsb["lon_deg"], adsb["alt_m"])))
+    return ["--adsb", str(a), "--detections", str(tmp_path / "det.parquet"), "--sigma-px", "0.5"]
+
+
+def test_orientation_cli_issue_case_with_lens_circle_prior(tmp_path, capsys):
+    # the issue's case: heading 2 deg, tilt 1.5 deg and the lens centre 4 px off camera.toml;
+    # the lens circle of an image of the same camera gives the centre prior
+    true = install_error_camera(NOMINAL)
+    img = np.zeros((960, 960), np.uint8)
+    cv2.circle(img, (round(true.lens.cx_px * 16), round(true.lens.cy_px * 16)), 430 * 16, 170,
+               -1, lineType=cv2.LINE_AA, shift=4)
+    cv2.imwrite(str(tmp_path / "frame.png"), img)
+    cam_in = tmp_path / "camera.toml"
+    cam_in.write_text(camera_to_toml(NOMINAL))
+    out = tmp_path / "fixed.toml"
+    assert main(["calibrate", "orientation", "--camera", str(cam_in), *SITE_ARGS,
+                 *_adsb_files(tmp_path, true), "--center-from", str(tmp_path / "frame.png"),
+                 "-o", str(out), "--json", str(tmp_path / "fit.json")]) == 0
+    cap = capsys.readouterr()
+    assert "centre prior" in cap.out and "correlation centre/tilt" in cap.out
+    assert "cannot separate the lens centre from the tilt" in cap.err   # one straight pass
+    got = load_camera_toml(out)
+    a = math.radians(true.tilt_azimuth_deg)
+    b = math.radians(got.tilt_azimuth_deg)
+    d_tilt = math.hypot(got.tilt_deg * math.sin(b) - true.tilt_deg * math.sin(a),
+                        got.tilt_deg * math.cos(b) - true.tilt_deg * math.cos(a))
+    assert got.heading_deg == pytest.approx(true.heading_deg, abs=0.05)
+    assert d_tilt < 0.05
+    assert got.lens.cx_px == pytest.approx(true.lens.cx_px, abs=0.3)
+    rec = json.loads((tmp_path / "fit.json").read_text())
+    assert rec["separability"]["canonical_correlation"] > 0.95
+    assert rec["sigmas"]["cx_px"] > 0 and "cx_px:tilt_e_deg" in rec["correlation_center_tilt"]
+    # the same with the centre given by hand; a malformed prior is a clear error
+    assert main(["calibrate", "orientation", "--camera", str(cam_in), *SITE_ARGS,
+                 *_adsb_files(tmp_path, true), "--center-prior", "483.5,479.5,0.2",
+                 "-o", str(out)]) == 0
+    assert load_camera_toml(out).heading_deg == pytest.approx(true.heading_deg, abs=0.05)
+    capsys.readouterr()
+    assert main(["calibrate", "orientation", "--camera", str(cam_in), *SITE_ARGS,
+                 *_adsb_files(tmp_path, true), "--center-prior", "483.5,479.5"]) == 2
+    assert "--center-prior" in capsys.readouterr().err
+
+
+def _survey_with_video(tmp_path, frame):
+    from skyfix.survey import write_frames_csv
+    from skyfix.video import VideoWriter
+
+    (tmp_path / "A").mkdir()
+    (tmp_path / "A" / "camera.toml").write_text(camera_to_toml(NOMINAL))
+    w = VideoWriter(tmp_path / "A" / "seg-0001.mp4", 960, 960, fps=10.0)
+    for _ in range(5):
+        w.write(frame)
+    w.close()
+    write_frames_csv(tmp_path / "A" / "seg-0001.frames.csv", 1653030000.0 + np.arange(5) / 10)
+    (tmp_path / "survey.toml").write_text(
+        f'name = "t"\n[origin]\nlat_deg = {SITE.lat_deg}\nlon_deg = {SITE.lon_deg}\n'
+        f'alt_m = {SITE.alt_m}\n[[sites]]\nname = "A"\nlat_deg = {SITE.lat_deg}\n'
+        f'lon_deg = {SITE.lon_deg}\nalt_m = {SITE.alt_m}\ncamera = "A/camera.toml"\n'
+        'videos = ["A/seg-*.mp4"]\n')
+    return ["--survey", str(tmp_path / "survey.toml"), "--site", "A"]
+
+
+def test_orientation_cli_finds_the_centre_prior_in_the_sites_video(tmp_path, capsys):
+    true = install_error_camera(NOMINAL)
+    img = np.zeros((960, 960, 3), np.uint8)
+    cv2.circle(img, (round(true.lens.cx_px * 16), round(true.lens.cy_px * 16)), 430 * 16,
+               (170, 170, 170), -1, lineType=cv2.LINE_AA, shift=4)
+    site = _survey_with_video(tmp_path, img)
+    out = tmp_path / "fixed.toml"
+    assert main(["calibrate", "orientation", "--camera", str(tmp_path / "A" / "camera.toml"),
+                 *site, *_adsb_files(tmp_path, true), "-o", str(out)]) == 0
+    assert "lens circle of" in capsys.readouterr().out
+    got = load_camera_toml(out)
+    assert got.lens.cx_px == pytest.approx(true.lens.cx_px, abs=0.3)
+    assert got.heading_deg == pytest.approx(true.heading_deg, abs=0.05)
+
+
+def test_orientation_cli_goes_on_without_prior_when_the_video_has_no_rim(tmp_path, capsys):
+    true = install_error_camera(NOMINAL, center_dx_px=0.0)
+    site = _survey_with_video(tmp_path, np.full((960, 960, 3), 90, np.uint8))  # no surround
+    out = tmp_path / "fixed.toml"
+    assert main(["calibrate", "orientation", "--camera", str(tmp_path / "A" / "camera.toml"),
+                 *site, *_adsb_files(tmp_path, true), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "no centre prior from" in text and "held fixed" in text
+    assert load_camera_toml(out).lens.cx_px == NOMINAL.lens.cx_px
+
+
 def test_orientation_cli_needs_a_site_and_observations(tmp_path, capsys):
     cam_in = tmp_path / "camera.toml"
     cam_in.write_text(camera_to_toml(NOMINAL))

@@ -12,8 +12,8 @@ def test_recovered_calibration_locates_within_20_percent_of_true():
     # (3 m position noise, 25-ft altitude steps); a different flight is then located
     runs = [locate_experiment(seed=s) for s in range(5)]
     ratios = np.array([r.ratio for r in runs])
-    assert np.median(ratios) <= 1.2
-    assert ratios.max() < 1.5
+    # every seed within 20 % (the target; 20 of 20 seeds in bench/bench_calibrate.py)
+    assert ratios.max() <= 1.2
     for r in runs:
         # the written (uncalibrated) install is far worse: the comparison can fail
         assert r.rms_written_m > 5 * r.rms_true_m

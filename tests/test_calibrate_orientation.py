@@ -71,8 +71,10 @@ def test_adsb_pass_recovers_heading_tilt_and_clock_offset():
     u, v = TRUE.enu_to_pixel(p[vis])
     u = u + rng.normal(0, 0.5, u.size)
     v = v + rng.normal(0, 0.5, v.size)
+    # ADS-B errors as simulated: 3 m horizontal, 25-ft altitude steps (2.2 m RMS)
     obs = adsb_observations(t0 + t_true[vis] + offset, u, v, t0 + adsb["t_s"], adsb["lat_deg"],
-                            adsb["lon_deg"], adsb["alt_m"], SITE, sigma_px=0.5)
+                            adsb["lon_deg"], adsb["alt_m"], SITE, sigma_px=0.5,
+                            sigma_pos_m=3.0, sigma_alt_m=2.5, sigma_t_s=0.01)
     assert len(obs) > 500
     # close points weigh less: the direction sigma scales as 1 / range
     rng_m = obs.range_m
@@ -87,6 +89,7 @@ def test_adsb_pass_recovers_heading_tilt_and_clock_offset():
     assert abs(dh) < TOL_DEG and dt < TOL_DEG
     assert fit.params["offset_s"] == pytest.approx(offset, abs=0.05)
     assert fit.sigmas["heading_deg"] < TOL_DEG
+    assert abs(dh) < 3 * fit.sigmas["heading_deg"]
 
 
 def test_adsb_pass_without_centre_prior_reports_its_weakness():

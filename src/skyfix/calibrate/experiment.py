@@ -38,7 +38,11 @@ class LocateExperiment:
 
 
 def locate_experiment(seed: int = 0, *, noise_px: float = 0.5, adsb_noise_m: float = 3.0,
-                      lens_circle_sigma_px: float = 0.1) -> LocateExperiment:
+                      lens_circle_sigma_px: float = 0.04,
+                      center_prior_sigma_px: float = 0.2) -> LocateExperiment:
+    """One trial. ``lens_circle_sigma_px``: the lens circle's actual error (0.04 px measured on
+    simulator frames); ``center_prior_sigma_px``: the sigma the fit is told (the CLI's
+    default). Each site starts from the written camera (centre 4 px off, heading 0, level)."""
     rng = np.random.default_rng(seed)
     origin = Geodetic(35.4546, 139.4500, 60.0)
     sites_enu = np.array([[0.0, 0.0, 0.0], [600.0, 150.0, 2.0], [-250.0, 500.0, -1.0]])
@@ -61,9 +65,7 @@ def locate_experiment(seed: int = 0, *, noise_px: float = 0.5, adsb_noise_m: flo
                                 adsb["alt_m"], site, sigma_px=noise_px)
         c = (true.lens.cx_px + rng.normal(0, lens_circle_sigma_px),
              true.lens.cy_px + rng.normal(0, lens_circle_sigma_px))
-        start = written.with_lens(written.lens.with_center(*c))
-        fit = fit_orientation(start, [obs], fit_center=True,
-                              center_sigma_px=max(2 * lens_circle_sigma_px, 0.05))
+        fit = fit_orientation(written, [obs], center_prior=(*c, center_prior_sigma_px))
         recovered.append(fit.camera)
         a = math.radians(true.tilt_azimuth_deg)
         h_err.append((fit.params["heading_deg"] - true.heading_deg + 180) % 360 - 180)

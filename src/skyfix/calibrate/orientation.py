@@ -20,7 +20,11 @@ magnitude toward an azimuth, without the singular azimuth at zero tilt), optiona
 observation's total pixel sigma: ``sigma_px`` of the detection and the direction's own
 angular sigma times the lens's radial scale, in quadrature. A robust first pass (soft L1)
 finds outliers (beyond 5 robust sigmas), a plain least-squares pass on the inliers gives
-the estimate, and its covariance is ``(J^T J)^-1`` scaled by the reduced chi-square.
+the estimate, and its covariance is ``(J^T J)^-1`` scaled by the reduced chi-square (not
+below 1 with grouped ADS-B observations, whose error the residuals cannot show). The lens
+centre can be fitted with a prior from the lens circle (``center_prior``); the fit then
+reports how well the data alone separate centre and tilt (``extra["separability"]``) and
+warns when they do not.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ __all__ = [
     "landmark_observations", "sun_direction_enu", "sun_observations", "adsb_observations",
     "star_catalogue", "star_direction_enu", "star_observations", "match_stars",
     "find_sun_px", "detect_point_sources", "sun_track_from_video", "scale_lens",
-    "gate_observations",
+    "gate_observations", "smooth_track",
 ]
 
 
@@ -62,9 +66,10 @@ class ObservationSet:
     uses_offset : True when the direction depends on the site clock offset (ADS-B)
     labels : optional (N,) names (star names, landmark ids)
     range_m : optional (N,) distance to the observed object (landmarks, aircraft)
-    group : optional (N,) ints; observations sharing a group have correlated errors (the
-        detections interpolated between the same two ADS-B positions): the covariance is
-        then the cluster-robust (sandwich) one instead of treating them as independent
+    group : optional (N,) ints; observations sharing a group share their direction error
+        (the detections interpolated between the same two ADS-B positions): that error is
+        counted once (its variance spread over the group), and the covariance is not shrunk
+        below what the stated sigmas imply
     """
 
     source: str
@@ -164,12 +169,20 @@ class OrientationFit:
                 "per_source": self.per_source, "success": self.success,
                 "message": self.message, **self.extra}
 
+    @property
+    def warnings(self) -> list:
+        """Warnings about the fit (e.g. centre and tilt not separable by the data)."""
+        return list(self.extra.get("warnings", []))
+
 
 def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
                     fit_center: bool = False, fit_scale: bool = False,
                     fit_offset: bool | None = None, offset_s: float = 0.0,
                     center_sigma_px: float | None = None,
-                    outlier_sigma: float = 5.0) -> OrientationFit:
+                    center_prior: tuple[float, float, float] | None = None,
+                    outlier_sigma: float = 5.0,
+                    separability_threshold: float = 0.9,
+                    tilt_sigma_warn_deg: float = 0.025) -> OrientationFit:
     """Estimate heading and tilt (and optionally centre, scale, clock offset).
 
     Parameters
@@ -182,8 +195,29 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
     center_sigma_px : with ``fit_center``, the 1-sigma of the initial centre (e.g. the lens
         circle's residual): a prior that keeps the centre from trading off against tilt when
         the observations alone cannot separate them (one straight aircraft pass)
+    center_prior : ``(cx_px, cy_px, sigma_px)``: an independent measurement of the lens
+        centre (the lens circle of the same video, :mod:`skyfix.calibrate.center`) and its
+        1-sigma; implies ``fit_center``, and the fit starts from it. The sigma should cover how
+        far the principal point may sit from the rim's centre, not only the rim fit's residual.
     outlier_sigma : observations whose normalized residual exceeds this many robust sigmas
         after the robust pass are left out of the final fit
+    separability_threshold, tilt_sigma_warn_deg : with the centre fitted, a warning is
+        added to ``extra["warnings"]`` when, from the observations alone (without the prior),
+        the largest canonical correlation between centre and tilt exceeds
+        ``separability_threshold`` and the tilt's sigma exceeds ``tilt_sigma_warn_deg``
+        (half the issue's 0.05-degree target: many stars all over the sky correlate the two
+        at 0.95 yet pin the tilt to 0.01 degree)
+
+    Notes
+    -----
+    Near the optical axis a centre shift of d px and a tilt of d / (px per rad) move the image
+    alike; they differ at large zenith angles (a centre shift moves azimuths by
+    ``d sin(phi) / (f theta)``, a tilt by ``tau sin(phi) cot(theta)``), so observations
+    spread in azimuth at low elevation separate them and one straight pass or one day of sun
+    does so only along some directions. ``extra["separability"]`` reports, from the
+    observations alone, the canonical correlation between centre and tilt, the tilt's sigma
+    without the prior and the direction in the image along which the centre is least
+    determined.
 
     Returns
     -------
@@ -194,6 +228,22 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
         raise SkyfixError("orientation: no observations to fit")
     if fit_offset is None:
         fit_offset = any(o.uses_offset for o in obs)
+    prior_sigma = None
+    if center_prior is not None:
+        try:
+            pcx, pcy, prior_sigma = (float(c) for c in center_prior)
+        except (TypeError, ValueError):
+            raise GeometryError("center_prior must be (cx_px, cy_px, sigma_px), got "
+                                f"{center_prior!r}") from None
+        if not (math.isfinite(pcx) and math.isfinite(pcy) and prior_sigma > 0):
+            raise GeometryError(f"center_prior must be finite with a positive sigma, got "
+                                f"{center_prior!r}")
+        fit_center = True
+        camera = camera.with_lens(camera.lens.with_center(pcx, pcy))
+    elif fit_center and center_sigma_px is not None:
+        if not center_sigma_px > 0:
+            raise GeometryError(f"center_sigma_px must be positive, got {center_sigma_px}")
+        prior_sigma = float(center_sigma_px)
     names = ["heading_deg", "tilt_e_deg", "tilt_n_deg"]
     tilt_az = math.radians(camera.tilt_azimuth_deg)
     x0 = [camera.heading_deg, camera.tilt_deg * math.sin(tilt_az),
@@ -213,12 +263,11 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
     u = np.concatenate([o.u_px for o in obs])
     v = np.concatenate([o.v_px for o in obs])
     src = np.concatenate([[o.source] * len(o) for o in obs])
-    groups, base = [], 0
+    gsize = []   # size of each observation's group (observations sharing a direction error)
     for o in obs:
         g = np.arange(len(o)) if o.group is None else np.unique(o.group, return_inverse=True)[1]
-        groups.append(g + base)
-        base += int(g.max()) + 1 if len(o) else 0
-    groups = np.concatenate(groups)
+        gsize.append(np.bincount(g)[g])
+    gsize = np.concatenate(gsize).astype(float)
     clustered = any(o.group is not None for o in obs)
     sig_px = np.concatenate([o.sigma_px for o in obs])
     sig_dir = np.concatenate([o.sigma_dir_rad for o in obs])
@@ -228,7 +277,10 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
     d0 = lens0.pixel_to_ray(u, v)
     th0 = np.arctan2(np.hypot(d0[:, 0], d0[:, 1]), d0[:, 2])
     scale_px = lens0.radial_scale_px_per_rad(th0)
-    sigma_tot = np.sqrt(sig_px ** 2 + (sig_dir * scale_px) ** 2)
+    # a direction error shared by a group of observations (the detections between the same
+    # two ADS-B positions) counts once: its variance is spread over the group, so 15 fps of
+    # detections do not weigh as 15 independent ADS-B positions
+    sigma_tot = np.sqrt(sig_px ** 2 + gsize * (sig_dir * scale_px) ** 2)
     if 2 * u.size <= n_params:
         raise SkyfixError(f"orientation: {u.size} observations cannot determine "
                           f"{n_params} parameters ({', '.join(names)})")
@@ -253,9 +305,7 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
         d = directions(p["offset_s"]) if fit_offset else static_dirs
         return lens.ray_to_pixel(d @ R)
 
-    use_prior = fit_center and center_sigma_px is not None
-    if use_prior and not center_sigma_px > 0:
-        raise GeometryError(f"center_sigma_px must be positive, got {center_sigma_px}")
+    use_prior = fit_center and prior_sigma is not None
     c0 = np.array([lens0.cx_px, lens0.cy_px])
 
     def resid(x, keep):
@@ -264,12 +314,27 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
                                    axis=-1)[keep], nan=1e3).ravel()
         if use_prior:
             i = names.index("cx_px")
-            r = np.concatenate([r, (x[i:i + 2] - c0) / center_sigma_px])
+            r = np.concatenate([r, (x[i:i + 2] - c0) / prior_sigma])
         return r
 
     keep = np.ones(u.size, bool)
     x_scale = np.array([0.1 if n.endswith("_deg") else 1.0 if n.endswith("_px")
                         else 1e-3 if n == "log_scale" else 0.1 for n in names])
+    if fit_center:
+        # staged start: heading, tilt (and offset) with the centre held at its start, then
+        # everything from there: the joint fit then starts near the valley along which centre
+        # and tilt trade off instead of 2 deg of heading away from it
+        free = np.array([n not in ("cx_px", "cy_px") for n in names])
+
+        def resid_held(xf, keep):
+            xx = x0.copy()
+            xx[free] = xf
+            return resid(xx, keep)
+
+        r0 = least_squares(resid_held, x0[free], args=(keep,), loss="soft_l1", f_scale=3.0,
+                           x_scale=x_scale[free], method="trf")
+        x0 = x0.copy()
+        x0[free] = r0.x
     r1 = least_squares(resid, x0, args=(keep,), loss="soft_l1", f_scale=3.0,
                        x_scale=x_scale, method="trf")
     e = np.hypot(*resid(r1.x, np.ones(u.size, bool))[:2 * u.size].reshape(-1, 2).T)
@@ -283,25 +348,43 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
     dof = max(2 * keep.sum() + 2 * use_prior - n_params, 1)
     chi2_red = float(2 * r2.cost / dof)
     J = r2.jac
+    # With grouped (ADS-B) observations the residuals cannot show the ADS-B error: the
+    # smoothed track's error is slow and the fit absorbs much of it, so the residual scatter
+    # (chi2 < 1) would shrink the sigmas below what the stated ADS-B error implies. The
+    # stated sigmas (each ADS-B position's error counted once) set the floor.
+    cov_scale = max(chi2_red, 1.0) if clustered else chi2_red
     try:
-        Hinv = np.linalg.inv(J.T @ J)
-        cov = Hinv * chi2_red
-        if clustered:
-            # sandwich: sum over groups of (J_g^T r_g)(J_g^T r_g)^T, rows 2 per observation
-            n_obs_rows = 2 * int(keep.sum())
-            g_rows = np.repeat(groups[keep], 2)
-            score = J[:n_obs_rows] * r2.fun[:n_obs_rows, None]
-            ng = int(groups.max()) + 1
-            S = np.zeros((ng, n_params))
-            np.add.at(S, g_rows, score)
-            if use_prior:
-                S = np.vstack([S, J[n_obs_rows:] * r2.fun[n_obs_rows:, None]])
-            n_g = np.unique(g_rows).size
-            meat = S.T @ S * (n_g / max(n_g - n_params, 1))
-            cov = Hinv @ meat @ Hinv
+        cov = np.linalg.inv(J.T @ J) * cov_scale
     except np.linalg.LinAlgError:
         cov = np.full((n_params, n_params), np.nan)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    separability = None
+    warnings: list[str] = []
+    if fit_center:
+        separability = _separability(J[:2 * int(keep.sum())], cov_scale, names)
+        if use_prior:
+            separability["prior_sigma_px"] = prior_sigma
+            separability["prior_center_px"] = [float(c0[0]), float(c0[1])]
+        rho = separability["canonical_correlation"]
+        if not (rho <= separability_threshold
+                or separability["tilt_sigma_data_only_deg"] <= tilt_sigma_warn_deg):
+            dirn = separability["weak_center_direction_deg"]
+            s_t = separability["tilt_sigma_data_only_deg"]
+            if use_prior:
+                warnings.append(
+                    f"the observations cannot separate the lens centre from the tilt "
+                    f"(centre-tilt correlation {rho:.3f} from the data alone; along image "
+                    f"direction {dirn:.0f} deg the tilt sigma from the data alone is "
+                    f"{s_t:.3g} deg): the tilt rests on the centre prior "
+                    f"(+-{prior_sigma:.3g} px, about "
+                    f"{prior_sigma / _px_per_deg(lens0):.3f} deg of tilt per sigma); add observations at low elevation in other azimuths "
+                    "(another pass, stars) to free it")
+            else:
+                warnings.append(
+                    f"the observations cannot separate the lens centre from the tilt "
+                    f"(centre-tilt correlation {rho:.3f}; tilt sigma {s_t:.3g} deg): give the "
+                    "lens-circle centre as a prior (center_prior / --center-prior) or add "
+                    "observations at low elevation in other azimuths")
 
     p, lens = unpack(x)
     tilt, tilt_az_deg = _tilt_polar(p["tilt_e_deg"], p["tilt_n_deg"])
@@ -347,7 +430,59 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
         rms_px=_rms(np.hypot(*res_px[keep].T)), rms_deg=_rms(res_deg[keep]),
         chi2_reduced=chi2_red, n_used=int(keep.sum()), n_outliers=int((~keep).sum()),
         per_source=per_source, residual_px=res_px, residual_deg=res_deg, inlier=keep,
-        sources=src, success=bool(r2.success), message=str(r2.message))
+        sources=src, success=bool(r2.success), message=str(r2.message),
+        extra={"warnings": warnings,
+               **({"separability": separability,
+                   "correlation_center_tilt": _corr_block(cov, names)}
+                  if fit_center else {})})
+
+
+def _px_per_deg(lens: LensModel) -> float:
+    """Radial scale near the axis, px per degree."""
+    return float(lens.radial_scale_px_per_rad(np.array([1e-3]))[0]) * math.pi / 180.0
+
+
+def _corr_block(cov: np.ndarray, names: list) -> dict:
+    """Correlations of (cx_px, cy_px) with (tilt_e_deg, tilt_n_deg) in ``cov``."""
+    sd = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
+    out = {}
+    for a in ("cx_px", "cy_px"):
+        for b in ("tilt_e_deg", "tilt_n_deg"):
+            i, j = names.index(a), names.index(b)
+            out[f"{a}:{b}"] = float(cov[i, j] / (sd[i] * sd[j]))
+    return out
+
+
+def _separability(J_data: np.ndarray, chi2_red: float, names: list) -> dict:
+    """How well the observations alone (no centre prior) separate centre and tilt.
+
+    From the data rows of the Jacobian: the largest canonical correlation between the
+    centre (cx, cy) and the tilt (e, n) blocks of ``(J^T J)^-1``, the tilt's 1-sigma without
+    the prior (largest axis, deg), and the image direction (deg from +u toward +v) of the
+    centre's least-determined axis.
+    """
+    ic = [names.index("cx_px"), names.index("cy_px")]
+    it = [names.index("tilt_e_deg"), names.index("tilt_n_deg")]
+    H = J_data.T @ J_data
+    try:
+        C = np.linalg.inv(H) * max(chi2_red, 1e-12)
+        Caa, Cbb, Cab = C[np.ix_(ic, ic)], C[np.ix_(it, it)], C[np.ix_(ic, it)]
+        M = np.linalg.solve(Caa, Cab) @ np.linalg.solve(Cbb, Cab.T)
+        rho = float(np.sqrt(np.clip(np.max(np.real(np.linalg.eigvals(M))), 0.0, 1.0)))
+        wt, vt = np.linalg.eigh(Cbb)
+        wc, vc = np.linalg.eigh(Caa)
+        s_tilt = float(np.sqrt(max(wt[-1], 0.0)))
+        weak = vc[:, -1]
+        s_c = float(np.sqrt(max(wc[-1], 0.0)))
+        if not np.all(np.isfinite(C)) or np.linalg.cond(H) > 1e15:
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        return {"canonical_correlation": 1.0, "tilt_sigma_data_only_deg": math.inf,
+                "center_sigma_data_only_px": math.inf, "weak_center_direction_deg": math.nan}
+    return {"canonical_correlation": rho, "tilt_sigma_data_only_deg": s_tilt,
+            "center_sigma_data_only_px": s_c,
+            "weak_center_direction_deg": float(math.degrees(math.atan2(weak[1], weak[0]))
+                                               % 180.0)}
 
 
 def _rms(a) -> float:
@@ -553,10 +688,11 @@ def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg,
     sigma is ADS-B's position error (horizontal ``sigma_pos_m``, vertical ``sigma_alt_m``,
     plus speed times ``sigma_t_s``) divided by the range, so close passes weigh little.
     Detections outside the ADS-B coverage (with a ``max_offset_s`` margin) or inside a gap
-    longer than ``max_gap_s`` are dropped. With ``smooth`` the ADS-B positions are first
-    smoothed per ENU component by a cubic smoothing spline whose strength is chosen by
-    generalized cross-validation (``scipy.interpolate.make_smoothing_spline``): it averages
-    out position noise and the 25-ft altitude steps without assuming a straight path.
+    longer than ``max_gap_s`` are dropped. With ``smooth`` the ADS-B positions of each
+    stretch without gaps are first smoothed (:func:`smooth_track`): by the lowest-degree
+    polynomial in time (1 to 3) whose residuals match the track's own noise level, else by a
+    cubic smoothing spline chosen by generalized cross-validation: it averages out position
+    noise and the 25-ft altitude steps without assuming a straight path.
     """
     ta = np.asarray(t_adsb_unix_s, float).ravel()
     t_ref = float(ta.min()) if ta.size else 0.0
@@ -572,15 +708,20 @@ def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg,
                         np.asarray(lon_deg, float).ravel()[order],
                         np.asarray(alt_m, float).ravel()[order], site)
     if smooth and ta.size >= 8:
-        from scipy.interpolate import make_smoothing_spline
-
+        # altitude reported in steps (25 ft): it changes in whole steps and often not at all;
+        # its scatter about a smooth path is step^2 / 12 (for the up component, ~ altitude)
+        alt_sorted = np.asarray(alt_m, float).ravel()[order]
+        da = np.abs(np.diff(alt_sorted))
+        nz = da > 1e-3
+        floor = np.zeros(3)
+        if nz.any() and np.mean(~nz) > 0.3:
+            floor[2] = float(da[nz].min()) ** 2 / 12.0
         # smooth each stretch without gaps on its own
         cuts = np.flatnonzero(np.diff(ta) > max_gap_s) + 1
         ps = p.copy()
         for seg in np.split(np.arange(ta.size), cuts):
             if seg.size >= 8:
-                for k in range(3):
-                    ps[seg, k] = make_smoothing_spline(ta[seg], p[seg, k])(ta[seg])
+                ps[seg] = smooth_track(ta[seg], p[seg], noise_floor_m2=floor)[0]
         p = ps
     td = np.asarray(t_det_unix_s, float).ravel() - t_ref
     u = np.asarray(u_px, float).ravel()
@@ -611,6 +752,52 @@ def adsb_observations(t_det_unix_s, u_px, v_px, t_adsb_unix_s, lat_deg, lon_deg,
     sig_m = np.sqrt(sigma_pos_m ** 2 + (sigma_alt_m * cos_el) ** 2 + (speed * sigma_t_s) ** 2)
     return ObservationSet("adsb", u, v, direction, sig_m / rng, sigma_px, uses_offset=True,
                           range_m=rng, group=jj[keep])
+
+
+def smooth_track(t_s: np.ndarray, p: np.ndarray, *, max_degree: int = 3,
+                 confidence: float = 0.99, noise_floor_m2=None) -> tuple[np.ndarray, str]:
+    """Smoothed positions (N, 3) of one gap-free ADS-B stretch and the method used.
+
+    The noise of each component is estimated without a model, from second differences
+    (for white noise ``var(y[i-1] - 2 y[i] + y[i+1]) = 6 sigma^2``, taken robustly by the
+    median), at least ``noise_floor_m2`` per component (the altitude's ``step^2 / 12`` when it
+    comes in 25-ft steps, which second differences of a slow climb do not see). The
+    lowest-degree polynomial in time (1..``max_degree``) whose residual variance
+    is within the chi-square bound (``confidence``) of that noise in every component is
+    used: a straight or gently curving pass is averaged over its whole length. Otherwise
+    (a turn) each component gets a cubic smoothing spline with its strength chosen by
+    generalized cross-validation (``scipy.interpolate.make_smoothing_spline``).
+    """
+    from scipy.interpolate import make_smoothing_spline
+    from scipy.stats import chi2
+
+    t = np.asarray(t_s, float)
+    p = np.asarray(p, float)
+    n = t.size
+    tc = (t - t.mean()) / max(float(np.ptp(t)), 1e-9)
+    # noise from second differences of (possibly uneven) samples, divided-difference form
+    h1, h2 = np.diff(t)[:-1], np.diff(t)[1:]
+    w = np.stack([h2, -(h1 + h2), h1], -1) / (h1 + h2)[:, None]  # zero on any line
+    norm2 = np.sum(w ** 2, -1)
+    d2 = (w[:, 0, None] * p[:-2] + w[:, 1, None] * p[1:-1] + w[:, 2, None] * p[2:])
+    # robust: median of squares / median of chi2(1) = 0.455, per unit weight norm
+    q = d2 ** 2 / norm2[:, None]
+    sig2 = np.median(q, axis=0) / 0.4549
+    if noise_floor_m2 is not None:
+        sig2 = np.maximum(sig2, np.asarray(noise_floor_m2, float))
+    sig2 = np.maximum(sig2, 1e-6)
+    for deg in range(1, max_degree + 1):
+        if n <= deg + 3:
+            break
+        V = np.vander(tc, deg + 1)
+        coef, *_ = np.linalg.lstsq(V, p, rcond=None)
+        fit = V @ coef
+        dof = n - deg - 1
+        bound = chi2.ppf(confidence, dof) / dof
+        if np.all(np.sum((p - fit) ** 2, 0) / dof <= sig2 * bound):
+            return fit, f"polynomial degree {deg}"
+    return (np.stack([make_smoothing_spline(t, p[:, k])(t) for k in range(p.shape[1])], -1),
+            "smoothing spline")
 
 
 # Finding the sun and stars in images -----------------------------------------------------

@@ -6,6 +6,7 @@ Thin layer over :mod:`skyfix.calibrate`; see ``docs/calibrate.md``.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 from skyfix.errors import ConfigError, SkyfixError
@@ -77,9 +78,24 @@ def register(sub) -> None:
     o.add_argument("--stars", type=Path, help="CSV: name, t_unix_s, u_px, v_px")
     o.add_argument("--star-image", type=Path, help="night image to find and match stars in")
     o.add_argument("--time", type=float, help="t_unix_s of --star-image")
-    o.add_argument("--fit-center", action="store_true", help="also fit the lens centre")
+    o.add_argument("--center-prior", metavar="U,V,SIGMA",
+                   help="lens centre measured independently (px) and its 1-sigma: the centre "
+                        "is fitted jointly, held by this prior")
+    o.add_argument("--center-from", type=Path, metavar="VIDEO_OR_IMAGE",
+                   help="measure the centre prior as the lens circle of this video/image "
+                        "(default: --sun-video, else the site's first video in --survey, "
+                        "else a lens_circle.json of the detect stage beside --detections)")
+    o.add_argument("--center-prior-sigma-px", type=float, default=0.2,
+                   help="how far the principal point may sit from the lens circle's centre "
+                        "(1-sigma, px; added in quadrature to the rim fit's own error; "
+                        "default 0.2)")
+    o.add_argument("--fixed-center", action="store_true",
+                   help="keep the camera.toml centre fixed (no prior, no centre fit)")
+    o.add_argument("--fit-center", action="store_true",
+                   help="fit the lens centre (without a prior: only where the data separate "
+                        "it from the tilt, e.g. stars all over the sky)")
     o.add_argument("--center-sigma-px", type=float,
-                   help="prior 1-sigma of the starting centre (e.g. the lens circle residual)")
+                   help="with --fit-center: prior 1-sigma of the camera.toml centre")
     o.add_argument("--fit-scale", action="store_true", help="also fit a radial scale")
     o.add_argument("--sigma-px", type=float, default=1.0, help="detection pixel sigma")
     o.add_argument("--adsb-sigma-m", type=float, default=10.0,
@@ -287,6 +303,78 @@ def _site(args):
         raise SkyfixError(f"site position: {exc}") from None
 
 
+def _parse_center_prior(text: str):
+    try:
+        u, v, s = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(None, "--center-prior", "U,V,SIGMA (three numbers, px)",
+                          text) from None
+    if not (math.isfinite(u) and math.isfinite(v) and s > 0):
+        raise ConfigError(None, "--center-prior", "finite U,V and a positive SIGMA", text)
+    return u, v, s
+
+
+def _lens_circle_json_near(detections: Path | None, site: str | None):
+    """The detect stage's lens_circle.json for these detections, if there is one
+    (``OUT/detect/<site>/`` for ``OUT/identify/<site>.parquet`` or ``OUT/detect/<site>/*``)."""
+    if detections is None:
+        return None
+    d = Path(detections)
+    cands = [d.parent / "lens_circle.json"]
+    for name in filter(None, (site, d.stem)):
+        cands.append(d.parent.parent / "detect" / name / "lens_circle.json")
+    return next((c for c in cands if c.is_file()), None)
+
+
+def _center_prior(args):
+    """(u, v, sigma, where from) of the centre prior, or None."""
+    if args.fixed_center:
+        return None
+    if args.center_prior:
+        return (*_parse_center_prior(args.center_prior), "--center-prior")
+    if not args.center_prior_sigma_px > 0:
+        raise ConfigError(None, "--center-prior-sigma-px", "a positive number (px)",
+                          args.center_prior_sigma_px)
+    src, explicit = args.center_from, args.center_from is not None
+    if src is None and args.sun_video:
+        src = args.sun_video[0]
+    if src is None and args.survey and args.site:
+        from skyfix.survey import load_survey
+
+        vids = load_survey(args.survey).site(args.site).videos
+        src = vids[0].video if vids else None
+    circle = None
+    if src is not None:
+        from skyfix.calibrate.center import lens_center
+
+        try:
+            circle = lens_center(src)
+        except SkyfixError as exc:
+            if explicit:
+                raise
+            # found automatically: a video without a usable rim (night, no dark surround)
+            # is not an error, the fit goes on without the prior
+            print(f"note: no centre prior from {src}: {exc}")
+            return None
+        where = f"lens circle of {src}"
+    else:
+        j = _lens_circle_json_near(args.detections, args.site)
+        if j is None:
+            return None
+        from skyfix.detect.lens_circle import read_lens_circle_json
+
+        circle = read_lens_circle_json(j)
+        where = f"lens circle in {j}"
+    # the rim fit's own error (RMS residual over ~n points on the circle) and the assumed
+    # offset of the principal point from the rim's centre, in quadrature
+    n = max(int(getattr(circle, "n_points", 0) or 0), 3)
+    s_fit = circle.residual_px * math.sqrt(2.0 / n)
+    sigma = math.hypot(s_fit, args.center_prior_sigma_px)
+    return (circle.cx_px, circle.cy_px, sigma,
+            f"{where}, {circle.method}, rim residual {circle.residual_px:.3f} px; sigma = rim "
+            f"fit {s_fit:.3f} (+) principal-point offset {args.center_prior_sigma_px:g}")
+
+
 def _orientation(args) -> int:
     import numpy as np
 
@@ -368,8 +456,17 @@ def _orientation(args) -> int:
     if not obs or not any(len(o) for o in obs):
         raise SkyfixError("no observations: give --landmarks, --sun, --sun-video, --adsb with "
                           "--detections, --stars or --star-image")
-    fit = O.fit_orientation(cam, obs, fit_center=args.fit_center, fit_scale=args.fit_scale,
-                            center_sigma_px=args.center_sigma_px)
+    prior = _center_prior(args)
+    if prior is not None:
+        print(f"centre prior: ({prior[0]:.2f}, {prior[1]:.2f}) +- {prior[2]:.3g} px "
+              f"({prior[3]}); camera.toml had ({cam.lens.cx_px:.2f}, {cam.lens.cy_px:.2f})")
+        fit = O.fit_orientation(cam, obs, center_prior=prior[:3], fit_scale=args.fit_scale)
+    else:
+        if not args.fit_center and not args.fixed_center:
+            print("note: no centre prior (give --center-prior, --center-from, --sun-video or "
+                  "--survey with videos): the camera.toml centre is held fixed")
+        fit = O.fit_orientation(cam, obs, fit_center=args.fit_center and not args.fixed_center,
+                                fit_scale=args.fit_scale, center_sigma_px=args.center_sigma_px)
     P, S = fit.params, fit.sigmas
     print(f"heading_deg      {P['heading_deg']:10.4f} +- {S['heading_deg']:.4f}  (was "
           f"{cam.heading_deg:.4f})")
@@ -384,6 +481,20 @@ def _orientation(args) -> int:
               f"{st['rms_deg']:.4f} deg")
     print(f"overall RMS {fit.rms_px:.3f} px ({fit.rms_deg:.4f} deg), reduced chi2 "
           f"{fit.chi2_reduced:.2f}, {fit.n_outliers} outliers left out")
+    if "separability" in fit.extra:
+        c = fit.extra["correlation_center_tilt"]
+        sep = fit.extra["separability"]
+        print("correlation centre/tilt (fit): " + "  ".join(
+            f"{k.replace('_px', '').replace('_deg', '')} {val:+.3f}" for k, val in c.items()))
+        print(f"from the data alone: centre-tilt canonical correlation "
+              f"{sep['canonical_correlation']:.3f}, tilt sigma "
+              f"{sep['tilt_sigma_data_only_deg']:.3g} deg, centre sigma "
+              f"{sep['center_sigma_data_only_px']:.3g} px along image direction "
+              f"{sep['weak_center_direction_deg']:.0f} deg")
+    sys.stdout.flush()
+    for w in fit.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    sys.stderr.flush()
     if args.json:
         write_json(args.json, fit.to_dict())
     if args.output:
