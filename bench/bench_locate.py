@@ -2,12 +2,21 @@
 
     python bench/bench_locate.py [--out DIR] [--scenarios atsugi crossing three_sites]
                                  [--speed-seconds 60] [--no-speed]
+    python bench/bench_locate.py --fuse-only DEMO_DIR [DEMO_DIR ...] [--true-camera C]
 
 Accuracy: for each scenario, simulate (seed 0), run locate, and report RMS errors (vertical,
 horizontal, 3D) by the aircraft's largest distance to the sites, next to the paper's
 two-site formula (eqs. 3-5, NTP stamps, height from site A) on the same rays, plus the clock
 offsets against truth. The along-track part of the error is reported too: the simulator's
 truth is the aircraft's reference point, while a camera sees the silhouette's centroid.
+
+Fuse only (``--fuse-only``): re-run fusion alone on the cached identify tables of finished
+``skyfix demo -o DIR`` folders (DIR/survey with its truth, DIR/run), so that fusion is
+measured apart from detect and identify (which change independently): clock offsets against
+truth (estimated, sigma = statistical (+) aspect), the objects' apparent lags, 3D RMS by
+range, mean NEES (3D) and along the mean line of sight. ``--true-camera C`` re-projects site
+C's detections through its true camera (truth/sites.toml), to measure fusion apart from a
+deliberately wrong camera.toml.
 
 Speed: a 2-site atsugi survey lengthened to ``--speed-seconds`` s at 960x960; wall time of
 locate (detect + identify + fuse) against the wall time of only decoding its videos
@@ -230,6 +239,83 @@ def speed(root: Path, seconds: float, workers: int | None) -> dict:
             "ratio": t_locate / t_decode, "timings": res.timings_s, "processes": n_proc}
 
 
+def fuse_only(root: Path, true_cameras=()) -> dict:
+    """Fusion alone on a finished demo folder's identify tables, against its truth."""
+    import tomllib
+
+    from skyfix.camera import camera_from_dict
+    from skyfix.fuse import FuseConfig, fuse_tracks, tracks_from_table
+    from skyfix.fuse.evaluate import summarize_errors, trajectory_errors
+    from skyfix.fuse.run import _camera_for_sigma, resolve_config, trajectory_table
+    from skyfix.simulate import read_truth
+    from skyfix.survey import load_survey
+
+    root = Path(root)
+    survey = load_survey(root / "survey" / "survey.toml")
+    cfg: FuseConfig = resolve_config(survey, None)
+    st = tomllib.loads((root / "survey" / "truth" / "sites.toml").read_text())
+    tracks = []
+    for site in survey.sites:
+        df = pd.read_parquet(root / "run" / "identify" / f"{site.name}.parquet")
+        cam = _camera_for_sigma(site, root / "run")
+        if site.name in true_cameras:
+            cam = camera_from_dict(st["sites"][site.name]["camera_true"])
+            ray = cam.pixel_to_ray_enu(df.u_px.to_numpy(float), df.v_px.to_numpy(float))
+            df = df.assign(ray_e=ray[:, 0], ray_n=ray[:, 1], ray_u=ray[:, 2])
+        tracks += tracks_from_table(df, site.name, cam, cfg)
+    t0 = time.perf_counter()
+    res = fuse_tracks(tracks, [s.name for s in survey.sites], survey.sites_enu, cfg)
+    t_fuse = time.perf_counter() - t0
+    truth = read_truth(root / "survey" / "truth")
+    offs = res.offsets
+    ref = offs.loc[offs.reference, "site"].iloc[0]
+    t_off = truth.clock_offsets_s[ref]
+    traj = trajectory_table(res, survey)
+    err = trajectory_errors(traj, truth, sites_enu=survey.sites_enu, time_offset_s=t_off)
+    nees, nees_los = [], []
+    for ft in res.tracks:
+        e = err[err.track_id == ft.track_id]
+        if not len(e):
+            continue
+        i = np.searchsorted(ft.t_s, e.t_unix_s.to_numpy())
+        E = e[["err_east_m", "err_north_m", "err_up_m"]].to_numpy(float)
+        P = ft.cov_p[i]
+        nees.append(np.einsum("ni,nij,nj->n", E, np.linalg.inv(P), E))
+        los = ft.p_enu[i][:, None] - survey.sites_enu[None]
+        u = (los / np.linalg.norm(los, axis=-1, keepdims=True)).mean(1)
+        u /= np.linalg.norm(u, axis=-1, keepdims=True)
+        nees_los.append((E * u).sum(1) ** 2 / np.einsum("ni,nij,nj->n", u, P, u))
+    clock = [(r.site, 1e3 * r.offset_s, 1e3 * r.sigma_s,
+              1e3 * getattr(r, "sigma_aspect_s", np.nan),
+              1e3 * (truth.clock_offsets_s[r.site] - t_off), r.status) for r in offs.itertuples()]
+    lags = [(int(r.track_id), r.site, 1e3 * r.apparent_lag_s)
+            for r in res.association.drop_duplicates(["track_id", "site"]).itertuples()
+            if "apparent_lag_s" in res.association and r.apparent_lag_s != 0]
+    return {"name": root.name, "summary": summarize_errors(err), "clock": clock, "lags": lags,
+            "nees": float(np.mean(np.concatenate(nees))) if nees else np.nan,
+            "nees_los": float(np.mean(np.concatenate(nees_los))) if nees_los else np.nan,
+            "n_tracks": len(res.tracks), "fuse_s": t_fuse}
+
+
+def _fuse_only_lines(r: dict, true_cameras) -> list[str]:
+    s = r["summary"].set_index("within_m")
+
+    def g(w):
+        return f"{s.loc[w, 'rms_3d_m']:.2f}" if w in s.index and s.loc[w, "n"] else "-"
+    tc = f", true camera for {', '.join(true_cameras)}" if true_cameras else ""
+    out = [f"- {r['name']}{tc}: {r['n_tracks']} track(s); 3D RMS <= 250 m {g(250.0)}, <= 500 m "
+           f"{g(500.0)}, <= 1000 m {g(1000.0)}, all {g(np.inf)} m; NEES {r['nees']:.2f} "
+           f"(along the lines of sight {r['nees_los']:.2f}); fuse {r['fuse_s']:.1f} s"]
+    for site, est, sig, asp, true, stt in r["clock"]:
+        if stt != "reference":
+            out.append(f"  - clock {site}: {est:+.2f} ms +- {sig:.2f} (aspect part {asp:.2f}), "
+                       f"true {true:+.2f}, error {est - true:+.2f} ms ({stt})")
+    if r["lags"]:
+        out.append("  - apparent lags: " + ", ".join(f"track {t} {s_} {v:+.1f} ms"
+                                                     for t, s_, v in r["lags"]))
+    return out
+
+
 def _table(df: pd.DataFrame, sigma: bool = True) -> list[str]:
     out = []
     for r in df.itertuples():
@@ -252,7 +338,18 @@ def main(argv=None) -> int:
     ap.add_argument("--synthetic", nargs="*", default=["atsugi", "crossing", "three_sites"],
                     help="scenarios whose geometry is used for synthetic ray tracks")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--fuse-only", nargs="+", metavar="DEMO_DIR",
+                    help="only re-run fusion on finished `skyfix demo -o DIR` folders")
+    ap.add_argument("--true-camera", nargs="*", default=[], metavar="SITE",
+                    help="with --fuse-only: re-project these sites through their true camera")
     args = ap.parse_args(argv)
+    if args.fuse_only:
+        lines = []
+        for d in args.fuse_only:
+            lines += _fuse_only_lines(fuse_only(Path(d), tuple(args.true_camera)),
+                                      args.true_camera)
+        print("\n".join(lines))
+        return 0
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
     lines = [f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} cores, "

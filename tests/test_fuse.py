@@ -29,8 +29,10 @@ APPROACH = Aircraft(p0_enu=(196.6, 1115.2, 80.2), v_enu=(-12.16, -68.94, -3.67),
 def run(spec: SceneSpec, seed=0, config=None):
     tables, truth, cams = make_scene(spec, seed=seed)
     # the synthetic blobs have white centroid noise only unless centroid_wander_fraction
-    # is set: the matching model has no size term
-    cfg = config or FuseConfig(sigma_size_fraction=spec.centroid_wander_fraction)
+    # is set, and no aspect-dependent centroid unless extended_body: the matching model
+    # has no size term and no aspect term then
+    cfg = config or FuseConfig(sigma_size_fraction=spec.centroid_wander_fraction,
+                               clock_aspect_fraction=0.02 if spec.extended_body else 0.0)
     tracks = []
     for s, df in tables.items():
         tracks += tracks_from_table(df, s, cams[s], cfg)
@@ -216,6 +218,90 @@ def test_unobservable_clock_offset_is_not_applied():
     rms_sig = np.sqrt(np.trace(ft.cov_p, axis1=1, axis2=2).mean())
     assert rms_e > 1.0                         # the unobservable offset does cost accuracy
     assert 0.5 < rms_e / rms_sig < 2.0
+
+
+def test_aspect_sigma_is_fraction_of_extent_times_sine_of_view_angle():
+    from skyfix.fuse.sync import _aspect_sigma
+
+    g = np.radians(35.0)
+    rays = np.array([[[0.0, 0.0, 1.0], [np.sin(g), 0.0, np.cos(g)], [0.0, 0.0, 1.0]]])
+    t = np.array([0.0, 1.0])
+    members = {n: RayTrack(n, 0, t, np.tile([0.0, 0.0, 1.0], (2, 1)), 1e-3, 0.0, e)
+               for n, e in (("A", 0.2), ("B", 0.1), ("C", 0.3))}
+    valid = np.array([[True, True, False]])
+    s = _aspect_sigma(members, ["A", "B", "C"], np.array([0.5]), np.zeros(3), rays, valid, 0.02)
+    assert s[0] == pytest.approx([0.02 * 0.2 * np.sin(g), 0.02 * 0.1 * np.sin(g), 0.0])
+    # one valid ray: nothing to differ from
+    s1 = _aspect_sigma(members, ["A", "B", "C"], np.array([0.5]), np.zeros(3), rays,
+                       np.array([[True, False, False]]), 0.02)
+    assert np.all(s1 == 0)
+
+
+def test_extended_body_centroids_differ_between_sites_only_where_their_views_differ():
+    from skyfix.fuse.synthetic import _visual_centroid
+
+    t = np.arange(0.0, 24.0, 0.5)
+    p = APPROACH.position(t)
+    shift = {}
+    for name, o in ATSUGI_SITES.items():
+        d = p - np.asarray(o)
+        shift[name] = _visual_centroid(APPROACH, t, d) - d        # m, site -> centroid
+    rng_a = np.linalg.norm(p - np.asarray(ATSUGI_SITES["A"]), axis=-1)
+    diff = np.linalg.norm(shift["A"] - shift["B"], axis=-1)
+    assert np.all(np.linalg.norm(shift["A"], axis=-1) < APPROACH.wingspan_m / 2)
+    assert diff[rng_a < 60].max() > 2.0        # close pass: metres apart on the body
+    assert diff[rng_a > 600].max() < 0.5       # far: nearly the same point
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_clock_sigma_covers_the_aspect_difference_of_an_extended_body(seed):
+    # the sites see the silhouette centroid of a 30 m aircraft (flat plates, perspective):
+    # a different body point from each site on the close pass, which mimics a clock
+    # offset; far away a constant one, which is exactly a clock offset on a straight pass
+    spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, sigma_px=0.5,
+                     extended_body=True, clock_offsets_s={"A": 0.020, "B": -0.020})
+    res, *_ = run(spec, seed=seed)
+    b = res.offsets.set_index("site").loc["B"]
+    assert b.status == "estimated"
+    err = b.offset_s - (-0.040)
+    # the part no fit of one straight pass can remove: 2 % of the body's extent over speed
+    assert b.sigma_aspect_s == pytest.approx(0.02 * APPROACH.wingspan_m / 70.3, rel=0.25)
+    assert b.sigma_s == pytest.approx(np.hypot(b.sigma_stat_s, b.sigma_aspect_s))
+    assert abs(err) < 2 * b.sigma_s                  # honest with the aspect term ...
+    assert abs(err) > 2 * b.sigma_stat_s             # ... and not without it (these seeds)
+    assert abs(err) < 20 * MS
+
+
+def test_group_offsets_close_the_objects_rays_and_share_the_clocks_between_objects():
+    from skyfix.fuse.sync import estimate_group_offsets
+
+    spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, sigma_px=0.5,
+                     false_tracks_per_site=0, clock_offsets_s={"A": 0.0, "B": -0.040})
+    tables, truth, cams = make_scene(spec, seed=2)
+    # no lag prior: the clocks' sigma is their statistical one
+    cfg = FuseConfig(sigma_size_fraction=0.0, lag_prior_fraction=0.0)
+    members = {s: tracks_from_table(df, s, cams[s], cfg)[0] for s, df in tables.items()}
+    names = list(ATSUGI_SITES)
+    o = np.array([ATSUGI_SITES[n] for n in names])
+    # the clocks say -25 ms (from other objects, say); this object's rays close at -40 ms
+    clock = pd.DataFrame({"site": names, "offset_s": [0.0, -0.025], "sigma_s": [0.0, 0.001],
+                          "sigma_stat_s": [0.0, 0.001], "status": ["reference", "estimated"]})
+    # the only object of its sites: its own fit, as it is
+    off1, sig1, st1 = estimate_group_offsets(members, names, o, cfg, clock, np.array([1, 1]))
+    assert st1 == ["reference", "group"]
+    assert abs(off1[1] - (-0.040)) < 3 * sig1[1] + 0.5 * MS
+    assert sig1[1] < 5 * MS
+    # one of several objects: the inverse-variance mean of its fit and the shared clocks
+    off2, sig2, st2 = estimate_group_offsets(members, names, o, cfg, clock, np.array([2, 2]))
+    w = (off2[1] - (-0.025)) / (off1[1] - (-0.025))
+    assert st2 == ["reference", "group"]
+    assert w == pytest.approx(0.001 ** 2 / (0.001 ** 2 + sig1[1] ** 2))
+    assert 0.05 < w < 0.95
+    assert sig2[1] == pytest.approx(1 / np.hypot(1 / 0.001, 1 / sig1[1]))
+    # a fit that cannot see the offset: the clocks are kept
+    unobs = clock.assign(status=["reference", "unobservable"])
+    off3, _, st3 = estimate_group_offsets(members, names, o, cfg, unobs, np.array([1, 1]))
+    assert st3 == ["reference", "unobservable"] and off3[1] == -0.025
 
 
 # --- association ------------------------------------------------------------------------

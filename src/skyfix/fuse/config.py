@@ -41,6 +41,9 @@ class FuseConfig:
     # the autocorrelation of the centroid error against truth is ~0.5 at 0.33 s on the close
     # pass and 0.2-0.5 at 1 s farther out (2 s made the smoother's sigma ~2x too large)
     corr_time_s: float = 1.0
+    # the centroid wander as a 3D covariance of the seen point, common to the sites (plus
+    # the aspect-difference part in the rays), instead of an independent error of each ray
+    wander_common: bool = True
     noise_window: int = 31
     # interpolation of ray tracks onto common epochs
     max_gap_s: float = 0.35
@@ -63,6 +66,14 @@ class FuseConfig:
     max_clock_offset_s: float = 0.5
     clock_max_sigma_s: float = 0.05
     clock_prior_sigma_s: float = 0.02
+    # aspect-difference error of the clock fit, as a fraction of the blob's extent times
+    # sin(angle between the sites' lines of sight), correlated over corr_time_s. Measured
+    # on simulator truth (2026-12-12, atsugi): 0.016-0.024 (see skyfix.fuse.sync)
+    clock_aspect_fraction: float = 0.02
+    # prior scale of an object's apparent lag (the along-track offset between the centroids
+    # the sites see, as a time shift), as a fraction of its extent / speed. Measured on the
+    # atsugi simulations (2026-12-12, 4 surveys): 2.6-3.6 %
+    lag_prior_fraction: float = 0.03
     clock_blocks: int = 10
     clock_max_epochs: int = 4000
     # triangulation and outliers

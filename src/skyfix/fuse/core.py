@@ -29,7 +29,8 @@ from scipy.stats import chi2 as chi2_dist
 from skyfix.fuse.associate import associate
 from skyfix.fuse.config import FuseConfig
 from skyfix.fuse.smooth import rts_smooth
-from skyfix.fuse.sync import estimate_clock_offsets, group_epochs, sample_group
+from skyfix.fuse.sync import (_aspect_sigma, _white_copy, estimate_clock_offsets,
+                              estimate_group_offsets, group_epochs, sample_group)
 from skyfix.fuse.tracks import RayTrack, merge_tracks
 from skyfix.triangulate import Triangulation, TriangulationFlag, triangulate
 
@@ -124,6 +125,35 @@ def _correlated_cov(o, members, site_names, t, offsets, valid, rays, scale, cfg)
     return np.nan_to_num(tri.cov_enu)
 
 
+def _ray_part_cov(o, rays, valid, sc):
+    """Covariance (E, 3, 3) of the points from a part ``sc`` (E, N, rad) of the ray errors."""
+    v = valid & (sc > 0)
+    if not np.any(v):
+        return np.zeros((len(rays), 3, 3))
+    sig = np.where(v, sc, 1e-3 * np.nanmax(np.where(v, sc, np.nan)) + 1e-12)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tri = triangulate(o, np.where(valid[..., None], rays, [0.0, 0.0, 1.0]), sig, valid,
+                          min_convergence_deg=0.0)
+    return np.nan_to_num(tri.cov_enu)
+
+
+def _common_cov(o, members, site_names, t, offsets, valid, X, fraction):
+    """Covariance (E, 3, 3) of the body point the sites see, common to all of them: the
+    silhouette centroid is not the aircraft's reference point, by ``fraction`` of its
+    physical extent (blob extent x range) per axis. A common 3D offset moves the point,
+    not the misclosure, and is not amplified along the lines of sight."""
+    E, N = valid.shape
+    ext = np.full((E, N), np.nan)
+    for k, name in enumerate(site_names):
+        tr = members.get(name)
+        if tr is not None:
+            e = np.interp(t + offsets[k], tr.t_s, tr.extent_rad)
+            ext[:, k] = np.where(valid[:, k], e * np.linalg.norm(X - o[k], axis=-1), np.nan)
+    with np.errstate(invalid="ignore"):
+        s = fraction * np.nan_to_num(np.nanmean(ext, axis=-1))
+    return (s ** 2)[:, None, None] * np.eye(3)
+
+
 def _clock_cov(o, members, site_names, t, offsets, sigma_s, status, sig, valid, X, cfg):
     """Covariance (E, 3, 3) of the points from the clock offsets' uncertainty: dX/d offset_k
     (by re-triangulating with offset_k + h) times sigma_k^2, summed over the sites; sites
@@ -133,7 +163,7 @@ def _clock_cov(o, members, site_names, t, offsets, sigma_s, status, sig, valid, 
     out = np.zeros((len(t), 3, 3))
     h = 1e-3
     for k, st in enumerate(status):
-        if st == "estimated":
+        if st in ("estimated", "group"):
             sk = sigma_s[k]
         elif st in ("unobservable", "no_data"):
             sk = cfg.clock_prior_sigma_s   # the site's own stamps, as good as its NTP
@@ -246,17 +276,31 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                         for s, p in by_site.items()})
     members, dropped = _drop_ground_objects(members, site_names, o, cfg)
     offsets_df = estimate_clock_offsets(members, site_names, o, cfg)
-    offsets = offsets_df["offset_s"].to_numpy(float)
+    clock_offsets = offsets_df["offset_s"].to_numpy(float)
 
+    n_groups = np.array([sum(1 for m in members if n in m and len(m) >= 2)
+                         for n in site_names])
     fused: list[FusedTrack] = []
     assoc_rows = []
     for m in members:
+        # the shift that closes this object's rays: clock + its apparent (aspect) lag
+        offsets, off_sigma, off_status = estimate_group_offsets(m, site_names, o, cfg,
+                                                                offsets_df, n_groups)
         step = cfg.epoch_step_s or float(np.median(np.concatenate(
             [np.diff(tr.t_s) for tr in m.values() if len(tr) > 1])))
         t = group_epochs(m, site_names, offsets, step, cfg.max_gap_s)
         if len(t) < cfg.min_fused_epochs:
             continue
-        rays, sig, valid = sample_group(m, site_names, t, offsets, cfg.max_gap_s)
+        if cfg.wander_common:
+            # rays: their white noise and the differential (aspect) part of the centroid
+            # error; the common part is a 3D covariance of the point (_common_cov)
+            mw = {s_: _white_copy(tr) for s_, tr in m.items()}
+            rays, sig, valid = sample_group(mw, site_names, t, offsets, cfg.max_gap_s)
+            diff = _aspect_sigma(mw, site_names, t, offsets, rays, valid,
+                                 cfg.clock_aspect_fraction)
+            sig = np.hypot(sig, diff)
+        else:
+            rays, sig, valid = sample_group(m, site_names, t, offsets, cfg.max_gap_s)
         tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
         F = 1.0
         if cfg.inflate_from_residuals:
@@ -276,12 +320,19 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         tk = t[keep]
         X = tri.point_enu[keep]
         C = tri.cov_enu[keep]
-        Ccorr = _correlated_cov(o, m, site_names, tk, offsets, vout[keep], rays[keep],
-                                np.sqrt(F), cfg)
-        Cclk = _clock_cov(o, m, site_names, tk, offsets,
-                                           offsets_df["sigma_s"].to_numpy(float),
-                                           offsets_df["status"].tolist(), sig[keep],
-                                           vout[keep], X, cfg)
+        if cfg.wander_common:
+            Cc = _common_cov(o, m, site_names, tk, offsets, vout[keep], X,
+                             cfg.sigma_size_fraction)
+            Ccorr = _ray_part_cov(o, rays[keep], vout[keep], diff[keep] * np.sqrt(F)) + Cc
+            # misclosure beyond the rays' model (F > 1: per-site centroid or calibration
+            # errors) is taken as slowly varying too, like the wander
+            Ccorr = Ccorr + (1.0 - 1.0 / F) * C
+            C = C + Cc
+        else:
+            Ccorr = _correlated_cov(o, m, site_names, tk, offsets, vout[keep], rays[keep],
+                                    np.sqrt(F), cfg)
+        Cclk = _clock_cov(o, m, site_names, tk, offsets, off_sigma, off_status, sig[keep],
+                          vout[keep], X, cfg)
         res = tri.residuals_rad[keep]
         nr = tri_valid[keep].sum(-1)
         rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
@@ -313,10 +364,13 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         for s, tr in m.items():
             ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)
             for i in ids:
+                k = site_names.index(s)
                 assoc_rows.append({"track_id": tid, "site": s, "site_track_id": int(i),
                                    "t_start_unix_s": tr.t_start_s, "t_end_unix_s": tr.t_end_s,
-                                   "n_detections": len(tr)})
+                                   "n_detections": len(tr), "offset_s": offsets[k],
+                                   "apparent_lag_s": offsets[k] - clock_offsets[k]})
     assoc = pd.DataFrame(assoc_rows, columns=["track_id", "site", "site_track_id",
-                                              "t_start_unix_s", "t_end_unix_s", "n_detections"])
+                                              "t_start_unix_s", "t_end_unix_s", "n_detections",
+                                              "offset_s", "apparent_lag_s"])
     counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
     return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts)

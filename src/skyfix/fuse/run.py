@@ -114,7 +114,17 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
     lines.append("clock offsets (stamp = reference time + offset):")
     for r in result.offsets.itertuples():
         sig = "" if not np.isfinite(r.sigma_s) else f" +- {1e3 * r.sigma_s:.2f} ms"
+        asp = getattr(r, "sigma_aspect_s", 0.0)
+        if np.isfinite(r.sigma_s) and asp > 0:
+            sig += (f" (statistical {1e3 * r.sigma_stat_s:.2f}, aspect {1e3 * asp:.2f}: the "
+                    "extended objects' view-dependent centroids)")
         lines.append(f"  {r.site:>12s}  {1e3 * r.offset_s:+8.2f} ms{sig}  ({r.status})")
+    a = result.association
+    if "apparent_lag_s" in a and (a.apparent_lag_s != 0).any():
+        lines.append("apparent lags (an object's centroid offset between sites, as a time "
+                     "shift; used for its triangulation):")
+        for r in a[a.apparent_lag_s != 0].drop_duplicates(["track_id", "site"]).itertuples():
+            lines.append(f"  track {r.track_id} site {r.site}: {1e3 * r.apparent_lag_s:+.2f} ms")
     lines.append("")
     for ft in result.tracks:
         g = traj[traj.track_id == ft.track_id]

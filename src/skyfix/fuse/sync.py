@@ -18,6 +18,7 @@ offset whose sigma exceeds ``clock_max_sigma_s`` is reported but not applied (st
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -26,7 +27,8 @@ from skyfix.fuse.config import FuseConfig
 from skyfix.fuse.tracks import RayTrack
 from skyfix.triangulate import triangulate
 
-__all__ = ["sample_group", "group_epochs", "estimate_clock_offsets", "ray_residual_vectors"]
+__all__ = ["sample_group", "group_epochs", "estimate_clock_offsets", "estimate_group_offsets",
+           "aspect_sigma_s", "ray_residual_vectors"]
 
 log = logging.getLogger("skyfix.fuse")
 
@@ -81,14 +83,28 @@ class _Problem:
     noise of interpolated rays, which would otherwise dominate the clock signal).
     """
 
-    def __init__(self, groups, site_names, sites_enu, config, offsets0, ref):
-        self.groups = groups
+    def __init__(self, groups, site_names, sites_enu, config, offsets0, ref, model="clock"):
+        # model "clock": the fit's own error model for the sites' clocks: the white part
+        # of each ray's sigma plus the aspect term (see _aspect_sigma), correlated over
+        # corr_time_s; the centroid wander common to all views moves the triangulated
+        # point, not the misclosure, and is left out. Model "effective": the rays' own
+        # sigmas, every epoch as it is (the offset that best closes this group's rays,
+        # aspect-difference lag included: what its triangulation needs)
+        self.model = model
+        self.groups = ([{s: _white_copy(tr) for s, tr in m.items()} for m in groups]
+                       if model == "clock" else list(groups))
+        self.k_corr = []
+        for m in groups:
+            steps = np.concatenate([np.diff(tr.t_s) for tr in m.values() if len(tr) > 1]
+                                   or [np.array([1.0])])
+            self.k_corr.append(max(1.0, config.corr_time_s / float(np.median(steps)))
+                               if model == "clock" else 1.0)
         self.site_names = site_names
         self.o = sites_enu
         self.cfg = config
         self.anchor = []
         self.epochs = []
-        for m in groups:
+        for m in self.groups:
             name = site_names[ref] if site_names[ref] in m else next(
                 n for n in site_names if n in m)
             a = site_names.index(name)
@@ -102,10 +118,15 @@ class _Problem:
         self.t_all = np.concatenate(self.epochs) if self.epochs else np.zeros(0)
         self.set_mask(offsets0)
 
-    def _sample(self, members, a, t, offsets, shift=0.0):
+    def _sample(self, members, a, t, offsets, shift=0.0, k_corr=1.0):
         # anchor clock -> every site's clock: t - offsets[a] + offsets[k]
-        rays, sig, valid = sample_group(members, self.site_names, t + shift - offsets[a],
+        t_ref = t + shift - offsets[a]
+        rays, sig, valid = sample_group(members, self.site_names, t_ref,
                                         offsets, self.cfg.max_gap_s, method="linear")
+        if self.model == "clock" and self.cfg.clock_aspect_fraction > 0:
+            sa = _aspect_sigma(members, self.site_names, t_ref, offsets, rays, valid,
+                               self.cfg.clock_aspect_fraction)
+            sig = np.sqrt(sig ** 2 + k_corr * sa ** 2)
         return rays, sig, valid
 
     def set_mask(self, offsets):
@@ -127,8 +148,9 @@ class _Problem:
         cols = []
         for k in free:
             parts = []
-            for members, a, t, mask in zip(self.groups, self.anchor, self.epochs, self.masks):
-                rays, sig, valid = self._sample(members, a, t, offsets)
+            for members, a, t, mask, kc in zip(self.groups, self.anchor, self.epochs,
+                                               self.masks, self.k_corr):
+                rays, sig, valid = self._sample(members, a, t, offsets, k_corr=kc)
                 valid &= mask
                 name = self.site_names[k]
                 rate = np.zeros_like(rays)
@@ -155,8 +177,9 @@ class _Problem:
     def residuals(self, offsets, weights=None, counts=False):
         out = []
         n_valid = 0
-        for members, a, t, mask in zip(self.groups, self.anchor, self.epochs, self.masks):
-            rays, sig, valid = self._sample(members, a, t, offsets)
+        for members, a, t, mask, kc in zip(self.groups, self.anchor, self.epochs, self.masks,
+                                           self.k_corr):
+            rays, sig, valid = self._sample(members, a, t, offsets, k_corr=kc)
             r, n = self._resid_from(rays, sig, valid & mask)
             n_valid += n
             out.append(r.reshape(len(t), -1))
@@ -167,6 +190,40 @@ class _Problem:
 
     def dof(self) -> int:
         return int(sum(np.maximum(2 * v.sum(-1) - 3, 0).sum() for v in self.masks))
+
+
+def _white_copy(tr: RayTrack) -> RayTrack:
+    """The track with only the white (frame-to-frame) part of its ray sigmas."""
+    white = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_corr_rad ** 2, 0, None))
+    return RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, np.maximum(white, 1e-9),
+                    np.zeros_like(white), tr.extent_rad)
+
+
+def _aspect_sigma(members, site_names, t_ref_s, offsets_s, rays, valid, fraction):
+    """Per-ray sigma (E, N) of the aspect-difference centroid error, rad.
+
+    An extended object's visual centroid is not one body point: two cameras looking from
+    directions ``gamma`` apart see centroids that differ by about ``fraction * extent *
+    sin(gamma)`` (measured on simulated 38 m jets: the two-ray misclosure against truth
+    was 1.6-2.4 % of the blob's extent times sin(gamma) for gamma > 10 deg, and no more
+    than the white noise below). A clock offset moves the rays along the aircraft's
+    motion, so on a straight pass that difference mimics an offset; where the views
+    converge (far away) it vanishes and the offset is seen clean. ``gamma`` of a ray: its
+    largest angle to another valid ray of the epoch.
+    """
+    E, N = valid.shape
+    ext = np.zeros((E, N))
+    for k, name in enumerate(site_names):
+        tr = members.get(name)
+        if tr is not None:
+            ext[:, k] = np.interp(t_ref_s + offsets_s[k], tr.t_s, tr.extent_rad)
+    r = np.where(valid[..., None], rays, 0.0)
+    cos = np.einsum("eki,eji->ekj", r, r)
+    both = valid[:, :, None] & valid[:, None, :]
+    both &= ~np.eye(N, dtype=bool)[None]
+    cmin = np.where(both, cos, 1.0).min(-1)
+    sin_g = np.sqrt(np.clip(1 - np.clip(cmin, -1, 1) ** 2, 0, None))
+    return np.where(valid, fraction * ext * sin_g, 0.0)
 
 
 def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[str],
@@ -225,9 +282,129 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
     if mean_ref:
         est = [k for k in range(N) if status[k] in ("estimated", "reference")]
         offsets[est] -= offsets[est].mean()
-    return pd.DataFrame({"site": site_names, "offset_s": offsets, "sigma_s": sigma,
+    # the aspect-difference lag that stays: a per-site constant along-track centroid offset
+    # is exactly a clock offset on a straight pass (see aspect_sigma_s)
+    sys_ = np.zeros(N)
+    if groups and config.clock_aspect_fraction > 0:
+        per_group = [aspect_sigma_s(m, site_names, sites_enu, offsets, config) for m in groups]
+        for k in range(N):
+            if status[k] not in ("estimated", "unobservable"):
+                continue
+            sg = np.array([g for m, g in zip(groups, per_group)
+                           if site_names[k] in m and len(m) >= 2])
+            if len(sg) and np.all(sg > 0):
+                sys_[k] = 1.0 / np.sqrt(np.sum(1.0 / sg ** 2))
+    return pd.DataFrame({"site": site_names, "offset_s": offsets,
+                         "sigma_s": np.where(np.isfinite(sigma), np.hypot(sigma, sys_), sigma),
                          "reference": [k == ref for k in range(N)], "n_rays": n_rays,
-                         "status": status})
+                         "status": status, "sigma_stat_s": sigma, "sigma_aspect_s": sys_})
+
+
+def aspect_sigma_s(members: dict[str, RayTrack], site_names: list[str], sites_enu,
+                   offsets_s: np.ndarray, config: FuseConfig) -> float:
+    """Clock-offset sigma (s) left by the aspect difference of one group's object.
+
+    Each site sees an extended object's silhouette centroid at its own point of the body.
+    Far away, where the lines of sight converge, that point depends only on the site's
+    direction around the flight line, which is constant on a straight pass: a constant
+    along-track difference ``d`` between two sites' points is then exactly a clock offset
+    ``d / speed``, which no fit of that pass can separate. ``d`` is taken as
+    ``clock_aspect_fraction`` of the object's physical extent (median blob extent x range),
+    the speed from the triangulated track. 0 when the extent is unknown.
+    """
+    names = [n for n in site_names if n in members]
+    if len(names) < 2:
+        return 0.0
+    a = max(names, key=lambda n: len(members[n]))
+    t = members[a].t_s[:: max(1, len(members[a]) // 400)]
+    t_ref = t - offsets_s[site_names.index(a)]
+    rays, sig, valid = sample_group(members, site_names, t_ref, offsets_s, config.max_gap_s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tri = triangulate(np.asarray(sites_enu, float),
+                          np.where(valid[..., None], rays, [0.0, 0.0, 1.0]),
+                          np.where(valid, sig, 1.0), valid, min_convergence_deg=0.5)
+    X = tri.point_enu
+    ok = np.isfinite(X).all(-1) & (valid.sum(-1) >= 2)
+    if ok.sum() < 8:
+        return 0.0
+    ext = []
+    for k, n in enumerate(site_names):
+        if n in members:
+            e = np.interp(t_ref[ok] + offsets_s[k], members[n].t_s, members[n].extent_rad)
+            ext.append(e * np.linalg.norm(X[ok] - np.asarray(sites_enu, float)[k], axis=-1))
+    ext_m = float(np.median(np.concatenate(ext)))
+    Xo, to = X[ok], t_ref[ok]
+    q = max(2, len(to) // 4)
+    dt = np.median(to[-q:]) - np.median(to[:q])
+    speed = (np.linalg.norm(np.median(Xo[-q:], axis=0) - np.median(Xo[:q], axis=0)) / dt
+             if dt > 0 else 0.0)
+    if not (ext_m > 0 and speed > 1.0):
+        return 0.0
+    return config.clock_aspect_fraction * ext_m / speed
+
+
+def estimate_group_offsets(members: dict[str, RayTrack], site_names: list[str],
+                           sites_enu, config: FuseConfig, clock: pd.DataFrame,
+                           n_groups: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The offsets that best close one group's rays: clock offset + the object's
+    apparent (aspect-difference) lag at each site.
+
+    The clock fit (:func:`estimate_clock_offsets`) weights epochs by how much the sites'
+    views of the object differ, to get the clocks; the triangulation of an extended object
+    needs instead the shift that best closes its rays, which includes the along-track
+    difference of the centroids the sites see (on a straight pass that difference is a
+    time shift). Fitted per group from the clock offsets, every epoch weighted by its
+    rays' own sigmas; the group's reference (or first) site is held. Falls back to the
+    clock offsets where this fit is not observable; else the inverse-variance mean of the
+    two, the clocks' variance being their statistical one plus the prior one of an
+    object's lag (``lag_prior_fraction`` x its physical extent / its speed).
+
+    ``n_groups`` (N,): in how many groups each site takes part. Where this group is a
+    site's only one, its clock offset came from these same rays and adds nothing
+    independent: the group's own fit is used as it is.
+
+    Returns offsets (N,), sigma (N,) and status per site (``"group"`` where fitted, else
+    the clock's status).
+    """
+    offsets = clock["offset_s"].to_numpy(float).copy()
+    sigma = clock["sigma_stat_s"].to_numpy(float).copy() if "sigma_stat_s" in clock else \
+        clock["sigma_s"].to_numpy(float).copy()
+    status = clock["status"].tolist()
+    if not config.estimate_clock_offsets or config.clock_aspect_fraction <= 0:
+        return offsets, sigma, status
+    in_g = [k for k, n in enumerate(site_names) if n in members]
+    ref = next((k for k in in_g if status[k] == "reference"), in_g[0])
+    free = [k for k in in_g if k != ref and status[k] == "estimated"]
+    if not free:
+        return offsets, sigma, status
+    prob = _Problem([members], site_names, sites_enu, config, offsets, ref, model="effective")
+    if not len(prob.t_all):
+        return offsets, sigma, status
+    x = _fit(prob, offsets, free, config, scan=False)
+    full = _put(offsets, free, x)
+    prob.set_mask(full)
+    s = _sigmas(prob, full, free, config)
+    if not np.all(np.isfinite(s) & (s <= config.clock_max_sigma_s)):
+        return offsets, sigma, status
+    # two estimates of the shift this group needs: the group's own fit (sigma s) and the
+    # clocks, whose error against it is their statistical sigma and this object's unknown
+    # lag (prior scale: lag_prior_fraction x its extent / speed): combined by inverse
+    # variance, so a weak group fit barely moves the clocks and a precise one takes over
+    cfg_prior = replace(config, clock_aspect_fraction=config.lag_prior_fraction)
+    s_lag = aspect_sigma_s(members, site_names, sites_enu, offsets, cfg_prior)
+    for i, k in enumerate(free):
+        if n_groups is not None and n_groups[k] <= 1:
+            offsets[k], sigma[k] = x[i], s[i]
+        else:
+            sc = np.hypot(sigma[k] if np.isfinite(sigma[k]) else 0.0, s_lag)
+            if not sc > 0:
+                continue
+            w = sc ** 2 / (sc ** 2 + s[i] ** 2)
+            offsets[k] = offsets[k] + w * (x[i] - offsets[k])
+            sigma[k] = 1.0 / np.sqrt(1.0 / sc ** 2 + 1.0 / s[i] ** 2)
+        status[k] = "group"
+    return offsets, sigma, status
 
 
 def _fit(prob: _Problem, base: np.ndarray, free: list[int], config: FuseConfig,

@@ -68,6 +68,10 @@ class SceneSpec:
     outlier_fraction: float = 0.0                   # rays replaced by a gross error
     centroid_wander_fraction: float = 0.0           # extended object: the visual centroid
     #   wanders over the body by this fraction of the blob size, slowly, differently per site
+    extended_body: bool = False                     # the camera sees the centroid of the
+    #   aircraft's silhouette (flat plates of its real size, perspective), not its
+    #   reference point: different points of the body from different sites on a close
+    #   pass (see _visual_centroid)
     max_range_m: float = 3000.0
     headings_deg: dict[str, float] = field(default_factory=dict)
 
@@ -75,6 +79,54 @@ class SceneSpec:
 def _camera(heading_deg: float) -> Camera:
     return Camera(Equidistant(px_per_deg=4.8, cx_px=479.5, cy_px=479.5, max_theta_deg=100.0),
                   width_px=960, height_px=960, heading_deg=heading_deg)
+
+
+def _body_points(span_m: float):
+    """Flat-plate body model, body frame (x forward, y left, z up): points (P, 3), plate
+    normals (P, 3) and areas (P,) of a fuselage (top and side outlines), wings and a fin."""
+    L, b = span_m, span_m
+    x = np.linspace(-0.5 * L, 0.5 * L, 9)
+    y = np.linspace(-0.5 * b, 0.5 * b, 10)
+    pts, nrm, area = [], [], []
+    for nv in ((0, 0, 1), (0, 1, 0)):                      # fuselage top and side
+        pts.append(np.column_stack([x, 0 * x, 0 * x]))
+        nrm.append(np.tile(nv, (len(x), 1)))
+        area.append(np.full(len(x), 0.1 * L * L / len(x)))
+    pts.append(np.column_stack([0 * y - 0.05 * L, y, 0 * y]))  # wings
+    nrm.append(np.tile((0, 0, 1), (len(y), 1)))
+    area.append(np.full(len(y), 0.15 * L * b / len(y)))
+    pts.append(np.array([[-0.45 * L, 0, 0.1 * L]]))           # fin
+    nrm.append(np.array([[0, 1, 0]]))
+    area.append(np.array([0.03 * L * L]))
+    return np.concatenate(pts), np.concatenate(nrm).astype(float), np.concatenate(area)
+
+
+def _visual_centroid(ac: Aircraft, t_rel_s: np.ndarray, d_enu: np.ndarray) -> np.ndarray:
+    """Site-to-visual-centroid vectors (n, 3) for site-to-reference-point vectors ``d_enu``.
+
+    The aircraft as flat plates (``_body_points``, its real size): the image centroid of
+    its silhouette is the mean of the rays to the plates' points weighted by their solid
+    angle (area x |cos| / range^2, perspective). Far away every site sees about the same
+    (orthographic) centroid; on a close pass the near parts weigh more and the sites'
+    views differ: each sees a different point of the body, as real cameras do.
+    """
+    h = 1e-2
+    fwd = ac.position(t_rel_s + h) - ac.position(t_rel_s - h)
+    fwd /= np.linalg.norm(fwd, axis=-1, keepdims=True)
+    up = np.array([0.0, 0.0, 1.0])
+    zb = up - (fwd @ up)[:, None] * fwd
+    zb /= np.linalg.norm(zb, axis=-1, keepdims=True)
+    yb = np.cross(zb, fwd)
+    R = np.stack([fwd, yb, zb], axis=-1)                      # (n, 3, 3) body -> ENU
+    pts, nrm, area = _body_points(ac.wingspan_m)
+    P = d_enu[:, None, :] + np.einsum("nij,pj->npi", R, pts)  # site -> body points
+    N = np.einsum("nij,pj->npi", R, nrm)
+    r = np.linalg.norm(P, axis=-1)
+    u = P / r[..., None]
+    w = area * np.abs(np.sum(u * N, -1)) / r ** 2
+    c = np.sum(w[..., None] * u, axis=1)
+    c /= np.linalg.norm(c, axis=-1, keepdims=True)
+    return c * np.linalg.norm(d_enu, axis=-1, keepdims=True)
 
 
 def make_scene(spec: SceneSpec, seed: int = 0):
@@ -122,6 +174,8 @@ def make_scene(spec: SceneSpec, seed: int = 0):
                                   3 * np.sin(0.9 * tau)], axis=-1)
                 size = 0.6
             d = p - o
+            if spec.extended_body and kind == "aircraft":
+                d = _visual_centroid(obj, tt, d)
             rng_m = np.linalg.norm(d, axis=-1)
             m &= kept & cam.in_view(d) & (rng_m < spec.max_range_m)
             g = spec.gap_s.get((name, oid))

@@ -40,6 +40,8 @@ class RayTrack:
     sigma_rad : (n,) 1-sigma angular error of each ray (all of it)
     sigma_corr_rad : (n,) the part of sigma_rad that is correlated in time (an extended
         object's centroid wander), which smoothing does not average away
+    extent_rad : (n,) angular extent of the blob (larger bbox side), 0 when unknown; the
+        clock fit's aspect-difference error model scales with it
     """
 
     site: str
@@ -48,6 +50,7 @@ class RayTrack:
     rays_enu: np.ndarray
     sigma_rad: np.ndarray
     sigma_corr_rad: np.ndarray | None = None
+    extent_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         order = np.argsort(self.t_s, kind="stable")
@@ -61,6 +64,9 @@ class RayTrack:
         sc = 0.0 if self.sigma_corr_rad is None else self.sigma_corr_rad
         self.sigma_corr_rad = np.broadcast_to(np.asarray(sc, float),
                                               (len(order),))[order][keep].copy()
+        ex = 0.0 if self.extent_rad is None else self.extent_rad
+        self.extent_rad = np.broadcast_to(np.asarray(ex, float),
+                                          (len(order),))[order][keep].copy()
         self._segments = None
         self._seg_gap = None
 
@@ -248,7 +254,7 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
             corr_px = config.sigma_size_fraction * size
         px_rad = camera.angular_sigma_rad(u, v, 1.0) if camera is not None else 1 / 275.0
         out.append(RayTrack(site, int(tid), t, rays, px_rad * np.hypot(spx, corr_px),
-                            px_rad * corr_px))
+                            px_rad * corr_px, px_rad * (size if size is not None else 0.0)))
     return out
 
 
@@ -278,4 +284,5 @@ def merge_tracks(parts: list[RayTrack]) -> RayTrack:
                     np.concatenate([p.t_s for p in parts]),
                     np.concatenate([p.rays_enu for p in parts]),
                     np.concatenate([p.sigma_rad for p in parts]),
-                    np.concatenate([p.sigma_corr_rad for p in parts]))
+                    np.concatenate([p.sigma_corr_rad for p in parts]),
+                    np.concatenate([p.extent_rad for p in parts]))
