@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from skyfix.errors import DataError, SkyfixError
+from skyfix.errors import ConfigError, DataError, SkyfixError
 from skyfix.frames import Geodetic, Runway, enu_to_runway, geodetic_to_enu
 
 __all__ = ["compare", "ComparisonResult", "interpolate_tracks", "write_compare_json"]
@@ -278,7 +278,9 @@ def compare(trajectory_df: pd.DataFrame, adsb_df: pd.DataFrame, survey=None, *,
             offset_s: float | None = None, max_offset_s: float = 2.0,
             vertical_offset: str | float = "auto", geoid_undulation_m: float | None = None,
             max_gap_s: float = 1.0, close_window_s: float = 3.0,
-            smooth_s: float = 0.5, max_track_distance_m: float = 500.0) -> ComparisonResult:
+            smooth_s: float = 0.5, max_track_distance_m: float = 500.0,
+            trajectory_file: str | Path | None = None,
+            adsb_file: str | Path | None = None) -> ComparisonResult:
     """Compare a camera trajectory with an ADS-B path (see the module docstring).
 
     Parameters
@@ -302,27 +304,44 @@ def compare(trajectory_df: pd.DataFrame, adsb_df: pd.DataFrame, survey=None, *,
         the offset estimate, s
     max_track_distance_m : camera tracks whose median horizontal distance from the
         aircraft exceeds this are other flights and left out (noted)
+    trajectory_file, adsb_file : where the tables came from, named in errors
     """
+    if offset_s is not None and not math.isfinite(offset_s):
+        raise ConfigError(None, "offset_s", "a finite time offset in seconds", offset_s)
+    if not (math.isfinite(max_offset_s) and max_offset_s > 0):
+        raise ConfigError(None, "max_offset_s", "a positive number of seconds", max_offset_s)
+    if geoid_undulation_m is not None and not (math.isfinite(geoid_undulation_m)
+                                               and abs(geoid_undulation_m) <= 120):
+        raise ConfigError(None, "geoid_undulation_m", "a geoid height N in [-120, 120] m",
+                          geoid_undulation_m)
     need = ["t_unix_s", "lat_deg", "lon_deg", "alt_m"]
-    for name, df in (("trajectory", trajectory_df), ("ADS-B", adsb_df)):
+    for name, df, f in (("trajectory", trajectory_df, trajectory_file),
+                        ("ADS-B", adsb_df, adsb_file)):
         miss = [c for c in need if c not in df.columns]
         if miss:
-            raise DataError(None, f"{name} table is missing columns {miss}")
+            raise DataError(f, f"{name} table is missing columns {miss}")
     cam = trajectory_df.copy()
     if "track_id" not in cam.columns:
         cam["track_id"] = 0
     if track_ids is not None:
+        have = sorted(int(x) for x in np.unique(cam["track_id"].to_numpy()))
+        missing = [int(x) for x in track_ids if int(x) not in have]
+        if missing:
+            raise DataError(trajectory_file, f"no track_id {missing[0]} in the camera "
+                                             f"trajectory (expected one of {have[:20]})")
         cam = cam[cam["track_id"].isin(list(track_ids))]
     cam = cam[np.isfinite(cam[need].to_numpy(float)).all(axis=1)]
     if len(cam) < 2:
-        raise DataError(None, "the camera trajectory has fewer than 2 usable points")
+        raise DataError(trajectory_file, "the camera trajectory has fewer than 2 usable "
+                                         "points (expected at least 2 located epochs)")
     ads = adsb_df[np.isfinite(adsb_df[need].to_numpy(float)).all(axis=1)].copy()
     if "icao" not in ads.columns:
         ads["icao"] = "unknown"
     if "alt_kind" not in ads.columns:
         ads["alt_kind"] = "geometric"
     if ads.empty:
-        raise DataError(None, "the ADS-B table has no positions with an altitude")
+        raise DataError(adsb_file, "the ADS-B table has no positions with an altitude "
+                                   "(expected rows with t_unix_s, lat_deg, lon_deg, alt_m)")
 
     # frames
     notes: list[str] = []
@@ -357,7 +376,7 @@ def compare(trajectory_df: pd.DataFrame, adsb_df: pd.DataFrame, survey=None, *,
     if icao is not None:
         chosen = str(icao).lower()
         if chosen not in set(icaos):
-            raise DataError(None, f"aircraft {icao!r} is not in the ADS-B table "
+            raise DataError(adsb_file, f"aircraft {icao!r} is not in the ADS-B table "
                                   f"(have {sorted(set(icaos))[:10]})")
     else:
         best, chosen = np.inf, None

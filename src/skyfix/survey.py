@@ -18,6 +18,7 @@ patterns; each video's frames file is the video path with its suffix replaced by
 from __future__ import annotations
 
 import glob
+import logging
 import math
 import re
 from dataclasses import dataclass, field
@@ -33,6 +34,8 @@ from skyfix.fsutil import load_toml
 __all__ = ["Survey", "Site", "VideoSegment", "load_survey", "read_frames_csv",
            "write_frames_csv", "frames_csv_for", "video_frame_count", "SITE_NAME_RE"]
 
+log = logging.getLogger(__name__)
+_SITE_KEYS = {"name", "lat_deg", "lon_deg", "alt_m", "camera", "videos"}
 SITE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".h264", ".webm", ".ts")
 
@@ -124,11 +127,18 @@ def read_frames_csv(path: str | Path) -> np.ndarray:
     that times are finite and strictly increasing. Raises DataError naming file and line.
     """
     path = Path(path)
-    with path.open("r", encoding="utf-8") as fh:
-        header = fh.readline().strip().replace(" ", "")
-        if header != "frame_index,t_unix_s":
-            raise DataError(path, f"header must be 'frame_index,t_unix_s', got {header!r}", line=1)
-        rows = fh.read().splitlines()
+    try:
+        with path.open("r", encoding="utf-8") as fh:
+            header = fh.readline().strip().replace(" ", "")
+            if header != "frame_index,t_unix_s":
+                raise DataError(path, f"header must be 'frame_index,t_unix_s', got {header!r}",
+                                line=1)
+            rows = fh.read().splitlines()
+    except UnicodeDecodeError as exc:
+        raise DataError(path, f"not UTF-8 text (byte {exc.start}): expected a CSV with header "
+                              "'frame_index,t_unix_s'") from None
+    except IsADirectoryError:
+        raise DataError(path, "is a folder: expected a frames.csv file") from None
     idx = np.empty(len(rows), np.int64)
     t = np.empty(len(rows), float)
     n = 0
@@ -136,8 +146,9 @@ def read_frames_csv(path: str | Path) -> np.ndarray:
         if not row.strip():
             continue
         parts = row.split(",")
-        if len(parts) < 2:
-            raise DataError(path, f"expected 'frame_index,t_unix_s', got {row!r}", line=lineno)
+        if len(parts) != 2:
+            raise DataError(path, f"expected 2 fields 'frame_index,t_unix_s', got {len(parts)}: "
+                                  f"{row!r}", line=lineno)
         try:
             idx[n] = int(parts[0])
             t[n] = float(parts[1])
@@ -151,7 +162,8 @@ def read_frames_csv(path: str | Path) -> np.ndarray:
             raise DataError(path, f"frame_index {idx[n]} is {what}: expected {n}", line=lineno)
         if n and t[n] <= t[n - 1]:
             what = "duplicate" if t[n] == t[n - 1] else "non-monotonic"
-            raise DataError(path, f"{what} timestamp {t[n]!r} (previous {t[n - 1]!r})",
+            raise DataError(path, f"{what} timestamp {float(t[n])!r} (previous "
+                                  f"{float(t[n - 1])!r}): expected t_unix_s strictly increasing",
                             line=lineno)
         n += 1
     if n == 0:
@@ -211,6 +223,13 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
     seen = set()
     for i, s in enumerate(raw_sites):
         where = f"sites[{i}]"
+        if not isinstance(s, dict):
+            raise ConfigError(path, where, "a [[sites]] table with name, lat_deg, lon_deg, "
+                                           "alt_m, camera, videos", s)
+        unknown = sorted(set(s) - _SITE_KEYS)
+        if unknown:
+            log.warning("%s: key '%s.%s' is not a survey site key (known: %s): ignored",
+                        path, where, unknown[0], ", ".join(sorted(_SITE_KEYS)))
         sname = s.get("name")
         if not isinstance(sname, str) or not SITE_NAME_RE.match(sname):
             raise ConfigError(path, f"{where}.name", "a site name of letters, digits, _ or -", sname)

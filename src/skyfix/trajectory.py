@@ -33,6 +33,7 @@ import pandas as pd
 
 from skyfix.errors import DataError
 from skyfix.frames import Geodetic, Runway, enu_to_geodetic, enu_to_runway
+from skyfix.fsutil import check_csv_rows
 
 TRAJECTORY_COLUMNS: tuple[str, ...] = (
     "track_id", "t_unix_s", "east_m", "north_m", "up_m",
@@ -82,10 +83,20 @@ def check_trajectory(df: pd.DataFrame, file: str | Path | None = None) -> pd.Dat
     if missing:
         raise DataError(file, f"trajectory table is missing columns {missing}; "
                               f"expected at least {list(TRAJECTORY_COLUMNS)}")
+    for c in TRAJECTORY_COLUMNS + tuple(c for c in OPTIONAL_COLUMNS if c in df.columns):
+        if df[c].dtype.kind in "biuf":
+            continue
+        v = pd.to_numeric(df[c], errors="coerce")
+        bad = np.flatnonzero(v.isna().to_numpy() & df[c].notna().to_numpy())
+        if len(bad):
+            raise DataError(file, f"column {c!r}: expected a number, got "
+                                  f"{df[c].iloc[bad[0]]!r}", line=int(bad[0]) + 2)
+        df[c] = v
     for c in TRAJECTORY_COLUMNS:
         if not np.all(np.isfinite(df[c].to_numpy(float))):
             bad = int(np.flatnonzero(~np.isfinite(df[c].to_numpy(float)))[0])
-            raise DataError(file, f"column {c!r} has a non-finite value", line=bad + 2)
+            raise DataError(file, f"column {c!r} has a non-finite value (expected a finite "
+                                  "number)", line=bad + 2)
     return df
 
 
@@ -116,8 +127,12 @@ def read_trajectory_csv(path: str | Path) -> pd.DataFrame:
         df = pd.read_csv(path)
     except FileNotFoundError:
         raise
+    except IsADirectoryError:
+        raise DataError(path, "is a folder: expected a trajectory CSV (OUT/trajectory.csv)"
+                        ) from None
     except Exception as exc:  # pandas raises many kinds
         raise DataError(path, f"not a readable CSV: {exc}") from None
+    check_csv_rows(path)
     return check_trajectory(df, path)
 
 

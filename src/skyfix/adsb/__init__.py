@@ -89,14 +89,21 @@ def detect_format(path: str | Path, data: bytes | None = None) -> str:
     if data is None:
         data = _load_bytes(path)
     head = data[:4096]
+    if not head.strip():
+        raise DataError(path, "is empty: expected an ADS-B recording ("
+                              f"{', '.join(f for f in FORMATS if f != 'auto')})")
     if head[:1] == b"\x1a" and len(head) > 1 and head[1] in (0x31, 0x32, 0x33, 0x34):
         return "beast"
     try:
         text = head.decode("utf-8")
     except UnicodeDecodeError:
-        if head.count(b"\x1a") > 2:
+        # Beast frames start 0x1a then a type byte '1'..'4'; random binary (video, images,
+        # archives) rarely has three such pairs in 4 kB
+        if sum(head.count(b"\x1a" + bytes([k])) for k in (0x31, 0x32, 0x33, 0x34)) > 2:
             return "beast"
-        raise DataError(path, "binary data that is not a Beast capture") from None
+        raise DataError(path, "binary data that is not a Beast capture (expected an ADS-B "
+                              f"recording: {', '.join(f for f in FORMATS if f != 'auto')})"
+                        ) from None
     s = text.lstrip()
     if s.startswith("{") or s.startswith("["):
         if '"trace"' in text:

@@ -55,8 +55,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from skyfix.adsb import read_adsb, write_adsb_csv
     from skyfix.errors import ConfigError
+    from skyfix.fsutil import ensure_output_file
 
     receiver = None
     if args.receiver:
@@ -64,10 +67,28 @@ def run(args) -> int:
             lat, lon = (float(x) for x in args.receiver.split(","))
         except ValueError:
             raise ConfigError(None, "--receiver", "LAT,LON in degrees", args.receiver) from None
+        if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90
+                and -180 <= lon <= 360):
+            raise ConfigError(None, "--receiver", "LAT in [-90, 90] and LON in [-180, 360] "
+                                                  "degrees", args.receiver)
         receiver = (lat, lon)
+    t_from, t_to = parse_time(args.t_from, "--from"), parse_time(args.t_to, "--to")
+    if t_from is not None and t_to is not None and t_to <= t_from:
+        raise ConfigError(None, "--to", f"a time after --from ({t_from})", t_to)
+    if not (math.isfinite(args.sbs_utc_offset) and abs(args.sbs_utc_offset) <= 14):
+        raise ConfigError(None, "--sbs-utc-offset", "hours in [-14, 14]", args.sbs_utc_offset)
+    if args.t0 is not None and not math.isfinite(args.t0):
+        raise ConfigError(None, "--t0", "a finite UTC POSIX time", args.t0)
+    if args.qnh is not None and not (850.0 <= args.qnh <= 1100.0):
+        raise ConfigError(None, "--qnh", "a QNH in hPa between 850 and 1100", args.qnh)
+    if not Path(args.file).exists():  # before any output folder is made
+        raise FileNotFoundError(2, "No such file or directory", str(args.file))
+    ensure_output_file(args.output, "-o/--output")
+    if args.trajectory:
+        ensure_output_file(args.trajectory, "--trajectory")
     df, report = read_adsb(args.file, format=args.format, icao=args.icao,
-                           callsign=args.callsign, t_from=parse_time(args.t_from, "--from"),
-                           t_to=parse_time(args.t_to, "--to"), qnh_hpa=args.qnh,
+                           callsign=args.callsign, t_from=t_from,
+                           t_to=t_to, qnh_hpa=args.qnh,
                            sbs_utc_offset_h=args.sbs_utc_offset, alt_source=args.alt_source,
                            receiver=receiver, counter_t0_unix_s=args.t0)
     write_adsb_csv(df, args.output)

@@ -124,6 +124,27 @@ def register(sub) -> None:
 
 # helpers ----------------------------------------------------------------------------------
 
+def _require(flag: str, value, lo: float, hi: float, what: str) -> None:
+    """ConfigError naming ``flag`` unless ``value`` is None or a finite number in [lo, hi]."""
+    if value is None:
+        return
+    vals = value if isinstance(value, (list, tuple)) else [value]
+    if not all(math.isfinite(v) and lo <= v <= hi for v in vals):
+        raise ConfigError(None, flag, what, value)
+
+
+def _outputs(files=(), dirs=()) -> None:
+    """Check output paths before any work: (flag, path) pairs; None paths are skipped."""
+    from skyfix.fsutil import ensure_output_dir, ensure_output_file
+
+    for flag, p in files:
+        if p is not None:
+            ensure_output_file(p, flag)
+    for flag, p in dirs:
+        if p is not None:
+            ensure_output_dir(p, flag)
+
+
 def _write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -141,16 +162,12 @@ def _camera_toml(cam) -> str:
 def _load_camera(path: Path, center=None, need_center: bool = False):
     """Load a camera.toml; without center_px (and not ``need_center``) the image centre
     stands in (only the image size and orientation are used)."""
-    import tomllib
-
     from skyfix.camera import camera_from_dict
+    from skyfix.fsutil import load_toml
 
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(2, "No such file", str(path))
-    try:
-        d = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"valid TOML ({exc})") from None
+    d = load_toml(path)  # a folder, a binary or a syntax error: ConfigError naming the file
     if "center_px" not in d and center is None and not need_center:
         d["center_px"] = [(d.get("width_px", 960) - 1) / 2.0, (d.get("height_px", 960) - 1) / 2.0]
     return camera_from_dict(d, path, center)
@@ -163,6 +180,12 @@ def _center(args) -> int:
     from skyfix.calibrate.center import lens_center
     if args.write and not args.camera:
         raise SkyfixError("--write needs --camera camera.toml")
+    if args.output and not args.camera:
+        raise SkyfixError("-o needs --camera (the camera.toml to take the lens model from)")
+    _require("--frames", args.frames, 1, 100000, "a positive number of frames")
+    _outputs(files=(("--json", args.json), ("-o/--output", args.output)))
+    if args.camera:
+        _load_camera(args.camera)  # a bad camera.toml fails before the video is read
     try:
         circle = lens_center(args.source, args.frames)
     except ImportError:
@@ -196,6 +219,12 @@ def _markers(args) -> int:
                                           paper_calibration, plot_figure11, read_markers_csv)
     from skyfix.camera import Camera
 
+    _require("--n-k", args.n_k, 0, 4, "a number of Kannala-Brandt coefficients in 0..4")
+    _require("--image-size", args.image_size, 1, 100000, "a positive width and height in px")
+    _require("--center", args.center, -1e5, 1e5, "a finite lens centre CX CY in px")
+    _outputs(dirs=(("-o/--out", args.out),))
+    if args.camera:
+        _load_camera(args.camera)
     m = read_markers_csv(args.markers)
     center = tuple(args.center) if args.center else None
     cal = paper_calibration(m, center)
@@ -244,6 +273,11 @@ def _checkerboard(args) -> int:
 
     if bool(args.images) == bool(args.corners):
         raise SkyfixError("give checkerboard IMAGES or --corners FILE (one of them)")
+    _require("--square-m", args.square_m, 1e-6, 10, "a square size in (0, 10] m")
+    _require("--image-size", args.image_size, 1, 100000, "a positive width and height in px")
+    _require("--fov-deg", args.fov_deg, 1, 360, "a field of view in [1, 360] deg")
+    _require("--fix-k", args.fix_k, 0, 4, "a number of held coefficients in 0..4")
+    _outputs(dirs=(("-o/--out", args.out),))
     if args.corners:
         cs = read_corners(args.corners)
     else:
@@ -382,6 +416,14 @@ def _orientation(args) -> int:
     from skyfix.calibrate._io import read_numeric_csv, read_table, write_json
     from skyfix.errors import DataError
 
+    _require("--sigma-px", args.sigma_px, 1e-6, 1e4, "a positive pixel sigma")
+    _require("--gate-px", args.gate_px, 1e-6, 1e5, "a positive gate in px")
+    _require("--adsb-sigma-m", args.adsb_sigma_m, 1e-6, 1e5, "a positive sigma in m")
+    _require("--adsb-alt-sigma-m", args.adsb_alt_sigma_m, 1e-6, 1e5, "a positive sigma in m")
+    _require("--center-prior-sigma-px", args.center_prior_sigma_px, 1e-6, 1e4,
+             "a positive sigma in px")
+    _require("--center-sigma-px", args.center_sigma_px, 1e-6, 1e4, "a positive sigma in px")
+    _outputs(files=(("--json", args.json), ("-o/--output", args.output)))
     cam = _load_camera(args.camera, need_center=True)
     site = _site(args)
     refr = not args.no_refraction
@@ -510,6 +552,11 @@ def _check(args) -> int:
     from skyfix.calibrate.check import check_run
     from skyfix.survey import load_survey
 
+    _require("--rms-threshold-deg", args.rms_threshold_deg, 1e-9, 180, "a positive angle in deg")
+    _require("--bias-threshold-deg", args.bias_threshold_deg, 1e-9, 180,
+             "a positive angle in deg")
+    _require("--gate-px", args.gate_px, 1e-6, 1e5, "a positive gate in px")
+    _outputs(files=(("--json", args.json),))
     survey = load_survey(args.survey)
     res = check_run(args.out, survey, gate_px=args.gate_px,
                     rms_threshold_deg=args.rms_threshold_deg,

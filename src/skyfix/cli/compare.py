@@ -35,18 +35,26 @@ def register(sub) -> None:
 
 def run(args) -> int:
     import json
+    import math
     from pathlib import Path
 
     from skyfix.adsb import read_adsb
     from skyfix.compare import compare, write_compare_json
     from skyfix.errors import ConfigError
+    from skyfix.fsutil import ensure_output_dir
     from skyfix.survey import load_survey
     from skyfix.trajectory import read_trajectory_csv
 
     traj_path = Path(args.trajectory)
-    traj = read_trajectory_csv(traj_path)
-    adsb, report = read_adsb(args.adsb)
-    survey = load_survey(args.survey) if args.survey else None
+    if args.offset is not None and not math.isfinite(args.offset):
+        raise ConfigError(None, "--offset", "a finite time offset in seconds", args.offset)
+    if not (math.isfinite(args.max_offset) and args.max_offset > 0):
+        raise ConfigError(None, "--max-offset", "a positive number of seconds",
+                          args.max_offset)
+    if args.geoid_undulation is not None and not (math.isfinite(args.geoid_undulation)
+                                                  and abs(args.geoid_undulation) <= 120):
+        raise ConfigError(None, "--geoid-undulation", "a geoid height N in [-120, 120] m",
+                          args.geoid_undulation)
     vo = args.vertical_offset
     if vo not in ("auto", "none"):
         try:
@@ -54,10 +62,17 @@ def run(args) -> int:
         except ValueError:
             raise ConfigError(None, "--vertical-offset", "'auto', 'none' or metres",
                               vo) from None
+        if not math.isfinite(vo):
+            raise ConfigError(None, "--vertical-offset", "'auto', 'none' or finite metres",
+                              args.vertical_offset)
+    traj = read_trajectory_csv(traj_path)
+    adsb, report = read_adsb(args.adsb)
+    survey = load_survey(args.survey) if args.survey else None
+    out_dir = ensure_output_dir(Path(args.output) if args.output else traj_path.parent, "-o")
     result = compare(traj, adsb, survey, icao=args.icao, track_ids=args.tracks,
                      offset_s=args.offset, max_offset_s=args.max_offset, vertical_offset=vo,
-                     geoid_undulation_m=args.geoid_undulation)
-    out_dir = Path(args.output) if args.output else traj_path.parent
+                     geoid_undulation_m=args.geoid_undulation, trajectory_file=traj_path,
+                     adsb_file=args.adsb)
     path = write_compare_json(result, out_dir, inputs={
         "trajectory": traj_path.resolve(), "adsb": Path(args.adsb).resolve(),
         "survey": Path(args.survey).resolve() if args.survey else ""},

@@ -28,15 +28,25 @@ def register(sub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import math
     import signal
 
     from skyfix.errors import ConfigError
+    from skyfix.fsutil import ensure_output_dir
     from skyfix.node.agent import NodeAgent
     from skyfix.node.config import load_node_config
 
     cfg = load_node_config(args.config)
     if args.max_segments is not None and args.max_segments < 1:
         raise ConfigError(None, "--max-segments", "a positive integer", args.max_segments)
+    if args.max_runtime_s is not None and not (math.isfinite(args.max_runtime_s)
+                                               and args.max_runtime_s > 0):
+        raise ConfigError(None, "--max-runtime-s", "a positive number of seconds",
+                          args.max_runtime_s)
+    try:
+        ensure_output_dir(cfg.data_dir, "data_dir")
+    except ConfigError as exc:
+        raise ConfigError(args.config, "data_dir", exc.expected, exc.got) from None
     agent = NodeAgent(cfg)
 
     def stop(signum, frame):

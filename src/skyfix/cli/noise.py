@@ -63,10 +63,33 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _check_flags(args) -> None:
+    """Range checks of the numeric flags, naming the flag (before any file is read)."""
+    import math
+
+    from skyfix.errors import ConfigError
+
+    checks = (("--temperature-c", args.temperature_c, -60, 60, "a temperature in [-60, 60] C"),
+              ("--humidity-pct", args.humidity_pct, 0, 100, "a relative humidity in [0, 100] %"),
+              ("--pressure-kpa", args.pressure_kpa, 20, 120, "a pressure in [20, 120] kPa"),
+              ("--ref-distance-m", args.ref_distance_m, 1e-9, math.inf, "a positive distance"),
+              ("--angle-bin-deg", args.angle_bin_deg, 1e-9, 180, "a bin width in (0, 180] deg"),
+              ("--min-snr-db", args.min_snr_db, -math.inf, math.inf, "a finite number of dB"),
+              ("--interval-s", args.interval_s, 1e-9, 3600, "an interval in (0, 3600] s"),
+              ("--height-m", args.height_m, 0, 1000, "a height in [0, 1000] m"),
+              ("--level-sigma-db", args.level_sigma_db, 0, 20, "a 1-sigma in [0, 20] dB"),
+              ("--calibration-db", args.calibration_db, 0, 200, "a level in [0, 200] dB"),
+              ("--calibrator-db", args.calibrator_db, 0, 200, "a level in [0, 200] dB"))
+    for flag, v, lo, hi, what in checks:
+        if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+            raise ConfigError(None, flag, what, v)
+
+
 def run(args) -> int:
     from dataclasses import replace
 
     from skyfix.errors import ConfigError, DataError
+    from skyfix.fsutil import ensure_output_dir
     from skyfix.noise.analysis import Atmosphere, NoiseOptions, analyse_noise
     from skyfix.noise.config import build_receiver, load_noise_config
     from skyfix.noise.output import write_noise_outputs
@@ -77,8 +100,10 @@ def run(args) -> int:
     if not traj_path.is_file():
         raise DataError(traj_path, "no trajectory table here (run `skyfix locate` first, or "
                                    "give a trajectory CSV)")
+    _check_flags(args)
+    out = ensure_output_dir(Path(args.out) if args.out else traj_path.parent / "noise",
+                            "-o/--out")
     traj = read_trajectory_csv(traj_path)
-    out = Path(args.out) if args.out else traj_path.parent / "noise"
     if args.config:
         cfg = load_noise_config(args.config)
         atm, opts, receivers = cfg.atmosphere, cfg.options, cfg.receivers
@@ -117,10 +142,7 @@ def run(args) -> int:
         atm.temperature_c if args.temperature_c is None else args.temperature_c,
         atm.humidity_pct if args.humidity_pct is None else args.humidity_pct,
         atm.pressure_kpa if args.pressure_kpa is None else args.pressure_kpa)
-    if not (-60 <= atm.temperature_c <= 60 and 0 <= atm.humidity_pct <= 100
-            and 20 <= atm.pressure_kpa <= 120):
-        raise ConfigError(None, "atmosphere", "temperature -60..60 C, humidity 0..100 %, "
-                                              "pressure 20..120 kPa", atm)
+    # ranges: flags in _check_flags, noise.toml values in load_noise_config
     over = {k: getattr(args, k) for k in ("ground", "ref_distance_m", "min_snr_db",
                                          "angle_bin_deg") if getattr(args, k) is not None}
     try:

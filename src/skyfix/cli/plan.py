@@ -37,6 +37,9 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+MAX_GRID_AXIS = 201
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -49,9 +52,23 @@ def run(args) -> int:
         sites += [tuple(s.position_enu) for s in load_survey(args.survey).sites]
     if len(sites) < 2:
         raise ConfigError(None, "--site/--survey", "at least two sites", len(sites))
-    if args.step_m <= 0 or args.extent_m <= 0 or args.sigma_px <= 0 or args.px_per_deg <= 0:
-        raise ConfigError(None, "--step-m/--extent-m/--sigma-px/--px-per-deg", "positive numbers")
+    for flag, v in (("--step-m", args.step_m), ("--extent-m", args.extent_m),
+                    ("--sigma-px", args.sigma_px), ("--px-per-deg", args.px_per_deg)):
+        if not (np.isfinite(v) and v > 0):
+            raise ConfigError(None, flag, "a positive number", v)
+    if not np.isfinite(args.height_m):
+        raise ConfigError(None, "--height-m", "a finite height in metres", args.height_m)
+    n_axis = int(2 * args.extent_m / args.step_m) + 1
+    if n_axis > MAX_GRID_AXIS:
+        raise ConfigError(None, "--extent-m/--step-m", f"at most {MAX_GRID_AXIS} grid points "
+                          "per axis (2 * extent / step + 1; raise --step-m)", n_axis)
     S = np.array(sites, float)
+    if not np.all(np.isfinite(S)):
+        raise ConfigError(None, "--site", "finite ENU coordinates in metres", sites)
+    d = np.linalg.norm(S[:, None, :] - S[None, :, :], axis=-1)
+    if d[np.triu_indices(len(S), 1)].max() < 1.0:
+        raise ConfigError(None, "--site/--survey", "at least two sites 1 m or more apart "
+                          "(coincident sites cannot triangulate)", sites)
     sigma_rad = np.radians(args.sigma_px / args.px_per_deg)
     c = S[:, :2].mean(0)
     xs = c[0] + np.arange(-args.extent_m, args.extent_m + 1e-9, args.step_m)

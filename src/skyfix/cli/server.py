@@ -88,9 +88,12 @@ def register(sub) -> None:
 def _data(args) -> str:
     from skyfix.errors import ConfigError
 
+    from skyfix.fsutil import ensure_output_dir
+
     d = getattr(args, "data", None)
     if not d:
         raise ConfigError(None, "--data", "the server's data folder (or env SKYFIX_DATA)")
+    ensure_output_dir(d, "--data")
     return d
 
 
@@ -111,6 +114,23 @@ def _serve(args) -> int:
     except ImportError as exc:
         raise ConfigError(None, "skyfix[server]", "the server extra installed (pip install "
                           "'skyfix[server]')", str(exc)) from None
+    import math
+    from pathlib import Path
+
+    if not 1 <= args.port <= 65535:
+        raise ConfigError(None, "--port", "a TCP port in [1, 65535]", args.port)
+    for flag, v in (("--max-chunk-mb", args.max_chunk_mb), ("--max-file-mb", args.max_file_mb)):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(None, flag, "a positive size in MB", v)
+    if args.max_chunk_mb > args.max_file_mb:
+        raise ConfigError(None, "--max-chunk-mb", f"at most --max-file-mb ({args.max_file_mb})",
+                          args.max_chunk_mb)
+    if args.ssl_keyfile is not None and args.ssl_certfile is None:
+        raise ConfigError(None, "--ssl-keyfile", "--ssl-certfile with it (the certificate)",
+                          args.ssl_keyfile)
+    for flag, f in (("--ssl-certfile", args.ssl_certfile), ("--ssl-keyfile", args.ssl_keyfile)):
+        if f is not None and not Path(f).is_file():
+            raise ConfigError(None, flag, "an existing PEM file", f)
     limits = Limits(max_chunk_bytes=int(args.max_chunk_mb * 2**20),
                     max_file_bytes=int(args.max_file_mb * 2**20))
     app = create_app(_data(args), db_url=args.db, public_read=args.public_read, limits=limits)
@@ -180,15 +200,16 @@ def _sites_register(args) -> int:
     from skyfix.camera import load_camera_toml
     from skyfix.errors import ConfigError
 
-    for k, lo, hi in (("lat_deg", -90, 90), ("lon_deg", -180, 360)):
+    from skyfix.fsutil import load_toml
+
+    for k, lo, hi in (("lat_deg", -90, 90), ("lon_deg", -180, 360), ("alt_m", -1000, 10000)):
         v = getattr(args, k)
-        if not lo <= v <= hi:
+        if not lo <= v <= hi:  # also rejects nan
             raise ConfigError(None, f"--{k.replace('_', '-')}", f"a number in [{lo}, {hi}]", v)
     cam_text = None
     if args.camera:
-        import tomllib
-        load_camera_toml(args.camera, center_px=None if "center_px" in tomllib.loads(
-            Path(args.camera).read_text()) else (0.0, 0.0))
+        doc = load_toml(args.camera)  # names the file: missing, a folder, not TOML
+        load_camera_toml(args.camera, center_px=None if "center_px" in doc else (0.0, 0.0))
         cam_text = Path(args.camera).read_text(encoding="utf-8")
     cat = _catalogue(args)
     try:

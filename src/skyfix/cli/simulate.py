@@ -30,6 +30,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from skyfix.errors import ConfigError
+    from skyfix.fsutil import ensure_output_dir
 
     if args.list:
         from skyfix.simulate import builtin_scenarios
@@ -42,11 +43,16 @@ def run(args) -> int:
         raise ConfigError(None, "-o/--out", "an output folder")
     if args.seed is not None and args.seed < 0:
         raise ConfigError(None, "--seed", "a non-negative integer", args.seed)
+    if args.workers is not None and args.workers < 0:
+        raise ConfigError(None, "--workers", "a non-negative number of processes", args.workers)
     if args.scenario == "crops":
         from skyfix.simulate import export_crops
 
         if args.n < 1:
             raise ConfigError(None, "--n", "a positive number of crops per class", args.n)
+        if args.size is not None and not 4 <= args.size <= 1024:
+            raise ConfigError(None, "--size", "a crop size in [4, 1024] px", args.size)
+        ensure_output_dir(args.out, "-o/--out")
         res = export_crops(args.out, n_per_class=args.n, seed=args.seed or 0,
                            size_px=args.size)
         print(f"wrote {res} crops to {args.out}")
@@ -56,6 +62,7 @@ def run(args) -> int:
     from skyfix.simulate import load_scenario, simulate
 
     scen = load_scenario(args.scenario)
+    ensure_output_dir(args.out, "-o/--out")
     seed = args.seed
     if seed is None:
         seed = int(tomllib.loads(scen.text).get("seed", 0)) if scen.text else 0

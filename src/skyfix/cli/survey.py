@@ -36,9 +36,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import math
     from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
     from skyfix.errors import ConfigError
+    from skyfix.fsutil import ensure_output_dir
     from skyfix.ops.adsb_match import MatchParams, read_adsb_table
     from skyfix.ops.survey import (
         find_trajectories, runway_from_text, survey_flights, write_survey_outputs,
@@ -52,7 +54,12 @@ def run(args) -> int:
     if args.runway_length_m is not None and not 100 <= args.runway_length_m <= 10000:
         raise ConfigError(None, "--runway-length-m", "a length in [100, 10000] m",
                           args.runway_length_m)
+    for flag, v in (("--adsb-horizontal-m", args.adsb_horizontal_m),
+                    ("--adsb-vertical-m", args.adsb_vertical_m)):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(None, flag, "a positive distance in metres", v)
     runs = find_trajectories(args.runs)
+    ensure_output_dir(args.out, "-o/--out")
     spec = args.runway
     if spec is None:
         first = runs[0][1].parent

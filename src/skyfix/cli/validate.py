@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 
 def register(sub) -> None:
     p = sub.add_parser("validate", help="check a survey (survey.toml, cameras, frames, videos)",
@@ -32,5 +34,12 @@ def run(args) -> int:
         print(f"  baselines: {', '.join(f'{d[i, j]:.0f} m' for i in range(len(d)) for j in range(i + 1, len(d)))}")
     if s.runway:
         print(f"  runway {s.runway.name or ''} heading {s.runway.heading_deg:.1f} deg")
-    print("ok")
+    warnings = []
+    if len(s.sites) < 2:
+        warnings.append("only one site: skyfix locate needs at least two sites to triangulate")
+    elif d[np.triu_indices(len(d), 1)].max() < 1.0:
+        warnings.append("all sites lie within 1 m of each other: no baseline to triangulate")
+    for w in warnings:
+        print(f"skyfix validate: warning: {args.survey}: {w}", file=sys.stderr)
+    print("ok" + (f" ({len(warnings)} warning{'s' * (len(warnings) > 1)})" if warnings else ""))
     return 0

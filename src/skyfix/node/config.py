@@ -54,7 +54,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from skyfix.fsutil import load_toml
+from skyfix.fsutil import blocking_file, load_toml
 from skyfix.errors import ConfigError
 from skyfix.survey import SITE_NAME_RE
 
@@ -215,6 +215,10 @@ def node_config_from_dict(doc: dict, file: str | Path | None = None) -> NodeConf
     data_dir = top.path("data_dir", base)
     if data_dir is None:
         raise ConfigError(file, "data_dir", "a folder for the spool (missing key)")
+    blocker = blocking_file(data_dir)
+    if blocker is not None:
+        raise ConfigError(file, "data_dir", f"a folder for the spool ({blocker} is a file)",
+                          str(data_dir))
 
     c = _Table(doc.get("camera", {}), file, "camera",
                {"source", "device", "path", "width_px", "height_px", "fps", "realtime", "seed",

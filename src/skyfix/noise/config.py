@@ -72,12 +72,48 @@ def _num(d: dict, key: str, file, where: str, default=None, lo=-math.inf, hi=mat
     return float(v)
 
 
+RECEIVER_KEYS = frozenset({
+    "name", "lat_deg", "lon_deg", "alt_m", "east_m", "north_m", "up_m", "height_m",
+    "level_sigma_db", "levels", "wav", "start_unix_s", "calibration_db", "channel",
+    "calibration_wav", "calibrator_db", "calibrator_hz", "stamp"})
+ANALYSIS_KEYS = frozenset({
+    "ground", "ref_distance_m", "min_snr_db", "subtract_background", "angle_bin_deg",
+    "la_absorption_hz", "bands", "interval_s", "band_min_hz", "band_max_hz",
+    "level_sigma_db"})
+ATMOSPHERE_KEYS = frozenset({"temperature_c", "humidity_pct", "pressure_kpa"})
+TOP_KEYS = frozenset({"atmosphere", "analysis", "receivers"})
+
+
+def _known(d: dict, keys, file, where: str) -> None:
+    """A key not in ``keys`` (a typo would silently fall back to a default) is an error."""
+    import difflib
+
+    for k in d:
+        if k not in keys:
+            near = difflib.get_close_matches(k, sorted(keys), n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(file, f"{where}.{k}" if where else k,
+                              f"one of the keys {sorted(keys)}{hint}", k)
+
+
+def _recording(root: Path, spec: dict, key: str, file, where: str) -> Path:
+    p = root / str(spec[key])
+    if not p.is_file():  # without a file the spec came from command-line flags
+        raise ConfigError(file, f"{where}.{key}" if file else "--" + key.replace("_", "-"),
+                          "an existing file"
+                          + (" (relative paths: to the noise.toml's folder)" if file else ""),
+                          str(p))
+    return p
+
+
 def build_receiver(spec: dict, file, where: str, root: Path, *, fraction: int, interval_s: float,
                    band_range_hz: tuple[float, float], level_sigma_db: float = 0.0) -> Receiver:
     """One receiver from a dict of noise.toml keys (see module docstring); reads its levels."""
     from skyfix.noise.filters import analyse_wav, calibration_from_wav
     from skyfix.noise.levels import levels_from_frame, read_levels_csv
 
+    if file is not None:
+        _known(spec, RECEIVER_KEYS, file, where)
     name = spec.get("name", where)
     if not isinstance(name, str) or not name:
         raise ConfigError(file, f"{where}.name", "a non-empty string", name)
@@ -95,13 +131,13 @@ def build_receiver(spec: dict, file, where: str, root: Path, *, fraction: int, i
     if stamp not in ("centre", "start", "end"):
         raise ConfigError(file, f"{where}.stamp", "'centre', 'start' or 'end'", stamp)
     if "levels" in spec:
-        lv = read_levels_csv(root / str(spec["levels"]), stamp)
+        lv = read_levels_csv(_recording(root, spec, "levels", file, where), stamp)
     elif "wav" in spec:
         t0 = _num(spec, "start_unix_s", file, where)
         if "calibration_db" in spec:
             cal = _num(spec, "calibration_db", file, where)
         elif "calibration_wav" in spec:
-            cal = calibration_from_wav(root / str(spec["calibration_wav"]),
+            cal = calibration_from_wav(_recording(root, spec, "calibration_wav", file, where),
                                        _num(spec, "calibrator_db", file, where, 94.0),
                                        _num(spec, "calibrator_hz", file, where, 1000.0))
         else:
@@ -110,7 +146,8 @@ def build_receiver(spec: dict, file, where: str, root: Path, *, fraction: int, i
         ch = spec.get("channel", 0)
         if isinstance(ch, bool) or not isinstance(ch, int) or ch < 0:
             raise ConfigError(file, f"{where}.channel", "a channel number 0, 1, ...", ch)
-        df = analyse_wav(root / str(spec["wav"]), cal, t0_unix_s=t0, fraction=fraction,
+        df = analyse_wav(_recording(root, spec, "wav", file, where), cal, t0_unix_s=t0,
+                         fraction=fraction,
                          interval_s=interval_s, f_lo_hz=band_range_hz[0],
                          f_hi_hz=band_range_hz[1], channel=ch)
         lv = levels_from_frame(df, root / str(spec["wav"]))
@@ -123,6 +160,7 @@ def build_receiver(spec: dict, file, where: str, root: Path, *, fraction: int, i
 
 
 def parse_options(a: dict, file) -> tuple[NoiseOptions, int, float, tuple[float, float], float]:
+    _known(a, ANALYSIS_KEYS, file, "analysis")
     ground = str(a.get("ground", "none"))
     if ground not in GROUND_MODELS:
         raise ConfigError(file, "analysis.ground", f"one of {GROUND_MODELS}", ground)
@@ -153,9 +191,11 @@ def load_noise_config(path: str | Path) -> NoiseConfig:
     """Load and validate a noise.toml; reads (and for WAV files analyses) every recording."""
     path = Path(path)
     doc = load_toml(path)
+    _known(doc, TOP_KEYS, path, "")
     a = doc.get("atmosphere", {})
     if not isinstance(a, dict):
         raise ConfigError(path, "atmosphere", "a table [atmosphere]")
+    _known(a, ATMOSPHERE_KEYS, path, "atmosphere")
     atm = Atmosphere(_num(a, "temperature_c", path, "atmosphere", 15.0, lo=-60, hi=60),
                      _num(a, "humidity_pct", path, "atmosphere", 70.0, lo=0, hi=100),
                      _num(a, "pressure_kpa", path, "atmosphere", 101.325, lo=20, hi=120))
@@ -166,6 +206,9 @@ def load_noise_config(path: str | Path) -> NoiseConfig:
     recs = doc.get("receivers")
     if not isinstance(recs, list) or not recs:
         raise ConfigError(path, "receivers", "at least one [[receivers]] table")
+    for i, r in enumerate(recs):
+        if not isinstance(r, dict):
+            raise ConfigError(path, f"receivers[{i}]", "a [[receivers]] table", r)
     receivers = [build_receiver(r, path, f"receivers[{i}]", path.parent, fraction=fraction,
                                 interval_s=interval, band_range_hz=rng, level_sigma_db=lsig)
                  for i, r in enumerate(recs)]

@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from skyfix.errors import DataError
+from skyfix.fsutil import check_csv_rows
 from skyfix.noise.acoustics import a_weighting_db, band_label, exact_midband_hz, parse_band_label
 
 __all__ = ["LevelSeries", "read_levels_csv", "levels_from_frame", "energy_sum_db"]
@@ -92,8 +93,8 @@ def levels_from_frame(df: pd.DataFrame, file=None, stamp: str = "centre") -> Lev
     d = np.diff(t)
     if np.any(d <= 0):
         i = int(np.flatnonzero(d <= 0)[0])
-        raise DataError(file, f"t_unix_s must increase strictly (got {t[i + 1]!r} after "
-                              f"{t[i]!r})", line=i + 3)
+        raise DataError(file, f"t_unix_s must increase strictly (got {float(t[i + 1])!r} "
+                              f"after {float(t[i])!r})", line=i + 3)
     if "dt_s" in df.columns:
         dt = pd.to_numeric(df["dt_s"], errors="coerce").to_numpy(float)
     else:
@@ -153,4 +154,5 @@ def read_levels_csv(path: str | Path, stamp: str = "centre") -> LevelSeries:
         raise
     except Exception as exc:
         raise DataError(path, f"not a readable CSV: {exc}") from None
+    check_csv_rows(path)
     return levels_from_frame(df, path, stamp)

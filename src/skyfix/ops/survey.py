@@ -99,6 +99,10 @@ def runway_from_text(text: str, length_m: float | None = None, reference: str | 
     except ValueError:
         raise ConfigError(None, "--runway", "LAT,LON,ALT,HEADING[,NAME] or a survey.toml",
                           text) from None
+    if not (math.isfinite(lat) and abs(lat) <= 90 and math.isfinite(lon) and -180 <= lon <= 360
+            and math.isfinite(alt) and math.isfinite(hdg)):
+        raise ConfigError(None, "--runway", "LAT in [-90, 90], LON in [-180, 360] degrees, "
+                                            "finite ALT (m) and HEADING (deg)", text)
     reference = reference or "centre"
     if reference not in ("centre", "threshold"):
         raise ConfigError(None, "--runway-reference", "'centre' or 'threshold'", reference)

@@ -354,6 +354,10 @@ def _noise_section(page: _Page, out: Path) -> None:
         page.image(f"fig-noise-{k}", p, str(p.relative_to(out)))
 
 
+RUN_FOLDER_ENTRIES = ("trajectory.csv", "summary.txt", "detect", "identify", "fuse",
+                      "compare.json", "calibration.json", "classify_eval.json", "noise")
+
+
 def write_report(out_dir: str | Path, survey=None, *, calibration: str | Path | None = None
                  ) -> Path:
     """Write ``OUT/report.html`` (self-contained) and ``OUT/report/*.png``.
@@ -374,6 +378,10 @@ def write_report(out_dir: str | Path, survey=None, *, calibration: str | Path | 
     cal_path = Path(calibration) if calibration else out / "calibration.json"
     if calibration and not cal_path.is_file():
         raise DataError(cal_path, "calibration file not found")
+    if not calibration and not any((out / n).exists() for n in RUN_FOLDER_ENTRIES):
+        raise DataError(out, "holds none of a run folder's outputs (expected one of "
+                             f"{', '.join(RUN_FOLDER_ENTRIES)}: run skyfix locate -o "
+                             f"{out} first)")
     # small inputs checked before any figure is drawn: a mistake fails fast
     if cal_path.is_file():
         _read_calibration(cal_path)

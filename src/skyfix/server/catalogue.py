@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from skyfix.errors import ConfigError
+from skyfix.fsutil import ensure_output_file
 
 __all__ = ["Catalogue", "TokenInfo", "hash_token", "open_catalogue"]
 
@@ -272,10 +273,16 @@ def open_catalogue(data_dir: str | Path, url: str | None = None) -> Catalogue:
     if url and not url.startswith("sqlite:///"):
         raise ConfigError(None, "--db", "sqlite:///PATH or postgresql://...", url)
     path = Path(url[len("sqlite:///"):]) if url else Path(data_dir) / "catalogue.sqlite"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    conn = sqlite3.connect(str(path), check_same_thread=False, timeout=30,
-                           isolation_level="DEFERRED")
-    conn.execute("PRAGMA journal_mode=WAL")
-    conn.execute("PRAGMA synchronous=FULL")
-    conn.execute("PRAGMA busy_timeout=30000")
+    key = "--db" if url else "--data"
+    if path.is_dir():
+        raise ConfigError(None, key, "an SQLite catalogue file (it is a folder)", str(path))
+    ensure_output_file(path, key)
+    try:
+        conn = sqlite3.connect(str(path), check_same_thread=False, timeout=30,
+                               isolation_level="DEFERRED")
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA busy_timeout=30000")
+    except sqlite3.DatabaseError as exc:
+        raise ConfigError(None, key, f"an SQLite catalogue file ({exc})", str(path)) from None
     return Catalogue(conn, "sqlite")

@@ -20,6 +20,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from skyfix.errors import ConfigError, DataError
+from skyfix.fsutil import blocking_file
 from skyfix.server.catalogue import open_catalogue
 
 __all__ = ["export_survey", "parse_time"]
@@ -64,6 +65,10 @@ def export_survey(data_dir: str | Path, t_from_unix_s: float, t_to_unix_s: float
     out_dir = Path(out_dir)
     if t_to_unix_s <= t_from_unix_s:
         raise ConfigError(None, "--to", f"a time after --from ({t_from_unix_s})", t_to_unix_s)
+    blocker = blocking_file(out_dir)
+    if blocker is not None:
+        raise ConfigError(None, "-o", f"a new or empty folder ({blocker} is a file)",
+                          str(out_dir))
     if out_dir.exists() and any(out_dir.iterdir()):
         raise ConfigError(None, "-o", "a new or empty folder", str(out_dir))
     cat = catalogue or open_catalogue(data_dir, db_url)

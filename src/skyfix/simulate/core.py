@@ -30,6 +30,7 @@ import pandas as pd
 from skyfix.camera import camera_from_dict
 from skyfix.errors import ConfigError, DataError
 from skyfix.frames import enu_to_geodetic
+from skyfix.fsutil import ensure_output_dir
 from skyfix.simulate.scenario import Scenario, load_scenario
 
 __all__ = ["simulate", "SimulationResult", "read_truth", "Truth", "site_frame_times",
@@ -352,8 +353,7 @@ def simulate(scenario: Scenario | str | Path, out_dir: str | Path, *, seed: int 
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(None, "seed", "a non-negative integer", seed)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_output_dir(out_dir, "out_dir")  # a file in the way: ConfigError, not OSError
     for s in scen.sites:  # stale segments from an earlier run would join the survey
         d = out / s.name
         if d.is_dir():
