@@ -175,6 +175,31 @@ def test_camera_toml_errors_name_file_and_key(tmp_path, text, key):
     assert str(p) in str(info.value) and f"'{key}'" in str(info.value)
 
 
+@pytest.mark.parametrize("extra, key, hint", [
+    ("px_per_dge = 4.8", "px_per_dge", "px_per_deg"),       # a typo next to the right key
+    ("tilt_azimut_deg = 30.0", "tilt_azimut_deg", "tilt_azimuth_deg"),
+    ("fx = 300.0", "fx", None),                              # another model's key
+])
+def test_camera_toml_unknown_key_is_an_error(tmp_path, extra, key, hint):
+    p = tmp_path / "camera.toml"
+    p.write_text('model = "equidistant"\nwidth_px=960\nheight_px=960\nheading_deg=0\n'
+                 f"center_px=[480,480]\npx_per_deg=4.8\n{extra}\n")
+    with pytest.raises(ConfigError) as info:
+        load_camera_toml(p)
+    msg = str(info.value)
+    assert str(p) in msg and f"'{key}'" in msg
+    assert (f"did you mean '{hint}'" in msg) if hint else ("did you mean" not in msg)
+
+
+def test_camera_toml_round_trip_keys_are_all_known(tmp_path):
+    for cam in (Camera(Equidistant(4.8, 480, 470, theta_correction=((0.0, 0.0), (90.0, 0.3))),
+                       heading_deg=12.0, tilt_deg=1.0, tilt_azimuth_deg=40.0),
+                Camera(KannalaBrandt(300.0, 301.0, 480, 470, k=(0.01, 0.0, 0.0, 0.0)))):
+        p = tmp_path / "camera.toml"
+        p.write_text(camera_to_toml(cam))
+        assert load_camera_toml(p).to_dict() == cam.to_dict()
+
+
 def test_angular_sigma_uses_radial_scale():
     cam = Camera(Equidistant(4.807, 480, 480))
     s = cam.angular_sigma_rad(np.array([600.0]), np.array([480.0]), 0.5)

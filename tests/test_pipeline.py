@@ -70,7 +70,7 @@ def test_missing_stage_is_a_clear_error():
 
 
 @pytest.mark.slow
-def test_locate_tiny_end_to_end_and_reuse(tmp_path):
+def test_locate_tiny_end_to_end_and_reuse(tmp_path, capsys):
     from skyfix.fuse.evaluate import evaluate_trajectory
     from skyfix.simulate import load_scenario, read_truth, simulate
     from skyfix.trajectory import read_trajectory_csv
@@ -99,6 +99,24 @@ def test_locate_tiny_end_to_end_and_reuse(tmp_path):
     assert res2.reused["identify"] is True
     assert np.allclose(res2.trajectory[["east_m", "north_m", "up_m"]].to_numpy(),
                        res.trajectory[["east_m", "north_m", "up_m"]].to_numpy())
+    assert res.complete and "INCOMPLETE" not in (out / "summary.txt").read_text()
+    # a truncated video: the run uses what could be read, says so, and exits 1
+    video = sorted((sim.survey_path.parent / "B").glob("*.mp4"))[0]
+    video.write_bytes(video.read_bytes()[:20000])
+    rc = main(["locate", str(sim.survey_path), "-o", str(out), "--quiet", "--workers", "1"])
+    captured = capsys.readouterr()
+    assert rc == 1
+    assert "Traceback" not in captured.err and video.name in captured.err
+    summary = (out / "summary.txt").read_text()
+    assert summary.startswith("INCOMPLETE RUN") and video.name in summary
+
+
+def test_locate_cli_output_is_a_file(tmp_path, capsys):
+    p = _mini_survey(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    rc = main(["locate", str(p), "-o", str(tmp_path / "afile"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "afile" in err and "-o" in err
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ it brings its own ``from_dict``/``to_dict`` for camera.toml, and no caller chang
 
 from __future__ import annotations
 
+import difflib
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
@@ -61,6 +62,7 @@ class LensModel(ABC):
     """
 
     name: ClassVar[str]
+    toml_keys: ClassVar[frozenset[str]]  # this model's own camera.toml keys
     cx_px: float
     cy_px: float
     max_theta_deg: float
@@ -101,6 +103,7 @@ class Equidistant(LensModel):
     """
 
     name: ClassVar[str] = "equidistant"
+    toml_keys: ClassVar[frozenset[str]] = frozenset({"px_per_deg", "theta_correction"})
     px_per_deg: float
     cx_px: float
     cy_px: float
@@ -187,6 +190,7 @@ class KannalaBrandt(LensModel):
     """
 
     name: ClassVar[str] = "kannala_brandt"
+    toml_keys: ClassVar[frozenset[str]] = frozenset({"fx", "fy", "k"})
     fx: float
     fy: float
     cx_px: float
@@ -353,6 +357,11 @@ def _number(d: dict, key: str, file, *, positive=False, default=...) -> float:
     return float(v)
 
 
+#: camera.toml keys common to every lens model (each model adds its own ``toml_keys``)
+CAMERA_KEYS = frozenset({"model", "width_px", "height_px", "center_px", "max_theta_deg",
+                         "heading_deg", "tilt_deg", "tilt_azimuth_deg"})
+
+
 def camera_from_dict(d: dict, file: str | Path | None = None,
                      center_px: tuple[float, float] | None = None) -> Camera:
     """Build a :class:`Camera` from camera.toml keys, validating every value.
@@ -363,6 +372,13 @@ def camera_from_dict(d: dict, file: str | Path | None = None,
     model = d.get("model")
     if model not in LENS_MODELS:
         raise ConfigError(file, "model", f"one of {sorted(LENS_MODELS)}", model)
+    known = CAMERA_KEYS | LENS_MODELS[model].toml_keys
+    for key in d:
+        if key not in known:
+            near = difflib.get_close_matches(key, sorted(known), n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise ConfigError(file, key, f"a camera.toml key of a {model} camera, one of "
+                                         f"{sorted(known)}{hint}", d[key])
     width = _number(d, "width_px", file, positive=True)
     height = _number(d, "height_px", file, positive=True)
     if "center_px" in d:

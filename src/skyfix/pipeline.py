@@ -31,6 +31,12 @@ class LocateResult:
     trajectory: pd.DataFrame
     timings_s: dict = field(default_factory=dict)
     reused: dict = field(default_factory=dict)
+    failed: list = field(default_factory=list)  # incomplete videos / site errors of detect
+
+    @property
+    def complete(self) -> bool:
+        """False when a video could not be detected whole (the run used what was read)."""
+        return not self.failed
 
 
 def _say(progress: bool, msg: str) -> None:
@@ -91,16 +97,18 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     identify_run = _stage("skyfix.identify", "identify_run")
     from skyfix.fuse import fuse_run
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from skyfix.fsutil import ensure_output_dir
+
+    out = ensure_output_dir(out_dir, "-o")
     timings, reused = {}, {}
     names = [s.name for s in survey.sites]
 
     _say(progress, f"[1/3] detect: {len(names)} sites, "
                    f"{sum(len(s.videos) for s in survey.sites)} videos -> {out / 'detect'}")
     t0 = time.perf_counter()
-    detect_survey(survey, out, sites=names, workers=workers, dask_address=dask_address,
-                  progress=progress)
+    det = detect_survey(survey, out, sites=names, workers=workers, dask_address=dask_address,
+                        progress=progress)
+    failed = list(getattr(det, "failed", []) or [])
     timings["detect"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -118,9 +126,24 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     traj = fuse_run(out, survey, config=fuse_config)
     timings["fuse"] = time.perf_counter() - t0
     n_tracks = traj["track_id"].nunique() if len(traj) else 0
+    if failed:
+        _mark_incomplete(out / "summary.txt", failed)
     _say(progress, f"done: {n_tracks} located track(s), {len(traj)} epochs -> "
                    f"{out / 'trajectory.csv'} (summary: {out / 'summary.txt'})")
-    return LocateResult(out, traj, timings, reused)
+    return LocateResult(out, traj, timings, reused, failed)
+
+
+def failure_where(f: dict) -> str:
+    return f"{f['site']}/{f['video']}" if f.get("video") else f"site {f['site']}"
+
+
+def _mark_incomplete(summary: Path, failed: list) -> None:
+    """Put an INCOMPLETE banner at the top of summary.txt, naming what was not detected."""
+    lines = [f"INCOMPLETE RUN: {len(failed)} video(s) or site(s) were not detected whole; "
+             "the results below use only what could be read:"]
+    lines += [f"  {failure_where(f)}: {f.get('error', 'incomplete')}" for f in failed]
+    old = summary.read_text() if summary.is_file() else ""
+    summary.write_text("\n".join(lines) + "\n\n" + old)
 
 
 # --- demo -----------------------------------------------------------------------------

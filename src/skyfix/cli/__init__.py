@@ -54,8 +54,14 @@ def main(argv: list[str] | None = None) -> int:
     except SkyfixError as exc:
         print(f"skyfix {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except FileNotFoundError as exc:
-        print(f"skyfix {args.command}: error: file not found: {exc.filename}", file=sys.stderr)
+    except OSError as exc:
+        # a path the user gave that cannot be read or written (missing, a folder where a file
+        # was expected, no permission, disk full): the OS's own words, with the path
+        where = exc.filename if exc.filename is not None else "(no path)"
+        what = exc.strerror or exc.__class__.__name__
+        if exc.filename2 is not None:
+            where = f"{where} -> {exc.filename2}"
+        print(f"skyfix {args.command}: error: {where}: {what}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -32,7 +32,14 @@ def run(args) -> int:
 
     res = locate(args.survey, args.out, sites=args.sites, workers=args.workers,
                  dask_address=args.dask, progress=not args.quiet)
+    import sys
+
+    from skyfix.pipeline import failure_where
+
     print((Path(args.out) / "summary.txt").read_text(), end="")
     if not len(res.trajectory):
         print("no aircraft located (see OUT/fuse/pairs.csv and OUT/identify)")
-    return 0
+    for f in res.failed:
+        print(f"skyfix locate: error: {failure_where(f)}: {f.get('error', 'incomplete')}",
+              file=sys.stderr)
+    return 0 if res.complete else 1
