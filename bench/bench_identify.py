@@ -4,6 +4,9 @@
     python bench/bench_identify.py --train               # also time training the default recipe
     python bench/bench_identify.py --sim atsugi --work /tmp/bench-id   # simulator survey:
         simulate -> detect -> identify (track method and paper method) -> evaluate vs truth
+    python bench/bench_identify.py --skip-basic --eval OUT:SIMDIR [OUT:SIMDIR ...]
+        re-run identify on existing detections (OUT/detect) with the current decision and
+        with the previous one (before 2026-12-12), scored against SIMDIR/truth
 
 Prints figures as Markdown-ish lines; nothing here is a test.
 """
@@ -161,6 +164,34 @@ def bench_sim(scenario: str, work: Path, seed=0) -> dict:
     return res
 
 
+# the track decision before 2026-12-12 (no slow / curvature / size-jitter / flicker terms,
+# CNN votes at full weight whatever the blob size), for before/after figures
+PREVIOUS_DECISION = {"decision": {"w_slow": 0.0, "w_curv": 0.0, "w_jitter": 0.0,
+                                  "w_fraction": 0.0, "cnn_full_size_px": 0.0, "w_dot": 0.0,
+                                  "net_min_duration_s": 2.0, "confidence_slope": 1.0}}
+
+
+def bench_eval(out: Path, sim: Path, paper_band_deg: float | None = None) -> dict:
+    """identify (current and previous decision, optionally the paper's method) on OUT/detect."""
+    from skyfix.identify import IdentifyConfig, identify_run
+    from skyfix.identify.evaluate import evaluate_identify
+
+    configs = [("current", IdentifyConfig()),
+               ("previous", IdentifyConfig.from_dict(PREVIOUS_DECISION))]
+    if paper_band_deg is not None:
+        configs.append(("paper", IdentifyConfig.from_dict(
+            {"method": "paper", "band": {"elevation_deg": paper_band_deg}})))
+    res = {}
+    for name, cfg in configs:
+        t0 = time.perf_counter()
+        identify_run(out, sim / "survey.toml", config=cfg, progress=False)
+        r = evaluate_identify(out, sim / "truth")
+        r["time_s"] = time.perf_counter() - t0
+        res[name] = r
+    identify_run(out, sim / "survey.toml", progress=False)  # leave the current result on disk
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default=None)
@@ -168,6 +199,10 @@ def main() -> None:
     ap.add_argument("--sim", default=None, help="built-in scenario name")
     ap.add_argument("--work", default="/tmp/bench-identify")
     ap.add_argument("--skip-basic", action="store_true")
+    ap.add_argument("--eval", nargs="*", default=[], metavar="OUT:SIMDIR",
+                    help="existing detections OUT/detect and simulator folder SIMDIR")
+    ap.add_argument("--paper-band", type=float, default=None,
+                    help="--eval: also the paper's method, band at this elevation (deg)")
     ap.add_argument("--crops", default=None, help="held-out crop set for Table 3 (else "
                     "1600 per class from the simulator, seed 1001)")
     a = ap.parse_args()
@@ -183,6 +218,14 @@ def main() -> None:
         print("tracker", json.dumps(bench_tracker()))
     if a.train:
         print("train", json.dumps(bench_train(), default=str))
+    for pair in a.eval:
+        out, sim = pair.split(":", 1)
+        r = bench_eval(Path(out), Path(sim), a.paper_band)
+        for name, v in r.items():
+            d = v["detections"]
+            print(f"eval {Path(sim).name} {name}: detection precision {d['precision_aircraft']:.4f} "
+                  f"recall {d['recall_aircraft']:.4f} (tp {d['tp']} fp {d['fp']} fn {d['fn']}); "
+                  f"tracks {json.dumps(v['tracks'])}; {v['time_s']:.1f} s", flush=True)
     if a.sim:
         r = bench_sim(a.sim, Path(a.work))
         for name, v in r.items():

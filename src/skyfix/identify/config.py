@@ -58,13 +58,32 @@ class DecisionConfig:
     """Track-level decision: class from CNN votes plus track features.
 
     ``z = prior_logit + w_cnn * mean(logit p - logit threshold) * min(1, n_votes / full_votes)
+    (threshold: the model's ``skyfix:threshold``, or ``cnn_reference_prob`` when > 0, so that a
+    retrained model with a different crop threshold keeps the decision's zero point)
+    * clip((size_median_px - cnn_dot_px) / (cnn_full_size_px - cnn_dot_px), 0, 1)`` (a blob a
+    few pixels wide is a dot: a bird and an aircraft look the same, so its votes count less)
     - short_penalty [duration < min_duration_s or fewer than min_detections]
     - w_gc * min(gc_cap, max(0, gc_residual_deg - gc_tolerance_deg) / gc_tolerance_deg)
     - w_speed * min(speed_cap, max(0, lengths_per_s / speed_tolerance_per_s - 1))
     - w_net * max(0, net_tolerance - net_ratio) / net_tolerance`` (the last for tracks of
     at least ``net_min_duration_s``; net_ratio: a pass moves on, a tree sways back)
+    - w_slow * max(0, slow_tolerance_per_s - lengths_per_s) / slow_tolerance_per_s (a tree,
+    a cloud edge or a ground object barely moves against its own size; aircraft move >= 1)
+    - w_curv * min(curv_cap, max(0, ln(curvature_deg_per_deg / curv_tolerance_deg_per_deg)))
+    (a straight flight projects onto a great circle: no turning; a bird wheels, a tree's
+    blob jitters in place)
+    - w_jitter * min(jitter_cap, max(0, size_jitter - jitter_tolerance) / jitter_tolerance)
+    (size_jitter: spread of ln blob area about its 0.5 s running median; a flapping bird
+    pulses, an aircraft grows or shrinks smoothly)
+    - w_dot * max(0, 1 - size_median_px / cnn_full_size_px) * max(0, 1 - duration_s /
+    dot_duration_s) (a dot has no appearance evidence: only a long steady track says aircraft)
+    - w_fraction * max(0, fraction_tolerance - detection_fraction) / fraction_tolerance (a
+    small bird near the detection limit flickers; an aircraft is seen in nearly every frame)
+    (the last two only for tracks of blobs up to ``small_blob_px``: on large blobs frame
+    differencing itself splits and merges the silhouette, which drives both);
+    confidence = sigmoid(confidence_slope * z) (slope fitted on simulator tracks).
     (lengths_per_s: body lengths per second, range-free: aircraft ~1-4, birds 5-30);
-    aircraft when sigmoid(z) >= 0.5, confidence sigmoid(z) (or 1 - it for other).
+    aircraft when z >= 0.
     Untracked detections are aircraft when their own CNN probability >=
     ``untracked_min_prob`` (1, the default: never by the CNN alone, which calls birds
     aircraft; only on an aircraft track's gated path).
@@ -82,6 +101,7 @@ class DecisionConfig:
 
     prior_logit: float = 0.0
     w_cnn: float = 1.0
+    cnn_reference_prob: float = 0.0
     vote_clip: float = 0.02
     full_votes: int = 5
     min_duration_s: float = 1.0
@@ -95,7 +115,23 @@ class DecisionConfig:
     speed_cap: float = 4.0
     net_tolerance: float = 0.7
     w_net: float = 5.0
-    net_min_duration_s: float = 2.0
+    net_min_duration_s: float = 1.0
+    slow_tolerance_per_s: float = 0.5
+    w_slow: float = 1.0
+    curv_tolerance_deg_per_deg: float = 8.0
+    w_curv: float = 2.0
+    curv_cap: float = 4.0
+    cnn_full_size_px: float = 8.0
+    cnn_dot_px: float = 0.0
+    dot_duration_s: float = 10.0
+    w_dot: float = 4.0
+    small_blob_px: float = 12.0
+    jitter_tolerance: float = 0.2
+    w_jitter: float = 2.0
+    jitter_cap: float = 4.0
+    fraction_tolerance: float = 0.6
+    w_fraction: float = 4.0
+    confidence_slope: float = 1.5
     untracked_min_prob: float = 1.0
     extend_s: float = 3.0
     extend_coast_s: float = 0.5
@@ -115,6 +151,11 @@ class DecisionConfig:
             if k == "prior_logit":
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise ConfigError(file, f"{where}.{k}", "a number", v)
+                kw[k] = float(v)
+            elif k == "cnn_reference_prob":
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
+                    raise ConfigError(file, f"{where}.{k}",
+                                      "a probability in [0, 1) (0: the model's threshold)", v)
                 kw[k] = float(v)
             else:
                 kw[k] = _positive(v, file, f"{where}.{k}", allow_zero=True,

@@ -50,7 +50,8 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     c = config.decision
     f = feats.copy()
     n_votes, mean_p, cnn_score, score = [], [], [], []
-    lt = float(_logit(np.clip(threshold, 1e-6, 1 - 1e-6)))
+    ref = c.cnn_reference_prob if c.cnn_reference_prob > 0 else threshold
+    lt = float(_logit(np.clip(ref, 1e-6, 1 - 1e-6)))
     for _, row in f.iterrows():
         p = votes.get(int(row.track_id), np.zeros(0))
         p = p[np.isfinite(p)]
@@ -58,6 +59,10 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
         if n:
             lp = _logit(np.clip(p, c.vote_clip, 1 - c.vote_clip)) - lt
             s_cnn = float(np.mean(lp)) * min(1.0, n / max(c.full_votes, 1))
+            px = row.get("size_median_px", np.nan)
+            if np.isfinite(px) and c.cnn_full_size_px > c.cnn_dot_px:
+                s_cnn *= min(1.0, max(0.0, (px - c.cnn_dot_px)
+                                      / (c.cnn_full_size_px - c.cnn_dot_px)))
         else:
             s_cnn = -3.0  # no evidence of aircraft at all
         z = c.prior_logit + c.w_cnn * s_cnn
@@ -72,12 +77,31 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
         net = row.get("net_ratio", np.nan)
         if np.isfinite(net) and c.net_tolerance > 0 and row.duration_s >= c.net_min_duration_s:
             z -= c.w_net * max(0.0, c.net_tolerance - net) / c.net_tolerance
+        if np.isfinite(lps) and c.slow_tolerance_per_s > 0 and c.w_slow > 0:
+            z -= c.w_slow * max(0.0, c.slow_tolerance_per_s - lps) / c.slow_tolerance_per_s
+        curv = row.get("curvature_deg_per_deg", np.nan)
+        if np.isfinite(curv) and c.curv_tolerance_deg_per_deg > 0 and c.w_curv > 0:
+            z -= c.w_curv * min(c.curv_cap, max(0.0, float(np.log(max(curv, 1e-12)
+                                                                    / c.curv_tolerance_deg_per_deg))))
+        px = row.get("size_median_px", np.nan)
+        if np.isfinite(px) and c.cnn_full_size_px > 0 and c.dot_duration_s > 0 and c.w_dot > 0:
+            # a dot has no appearance evidence: only a long steady track says aircraft
+            z -= (c.w_dot * max(0.0, 1.0 - px / c.cnn_full_size_px)
+                  * max(0.0, 1.0 - row.duration_s / c.dot_duration_s))
+        small = not np.isfinite(px) or px <= c.small_blob_px
+        jit = row.get("size_jitter", np.nan)
+        if small and np.isfinite(jit) and c.jitter_tolerance > 0 and c.w_jitter > 0:
+            z -= c.w_jitter * min(c.jitter_cap, max(0.0, jit - c.jitter_tolerance)
+                                  / c.jitter_tolerance)
+        fr = row.get("detection_fraction", np.nan)
+        if small and np.isfinite(fr) and c.fraction_tolerance > 0 and c.w_fraction > 0:
+            z -= c.w_fraction * max(0.0, c.fraction_tolerance - fr) / c.fraction_tolerance
         n_votes.append(n)
         mean_p.append(float(np.mean(p)) if n else np.nan)
         cnn_score.append(s_cnn)
         score.append(z)
     z = np.asarray(score, float)
-    prob = 1 / (1 + np.exp(-z))
+    prob = 1 / (1 + np.exp(-c.confidence_slope * z))
     f["n_votes"] = np.asarray(n_votes, np.int64)
     f["cnn_mean_prob"] = mean_p
     f["cnn_score"] = cnn_score

@@ -663,21 +663,52 @@ def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
-def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame:
+def _size_jitter(t: np.ndarray, area: np.ndarray, window_s: float = 0.5) -> float:
+    """1.2533 x mean |ln area - running median of ln area| (window ``window_s``); NaN if < 5.
+
+    (The Gaussian sigma for smooth noise; a wing beat is a pulse that a median of the
+    residuals would miss half the time.)
+
+    Same-time blobs (parts of one object) are summed first.
+    """
+    if len(t) < 5:
+        return float("nan")
+    ut, inv = np.unique(t, return_inverse=True)
+    a = np.zeros(len(ut))
+    np.add.at(a, inv, area)
+    if len(ut) < 5:
+        return float("nan")
+    la = np.log(a)
+    dt = float(np.median(np.diff(ut)))
+    half = max(1, int(round(0.5 * window_s / max(dt, 1e-6))))
+    from scipy.ndimage import median_filter
+
+    smooth = median_filter(la, size=2 * half + 1, mode="nearest")
+    return float(1.2533 * np.mean(np.abs(la - smooth)))
+
+
+def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
+                   min_arc_deg: float = 2.0) -> pd.DataFrame:
     """One row per track (``track_id >= 0``) with motion and appearance features.
 
     Columns: track_id, n_detections, t_start_unix_s, t_end_unix_s, duration_s,
     entry/exit azimuth_deg and elevation_deg, min/max elevation_deg, path_deg (summed
     great-circle steps), chord_deg (start to end), straightness (chord / path),
     rate_median_deg_s, rate_cv (std / median of the step rates: smoothness),
-    curvature_deg_per_deg (mean absolute geodesic turning per degree travelled),
+    curvature_deg_per_deg (absolute geodesic turning per degree travelled, over arcs of at
+    least ``min_arc_deg``: NaN for a track that never moves that far),
     gc_residual_deg (RMS distance of the rays to their best-fit great circle: a straight
     flight line projects to a great circle), area_median_px, size_trend_per_s (slope of
     ln area over time), contrast_median, size_median_deg (sqrt of the blob area, as an
     angle), lengths_per_s (rate_median / size_median: body lengths per second, independent
     of range: about 1-4 for aircraft, 5-30 for birds and insects), net_ratio (chord_deg /
     (rate_median * duration): about 1 for a pass, much less for a swaying tree or a
-    circling bird). Rates use steps of at least ``min_step_s``.
+    circling bird), size_jitter (spread of ln area about its 0.5 s running median: a flapping bird's blob pulses, an aircraft's grows or shrinks
+    smoothly), detection_fraction (frames with a detection / frames the track spans,
+    the frame period being the table's most common time step: a rigid aircraft is seen in
+    nearly every frame, a small bird flickers in and out of detection), size_median_px
+    (sqrt of the median blob area, pixels). Rates use steps of
+    at least ``min_step_s``.
     """
     cols = ["track_id", "n_detections", "t_start_unix_s", "t_end_unix_s", "duration_s",
             "entry_azimuth_deg", "entry_elevation_deg", "exit_azimuth_deg",
@@ -685,7 +716,7 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
             "chord_deg", "straightness", "rate_median_deg_s", "rate_cv",
             "curvature_deg_per_deg", "gc_residual_deg", "area_median_px",
             "size_median_deg", "lengths_per_s", "net_ratio", "size_trend_per_s",
-            "contrast_median"]
+            "contrast_median", "size_jitter", "detection_fraction", "size_median_px"]
     d = df[df["track_id"] >= 0]
     if len(d) == 0:
         return pd.DataFrame({c: pd.Series(dtype="int64" if c in ("track_id", "n_detections")
@@ -693,6 +724,11 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
     rays_all = rays_of(d)
     deg_px = math.degrees(rad_per_px(df))
     t_all = d["t_unix_s"].to_numpy(float)
+    # the frame period: the most common step between the table's detection times
+    ut_all = np.unique(df["t_unix_s"].to_numpy(float))
+    steps_all = np.diff(ut_all)
+    steps_all = steps_all[steps_all > 1e-6]
+    frame_dt = float(np.median(steps_all)) if len(steps_all) else float("nan")
     area_all = d["area_px"].to_numpy(float) if "area_px" in d else np.full(len(d), np.nan)
     con_all = d["contrast"].to_numpy(float) if "contrast" in d else np.full(len(d), np.nan)
     rows = []
@@ -726,16 +762,24 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
             cv = float(np.std(rate) / med) if med > 0 and len(rate) >= 2 else np.nan
         else:
             med, cv = np.nan, np.nan
-        if len(rs) >= 3:
-            m1 = np.cross(np.cross(rs[:-2], rs[1:-1]), rs[1:-1])  # incoming direction at mid
-            m2 = np.cross(np.cross(rs[1:-1], rs[2:]), rs[1:-1])   # outgoing direction at mid
+        # turning is measured over arcs of at least min_arc_deg: over short steps the
+        # detection noise alone turns the path by tens of degrees per degree travelled
+        keep_c = [0]
+        for i in range(1, len(t)):
+            if t[i] - t[keep_c[-1]] >= min_step_s and \
+                    _angle(r[i], r[keep_c[-1]]) >= math.radians(min_arc_deg):
+                keep_c.append(i)
+        rc = r[keep_c]
+        if len(rc) >= 3:
+            m1 = np.cross(np.cross(rc[:-2], rc[1:-1]), rc[1:-1])  # incoming direction at mid
+            m2 = np.cross(np.cross(rc[1:-1], rc[2:]), rc[1:-1])   # outgoing direction at mid
             n1 = np.linalg.norm(m1, axis=1)
             n2 = np.linalg.norm(m2, axis=1)
             ok = (n1 > 1e-12) & (n2 > 1e-12)
             if ok.any():
-                turn = np.arctan2(np.einsum("ij,ij->i", np.cross(m1[ok], m2[ok]), rs[1:-1][ok]),
+                turn = np.arctan2(np.einsum("ij,ij->i", np.cross(m1[ok], m2[ok]), rc[1:-1][ok]),
                                   np.einsum("ij,ij->i", m1[ok], m2[ok]))
-                travelled = np.degrees(_angle(rs[:-1], rs[1:])).sum()
+                travelled = np.degrees(_angle(rc[:-1], rc[1:])).sum()
                 curv = float(np.degrees(np.abs(turn)).sum() / max(travelled, 1e-9))
             else:
                 curv = np.nan
@@ -754,6 +798,10 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
             trend = float(np.polyfit(t_all[ix][okA] - t_all[ix][okA][0], np.log(ar[okA]), 1)[0])
         else:
             trend = np.nan
+        jitter = _size_jitter(t_all[ix][okA], ar[okA])
+        span = t[-1] - t[0]
+        frac = (min(1.0, len(t) / (round(span / frame_dt) + 1)) if np.isfinite(frame_dt)
+                else float("nan"))
         rows.append([int(tid_all[ix[0]]), int(len(ix)), float(t[0]), float(t[-1]),
                      float(t[-1] - t[0]), az[0], el[0], az[-1], el[-1], float(el.min()),
                      float(el.max()), path, chord, chord / path if path > 0 else np.nan,
@@ -762,6 +810,8 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2) -> pd.DataFrame
                      size_deg, med / size_deg if size_deg > 0 else np.nan,
                      chord / (med * (t[-1] - t[0])) if med > 0 and t[-1] > t[0] else np.nan,
                      trend,
-                     float(np.nanmedian(con_all[ix])) if np.isfinite(con_all[ix]).any() else np.nan])
+                     float(np.nanmedian(con_all[ix])) if np.isfinite(con_all[ix]).any() else np.nan,
+                     jitter, frac,
+                     float(np.sqrt(np.median(ar[okA]))) if okA.any() else np.nan])
     out = pd.DataFrame(rows, columns=cols)
     return out.astype({"track_id": "int64", "n_detections": "int64"})

@@ -68,7 +68,7 @@ def build_model(width: int = 16):
     """The compact CNN (torch.nn.Module): 4 conv stages, global pooling, linear head.
 
     Input (N, 3, S, S) in [0, 1]; each crop is standardized inside the network; output
-    softmax probabilities (N, 2) [other, aircraft]. About 50 k parameters at width 16.
+    softmax probabilities (N, 2) [other, aircraft]. About 63 k parameters at width 16.
     """
     import torch
     from torch import nn
