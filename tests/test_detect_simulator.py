@@ -27,8 +27,10 @@ def test_tiny_recall_precision_and_centroid_against_truth(tiny):
     ev = evaluate_detections(out, res.truth_dir)
     o = ev.overall
     assert o["n_truth"] > 150
-    # every visible aircraft frame but the first of each site (no reference frame yet)
-    assert o["recall"] >= 0.97, ev.format()
+    # every visible aircraft frame, the first ones too (differenced against the frame
+    # lag_frames ahead: warmup_backfill)
+    assert o["recall"] >= 0.99, ev.format()
+    assert o["clear"]["recall"] >= 0.99, ev.format()
     assert o["precision"] >= 0.95, ev.format()
     assert o["n_centroid"] > 150 and o["centroid_rms_px"] <= 0.5, ev.format()
     # the angles of the matched detections agree with the truth camera to < 0.2 deg

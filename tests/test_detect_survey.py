@@ -20,7 +20,10 @@ def survey(tmp_path_factory):
 
 
 def _frame(df):
-    return (df.drop(columns=["crop_png"]).sort_values("det_id").reset_index(drop=True))
+    # row order within a frame follows the changed boxes' sizes, which differ by a pixel
+    # between the two sites' masks: compare frame by frame, left to right
+    return (df.drop(columns=["crop_png"]).sort_values(["video", "frame_index", "u_px"])
+            .reset_index(drop=True))
 
 
 @pytest.fixture(scope="module")

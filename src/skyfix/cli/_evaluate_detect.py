@@ -1,7 +1,10 @@
 """``skyfix evaluate detect OUT DIR/truth``: detection recall, precision and centroid error.
 
 Per-frame aircraft detection recall and precision, and centroid error (px), overall and
-binned by slant range and by contrast, from simulator truth labels.
+binned by slant range and by contrast, from simulator truth labels. Recall is printed for
+every visible aircraft label and again for "clear" ones (unoccluded, against open sky,
+inside the detection mask), with the misses counted by condition; unfinished videos are
+flagged first.
 """
 
 from __future__ import annotations
@@ -30,7 +33,8 @@ def run(args) -> int:
     if args.json:
         doc = {"overall": ev.overall,
                "by_range": ev.by_range.to_dict(orient="records"),
-               "by_contrast": ev.by_contrast.to_dict(orient="records")}
+               "by_contrast": ev.by_contrast.to_dict(orient="records"),
+               "clear_by_range": ev.clear_by_range.to_dict(orient="records")}
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, indent=2, default=float)
     return 0

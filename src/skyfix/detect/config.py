@@ -40,6 +40,9 @@ class DetectConfig:
         same cost), or "background" (running-average background, ``background_alpha``).
         Chosen on simulator figures (BENCHMARKS.md, "## detect").
     lag_frames : frames back for mode "lag" (>= 1; 1 equals "diff").
+    warmup_backfill : "lag" and "diff": the first ``lag_frames`` frames of a video (no
+        reference that far back yet) are differenced against the frame ``lag_frames`` ahead
+        instead, when it arrives (their rows come out a second late; constant memory).
     background_alpha : weight of the newest frame in the running average (0-1).
     diff_scale : 1 or 2: difference and threshold on frames box-averaged 2x2 (default 2:
         4x less work and 2x less pixel noise; a moving object of >= 2 px keeps its contrast).
@@ -49,6 +52,9 @@ class DetectConfig:
         the MAD sigma is often < 1 on a clear sky; 10 keeps drifting cloud edges out in "lag"
         mode; 6 finds more of a far aircraft).
     noise_update_frames : re-estimate the noise sigma every this many frames.
+    exposure_tolerance : auto-exposure compensation: when the mean level inside the mask of
+        the current frame and of the reference differ by more than this fraction, the
+        reference is scaled by their ratio before differencing (0: off).
     object_k_sigma : a pixel belongs to the object in the current frame when it differs from
         the local sky (fitted on the box border) by more than this many local noise sigmas
         (and at least ``min_threshold / 2`` grey levels); the barycentre is weighted by that
@@ -61,6 +67,8 @@ class DetectConfig:
         motion, e.g. an aircraft flying toward the camera) is re-measured in the current
         frame around its last box for up to this many frames (0: off).
     hold_max_area_px : only objects up to this area are held.
+    hold_min_hits : only objects the difference found in at least this many frames (counting
+        through holds) are held: a one-off change (cloud texture) is not.
     min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
     elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
     lens_margin_px : ignore a band this wide inside the lens circle's rim.
@@ -75,16 +83,19 @@ class DetectConfig:
 
     mode: str = "lag"
     lag_frames: int = 30
+    warmup_backfill: bool = True
     background_alpha: float = 0.05
     diff_scale: int = 2
     k_sigma: float = 5.0
     min_threshold: float = 10.0
     noise_update_frames: int = 30
+    exposure_tolerance: float = 0.015
     object_k_sigma: float = 3.0
     join_px: int = 6
     min_diff_px: int = 2
-    hold_frames: int = 0
-    hold_max_area_px: float = 5000.0
+    hold_frames: int = 60
+    hold_max_area_px: float = 100.0
+    hold_min_hits: int = 3
     min_area_px: float = 3.0
     max_area_px: float = 40000.0
     elevation_min_deg: float = 0.0
@@ -114,17 +125,21 @@ class DetectConfig:
         if self.mode not in MODES:
             raise ConfigError(file, "mode", f"one of {list(MODES)}", self.mode)
         num("lag_frames", 1, 300, integer=True)
+        if not isinstance(self.warmup_backfill, bool):
+            raise ConfigError(file, "warmup_backfill", "true or false", self.warmup_backfill)
         num("background_alpha", 0.0, 1.0, lo_open=True)
         if self.diff_scale not in (1, 2) or isinstance(self.diff_scale, bool):
             raise ConfigError(file, "diff_scale", "1 or 2", self.diff_scale)
         num("k_sigma", 0.0, 100.0, lo_open=True)
         num("min_threshold", 1.0, 254.0)
         num("noise_update_frames", 1, 10**6, integer=True)
+        num("exposure_tolerance", 0.0, 0.5)
         num("object_k_sigma", 0.0, 100.0, lo_open=True)
         num("join_px", 1, 256, integer=True)
         num("min_diff_px", 1, 10**6, integer=True)
         num("hold_frames", 0, 10**6, integer=True)
         num("hold_max_area_px", 0.0)
+        num("hold_min_hits", 1, 10**6, integer=True)
         num("min_area_px", 0.0)
         num("max_area_px", 1.0)
         if self.max_area_px < self.min_area_px:

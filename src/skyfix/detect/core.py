@@ -3,7 +3,8 @@
 Per frame, on the grey luma plane:
 
 1. difference against a reference: the previous frame ("diff", the paper), the frame N back
-   ("lag") or a running-average background ("background") (:class:`ReferenceModel`);
+   ("lag") or a running-average background ("background") (:class:`ReferenceModel`), scaled
+   first by the exposure ratio when the camera's auto-exposure stepped;
 2. mask (lens circle, elevation, site polygons) and binarize at
    ``max(min_threshold, k_sigma * sigma)``, ``sigma`` the robust MAD noise of the difference;
 3. join the above-threshold pixels into blobs (the paper's dilation + contours), on a grid
@@ -14,6 +15,9 @@ Per frame, on the grey luma plane:
    capped at the interior's contrast for extended objects: their area centroid). This
    removes the ghost of the previous position that biases a difference-image centroid by half
    the motion per frame, and rejects blobs with no object in the current frame (ghosts).
+
+5. hold: a confirmed object that stops changing (a distant aircraft flying head-on) is
+   re-measured around its last box for up to ``hold_frames`` frames.
 
 All image-sized work is OpenCV; Python runs once per blob.
 """
@@ -47,6 +51,10 @@ class ReferenceModel:
     def update(self, gray: np.ndarray) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def newest(self) -> np.ndarray | None:  # pragma: no cover - interface
+        """The last frame given to ``update`` (work scale)."""
+        raise NotImplementedError
+
 
 class PreviousFrame(ReferenceModel):
     """The paper's frame difference: the previous frame."""
@@ -55,6 +63,9 @@ class PreviousFrame(ReferenceModel):
         self._prev: np.ndarray | None = None
 
     def reference(self):
+        return self._prev
+
+    def newest(self):
         return self._prev
 
     def update(self, gray):
@@ -73,6 +84,9 @@ class LagFrame(ReferenceModel):
     def reference(self):
         # while the buffer fills, the oldest frame there is (the video's first frames too)
         return self._buf[0] if self._buf else None
+
+    def newest(self):
+        return self._buf[-1] if self._buf else None
 
     def update(self, gray):
         if len(self._buf) == self._lag:
@@ -143,6 +157,8 @@ class Blob:
     h: int
     area_px: float
     contrast: float
+    sky_sigma: float = 0.0   # noise sigma of the local sky fit (grey levels)
+    peak: float = 0.0        # peak |frame - sky| of the object (grey levels)
 
 
 def _plane(A: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -276,18 +292,55 @@ class FrameDetector:
         self._d = np.empty((h, w), np.uint8)
         self._b = np.empty((h, w), np.uint8)
         self._small = np.empty((h, w), np.uint8) if s > 1 else None
+        self._ref_scaled = np.empty((h, w), np.uint8)
+        self.gain = 1.0
+        gy, gx = np.nonzero(self._mask_w[8::16, 8::16])  # ~700 points on a 960 px frame
+        self._gain_grid = (gy * 16 + 8, gx * 16 + 8)
+        self.exposure_frames = 0
         self.sigma = None
         self.threshold = float(config.min_threshold)
         self._since_noise = 0
         self.skipped_frames = 0
         self.frames_processed = 0
-        self._held: list[tuple[Blob, int]] = []
+        self._held: list[tuple[Blob, int, int]] = []
+        self._held_early: list[tuple[Blob, int, int]] = []
+        self._early: list[tuple[np.ndarray, object]] = []  # warm-up frames (process_delayed)
+        self._n_seen = 0
+        self._small_early = np.empty((h, w), np.uint8) if s > 1 else None
 
     def _update_threshold(self, d: np.ndarray) -> None:
         st = self._step
         sub = np.ascontiguousarray(d[::st, ::st])
         self.sigma = robust_sigma_u8(sub, self._mask_sub)
         self.threshold = max(self.config.min_threshold, self.config.k_sigma * self.sigma)
+
+    def _exposure_match(self, small: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """The reference scaled by the exposure ratio of the current frame to it.
+
+        A camera's auto-exposure steps the whole image's gain by a few percent: against an
+        unscaled reference (``lag``, ``background``) every cloud, the skyline and the ground
+        then show up as "changes". The ratio is the median of the per-pixel ratios on a
+        16-pixel grid inside the mask (robust to a large aircraft or a tree covering part of
+        the image; dark pixels, whose ratios are too coarse, left out); within
+        ``exposure_tolerance`` (the usual case: 1.5 % of a bright sky is less than
+        ``min_threshold``) the reference is used as it is. ``gain`` keeps the last ratio,
+        ``exposure_frames`` counts the frames whose reference was scaled.
+        """
+        tol = self.config.exposure_tolerance
+        if tol <= 0:
+            return ref
+        g = self._gain_grid
+        r = ref[g]
+        ok = r >= 16  # ratios of dark pixels (ground, lens surround) are too coarse
+        if np.count_nonzero(ok) < 20:
+            return ref
+        gain = _median(small[g][ok] / r[ok].astype(np.float64))
+        self.gain = gain
+        if abs(gain - 1.0) <= tol:
+            return ref
+        self.exposure_frames += 1
+        cv2.convertScaleAbs(ref, dst=self._ref_scaled, alpha=gain)
+        return self._ref_scaled
 
     def _work(self, gray: np.ndarray) -> np.ndarray:
         if self.s == 1:
@@ -298,8 +351,11 @@ class FrameDetector:
         return self._small
 
     def process(self, gray: np.ndarray) -> list[Blob]:
-        """Detect the moving objects of one grey frame (uint8 (H, W)); updates the state."""
-        cfg = self.config
+        """Detect the moving objects of one grey frame (uint8 (H, W)); updates the state.
+
+        The first frames are differenced against the oldest frame there is (see
+        :meth:`process_delayed` for the form that waits for a full lag instead).
+        """
         if gray.shape != self.shape:
             raise ValueError(f"frame shape {gray.shape} differs from the mask's {self.shape}")
         small = self._work(gray)
@@ -307,7 +363,92 @@ class FrameDetector:
         if ref is None:
             self.ref.update(small)
             return []
+        out = self._detect(gray, small, ref)
+        self.ref.update(small)
+        return out
+
+    def process_delayed(self, gray: np.ndarray, payload=None) -> list[tuple[object, list[Blob]]]:
+        """:meth:`process` with a full lag from the first frame: ``[(payload, blobs), ...]``
+        of the frames finished now (in frame order), possibly none.
+
+        In ``lag`` mode (and ``diff``) the first ``lag_frames`` frames have no reference that
+        far back: a nearly still object (a distant aircraft flying head-on) cannot be told
+        from the sky against the frames just before. They are kept (grey copies and
+        ``payload``) and differenced against the frame ``lag_frames`` *ahead* when it
+        arrives (the ghost is then at its future position, and rejected as it is in the
+        current frame's measure), each with its own hold state. Memory stays constant (at
+        most ``lag_frames`` frames). :meth:`flush_delayed` finishes the kept frames of a
+        video shorter than ``lag_frames`` frames.
+        """
+        if gray.shape != self.shape:
+            raise ValueError(f"frame shape {gray.shape} differs from the mask's {self.shape}")
+        cfg = self.config
+        L = cfg.lag_frames if cfg.mode == "lag" else 1
+        if not cfg.warmup_backfill or cfg.mode == "background":
+            return [(payload, self.process(gray))]
+        small = self._work(gray)
+        if self._n_seen < L:  # a warm-up frame: kept until the frame L ahead arrives
+            self._n_seen += 1
+            self._early.append((gray.copy(), payload))
+            self.ref.update(small)
+            return []
+        self._n_seen += 1
+        done = []
+        if self._early:
+            g0, p0 = self._early.pop(0)
+            done.append((p0, self._detect_early(g0, small)))
+        ref = self.ref.reference()
+        done.append((payload, self._detect(gray, small, ref)))
+        self.ref.update(small)
+        return done
+
+    @property
+    def backfill_pending(self) -> bool:
+        """Warm-up frames kept by :meth:`process_delayed` and not finished yet."""
+        return bool(self._early)
+
+    def flush_delayed(self) -> list[tuple[object, list[Blob]]]:
+        """Finish the warm-up frames still kept at the end of a video shorter than
+        ``2 * lag_frames``: each against the newest frame (the newest against the first)."""
+        if not self._early:
+            return []
+        frames, self._early = self._early, []
+        newest = self.ref.newest().copy()
+        kept_newest = self._n_seen <= len(frames)  # the video had no frame after them
+        done = []
+        for k, (g, p) in enumerate(frames):
+            if kept_newest and k == len(frames) - 1:
+                if k == 0:  # a one-frame video: nothing to difference against
+                    done.append((p, []))
+                    continue
+                ref_small = self._work_copy(frames[0][0])
+            else:
+                ref_small = newest
+            done.append((p, self._detect_early(g, ref_small)))
+        return done
+
+    def _work_copy(self, gray: np.ndarray) -> np.ndarray:
+        return self._work(gray).copy()
+
+    def _detect_early(self, gray: np.ndarray, ref_small: np.ndarray) -> list[Blob]:
+        """Detect in a kept warm-up frame against ``ref_small`` (a later frame, work scale),
+        with the warm-up frames' own hold state."""
+        if self.s == 1:
+            small = gray
+        else:
+            h, w = self._hw
+            small = cv2.resize(gray[:h, :w], self.work_shape[::-1], dst=self._small_early,
+                               interpolation=cv2.INTER_AREA)
+        held, self._held = self._held, self._held_early
+        try:
+            return self._detect(gray, small, ref_small)
+        finally:
+            self._held_early, self._held = self._held, held
+
+    def _detect(self, gray: np.ndarray, small: np.ndarray, ref: np.ndarray) -> list[Blob]:
+        cfg = self.config
         d = self._d
+        ref = self._exposure_match(small, ref)
         cv2.absdiff(small, ref, dst=d)
         cv2.bitwise_and(d, self._mask_w, dst=d)
         if self.sigma is None or self._since_noise >= cfg.noise_update_frames:
@@ -319,7 +460,6 @@ class FrameDetector:
         # THRESH_BINARY keeps d > thresh: pass ceil(T) - 1 so that d >= ceil(T) survives
         cv2.threshold(d, np.ceil(T) - 1, 255, cv2.THRESH_BINARY, dst=self._b)
         pts = cv2.findNonZero(self._b)
-        self.ref.update(small)
         out: list[Blob] = []
         s = self.s
         if pts is not None:
@@ -345,29 +485,36 @@ class FrameDetector:
         """Keep measuring, for up to ``hold_frames`` frames, objects that stopped changing.
 
         A distant aircraft flying toward the camera moves a few hundredths of a pixel per
-        frame: once the difference image has found it, it is re-measured in the current frame
-        around its last box (the same sky-fit barycentre) until it changes again.
+        frame: once the difference image has found it in at least ``hold_min_hits`` frames
+        (a confirmed object, not a one-off cloud texture), it is re-measured in the current
+        frame around its last box (the same sky-fit barycentre) until it changes again.
         """
         cfg = self.config
+        if cfg.hold_frames <= 0:
+            return found
+        # hits: frames in which the difference found this object (through holds in between)
+        hits = [1 + max((h for o, _, h in self._held if _overlap(o, b)), default=0)
+                for b in found]
         ages = [0] * len(found)
-        if cfg.hold_frames > 0:
-            s = self.s
-            H, W = self.shape
-            for blob, age in self._held:
-                if age >= cfg.hold_frames or blob.area_px > cfg.hold_max_area_px:
-                    continue
-                if any(_overlap(blob, o) for o in found):
-                    continue
-                wx0, wy0 = blob.x // s, blob.y // s
-                wx1 = min(W // s, -(-(blob.x + blob.w) // s))
-                wy1 = min(H // s, -(-(blob.y + blob.h) // s))
-                b = self._measure(gray, d, wx0, wy0, wx1, wy1, T, s)
-                if (b is not None and abs(b.u_px - blob.u_px) <= 0.5 * blob.w + 2
-                        and abs(b.v_px - blob.v_px) <= 0.5 * blob.h + 2
-                        and not any(_overlap(b, o) for o in found)):
-                    found.append(b)
-                    ages.append(age + 1)
-        self._held = list(zip(found, ages))
+        s = self.s
+        H, W = self.shape
+        for blob, age, nhit in self._held:
+            if (age >= cfg.hold_frames or nhit < cfg.hold_min_hits
+                    or blob.area_px > cfg.hold_max_area_px):
+                continue
+            if any(_overlap(blob, o) for o in found):
+                continue
+            wx0, wy0 = blob.x // s, blob.y // s
+            wx1 = min(W // s, -(-(blob.x + blob.w) // s))
+            wy1 = min(H // s, -(-(blob.y + blob.h) // s))
+            b = self._measure(gray, d, wx0, wy0, wx1, wy1, T, s)
+            if (b is not None and abs(b.u_px - blob.u_px) <= 0.5 * blob.w + 2
+                    and abs(b.v_px - blob.v_px) <= 0.5 * blob.h + 2
+                    and not any(_overlap(b, o) for o in found)):
+                found.append(b)
+                ages.append(age + 1)
+                hits.append(nhit)
+        self._held = list(zip(found, ages, hits))
         return found
 
     def _group(self, pts: np.ndarray) -> np.ndarray:
@@ -417,7 +564,7 @@ class FrameDetector:
             res = self._object(gray, X0, Y0, X1, Y1, x0, y0, x1, y1)
             if res is None:
                 return None
-            obj, a, touches = res
+            obj, a, touches, sky_sigma = res
             if not touches or g >= WIDE_GROW_PX:
                 break
             g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
@@ -425,8 +572,8 @@ class FrameDetector:
         if area < max(1, cfg.min_area_px) or area > cfg.max_area_px:
             return None
         ys, xs = np.nonzero(obj)
-        wgt = a[ys, xs]
-        wgt = _coverage_weights(wgt)
+        a_obj = a[ys, xs]
+        wgt = _coverage_weights(a_obj)
         sw = float(wgt.sum())
         u = X0 + float((xs * wgt).sum()) / sw
         v = Y0 + float((ys * wgt).sum()) / sw
@@ -435,7 +582,8 @@ class FrameDetector:
         dd = d[wy0:wy1, wx0:wx1]
         sel = dd >= np.ceil(T)
         contrast = float(dd[sel].mean()) if sel.any() else float(dd.max())
-        return Blob(u, v, X0 + bx0, Y0 + by0, bx1 - bx0 + 1, by1 - by0 + 1, float(area), contrast)
+        return Blob(u, v, X0 + bx0, Y0 + by0, bx1 - bx0 + 1, by1 - by0 + 1, float(area), contrast,
+                    float(sky_sigma), float(a_obj.max()))
 
     def _object(self, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
         cfg = self.config
@@ -492,20 +640,29 @@ class FrameDetector:
         lut[0] = 0
         if not lut.any():
             return None
-        grown = cv2.dilate(np.take(lut, lab), _K3) > 0
+        # every seed piece reaches into the box (the usual case): dilate the seed itself
+        grown = cv2.dilate(seed if lut[1:].all() else np.take(lut, lab), _K3) > 0
         obj = (grown & allowed).view(np.uint8)
-        n, lab, st, _ = cv2.connectedComponentsWithStats(obj, connectivity=8,
-                                                         ltype=cv2.CV_32S)
-        lut = st[:, cv2.CC_STAT_AREA] >= max(2, cfg.min_area_px)
-        lut[0] = False
-        if not lut.any():
-            return None
-        sel = np.take(lut, lab)  # np.take: ~3x faster than lut[lab] on a 2-D label image
+        min_px = max(2, cfg.min_area_px)
+        if n == 2:
+            # one seed piece: grown by one pixel within ``allowed`` (which contains the seed)
+            # it stays one 8-connected piece, so no second labelling is needed
+            if np.count_nonzero(obj) < min_px:
+                return None
+            sel = obj.view(bool)
+        else:
+            n, lab, st, _ = cv2.connectedComponentsWithStats(obj, connectivity=8,
+                                                             ltype=cv2.CV_32S)
+            lut = st[:, cv2.CC_STAT_AREA] >= min_px
+            lut[0] = False
+            if not lut.any():
+                return None
+            sel = np.take(lut, lab)  # np.take: ~3x faster than lut[lab] on a 2-D label image
         # a kept piece touches an ROI side iff one of its pixels lies on that side
         touches = bool((X0 > 0 and sel[:, 0].any()) or (Y0 > 0 and sel[0].any())
                        or (X1 < self.shape[1] and sel[:, -1].any())
                        or (Y1 < self.shape[0] and sel[-1].any()))
-        return sel, a, touches
+        return sel, a, touches, sigma
 
     @staticmethod
     def _inner(hh, ww, X0, Y0, x0, y0, x1, y1):

@@ -15,11 +15,18 @@ first, one-to-one. Then
   is over aircraft spanning >= ``min_size_px``.
 
 Recall and centroid error are binned by slant range and by the truth contrast (the paper's
-"detection limit", its issue 3).
+"detection limit", its issue 3), for all visible aircraft labels (the raw figure) and again
+under the issue's condition ("clear": the aircraft is not occluded at all -
+``visible_fraction`` >= 0.999 -, its box touches no tree or ground object's box in that
+frame - against open sky -, and its centroid lies inside the detection mask that
+``skyfix detect`` used, ``OUT/detect/<site>/mask.png``). Each label also gets a miss reason.
+Videos without a finished, complete ``.done.json`` are listed in ``incomplete`` (and printed
+first): their figures are not final.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +36,7 @@ import pandas as pd
 
 from skyfix.errors import DataError
 
-__all__ = ["DetectionEvaluation", "evaluate_detections", "match_detections",
+__all__ = ["DetectionEvaluation", "evaluate_detections", "match_detections", "label_conditions",
            "DEFAULT_RANGE_BINS_M", "DEFAULT_CONTRAST_BINS"]
 
 DEFAULT_RANGE_BINS_M = (0.0, 250.0, 500.0, 1000.0, 2000.0, 5000.0, math.inf)
@@ -49,10 +56,15 @@ class DetectionEvaluation:
     by_range: pd.DataFrame
     by_contrast: pd.DataFrame
     matches: pd.DataFrame
+    clear_by_range: pd.DataFrame | None = None
+    incomplete: list | None = None
 
     def format(self) -> str:
         o = self.overall
-        lines = [f"aircraft labels {o['n_truth']}, matched {o['n_matched']}, "
+        lines = []
+        for f in self.incomplete or ():
+            lines.append(f"WARNING: incomplete detections, figures not final: {f}")
+        lines += [f"aircraft labels {o['n_truth']}, matched {o['n_matched']}, "
                  f"recall {_pct(o['recall'])}, precision {_pct(o['precision'])} "
                  f"({o['n_false']} false detections of which {o['n_parts']} second parts of an "
                  f"aircraft; {o['n_other']} of other moving objects)",
@@ -68,6 +80,22 @@ class DetectionEvaluation:
                              f"{_f(r['rms_px']):>7} {_f(r['rms_large_px']):>8} "
                              f"{_f(r['median_px']):>7}")
             lines.append("")
+        if self.clear_by_range is not None:
+            c = o.get("clear", {})
+            lines.append(f"clear aircraft (unoccluded, against open sky, inside the mask): "
+                         f"{c.get('n_truth', 0)} of {o['n_truth']} labels, recall "
+                         f"{_pct(c.get('recall'))}")
+            lines.append(f"{'slant range (m)':>18} {'labels':>7} {'recall':>7} {'rms_px':>7} "
+                         f"{'rms>=5px':>8} {'median':>7}")
+            for _, r in self.clear_by_range.iterrows():
+                lines.append(f"{r['bin']:>18} {int(r['n_truth']):>7} {_pct(r['recall']):>7} "
+                             f"{_f(r['rms_px']):>7} {_f(r['rms_large_px']):>8} "
+                             f"{_f(r['median_px']):>7}")
+            lines.append("")
+            reasons = self.matches.loc[self.matches["det_id"] < 0, "condition"].value_counts()
+            if len(reasons):
+                lines.append("misses by condition: " + ", ".join(
+                    f"{k} {v}" for k, v in reasons.items()))
         return "\n".join(lines)
 
 
@@ -131,6 +159,43 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *, match_min_px: 
     return out, dets
 
 
+def label_conditions(labels: pd.DataFrame, aircraft: pd.DataFrame,
+                     mask: np.ndarray | None, aircraft_class: str = "aircraft") -> pd.Series:
+    """Per aircraft label, why it may be hard: "occluded" (visible_fraction < 0.999),
+    "outside-mask" (centroid where the detection mask is 0), "against-trees" (its box, grown
+    2 px, overlaps a tree's or ground object's box in that frame), else "clear"."""
+    cond = pd.Series("clear", index=aircraft.index, dtype=object)
+    if "visible_fraction" in aircraft:
+        cond[aircraft["visible_fraction"].to_numpy(float) < 0.999] = "occluded"
+    keys = ["frame_index"]
+    if "video" in labels and "video" in aircraft and labels["video"].notna().all():
+        keys = ["video", "frame_index"]
+    bx = ["bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]
+    if set(bx) <= set(labels.columns):
+        clutter = labels[labels["class"].isin(["tree", "ground"])
+                         & labels["visible"].astype(bool)]
+        a = aircraft[keys + bx].reset_index().merge(clutter[keys + bx], on=keys,
+                                                    suffixes=("", "_c"))
+        ov = ((a.bbox_x_px - 2 < a.bbox_x_px_c + a.bbox_w_px_c)
+              & (a.bbox_x_px_c < a.bbox_x_px + a.bbox_w_px + 2)
+              & (a.bbox_y_px - 2 < a.bbox_y_px_c + a.bbox_h_px_c)
+              & (a.bbox_y_px_c < a.bbox_y_px + a.bbox_h_px + 2))
+        hit = pd.Index(a.loc[ov, "index"].unique())
+        sel = cond.index.isin(hit) & (cond == "clear").to_numpy()
+        cond[sel] = "against-trees"
+    if mask is not None:
+        tu = "centroid_u_px" if "centroid_u_px" in aircraft else "u_px"
+        tv = "centroid_v_px" if "centroid_v_px" in aircraft else "v_px"
+        u = np.round(aircraft[tu].to_numpy(float))
+        v = np.round(aircraft[tv].to_numpy(float))
+        H, W = mask.shape
+        ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < W) & (v < H)
+        inside = np.zeros(len(u), bool)
+        inside[ok] = mask[v[ok].astype(int), u[ok].astype(int)] > 0
+        cond[~inside & (cond == "clear").to_numpy()] = "outside-mask"
+    return cond
+
+
 def _bin_table(m: pd.DataFrame, col: str, edges, min_size_px: float) -> pd.DataFrame:
     rows = []
     x = m[col].to_numpy(float) if col in m else np.full(len(m), np.nan)
@@ -174,8 +239,24 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
                        if (out_dir / "detect" / p.parent.name).is_dir())
         if not sites:
             raise DataError(out_dir, f"no site has both detections here and labels in {truth_dir}")
-    all_m, all_d = [], []
+    import cv2
+
+    from skyfix.detect.survey_run import MASK_NAME
+
+    all_m, all_d, incomplete = [], [], []
     for site in sites:
+        site_dir = out_dir / "detect" / site
+        for pq_path in sorted(site_dir.glob("*.parquet")):
+            done = pq_path.with_suffix(".done.json")
+            if not done.is_file():
+                incomplete.append(f"{site}/{pq_path.name} (no .done.json: still running or "
+                                  "interrupted)")
+                continue
+            st = json.loads(done.read_text())
+            if not st.get("complete", False):
+                incomplete.append(f"{site}/{pq_path.name} ({st.get('error')})")
+        mask_path = site_dir / MASK_NAME
+        mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) if mask_path.is_file() else None
         lp = truth_dir / site / "labels.parquet"
         if not lp.is_file():
             raise DataError(lp, "missing (truth labels of this site)")
@@ -190,6 +271,9 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
                                 match_size_factor=match_size_factor)
         m["site"] = site
         d["site"] = site
+        air_m = m["class"] == aircraft_class
+        m["condition"] = ""
+        m.loc[air_m, "condition"] = label_conditions(labels, m[air_m], mask, aircraft_class)
         all_m.append(m)
         all_d.append(d)
     m = pd.concat(all_m, ignore_index=True)
@@ -211,5 +295,12 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
                             else float("nan")),
         "centroid_median_px": float(np.median(big["err_px"])) if len(big) else float("nan"),
     }
+    clear = air[air["condition"] == "clear"]
+    overall["clear"] = {"n_truth": len(clear), "n_matched": int((clear["det_id"] >= 0).sum()),
+                        "recall": (float((clear["det_id"] >= 0).mean()) if len(clear)
+                                   else float("nan"))}
+    overall["incomplete"] = incomplete
     return DetectionEvaluation(overall, _bin_table(air, "range_m", range_bins_m, min_size_px),
-                               _bin_table(air, "contrast", contrast_bins, min_size_px), air)
+                               _bin_table(air, "contrast", contrast_bins, min_size_px), air,
+                               _bin_table(clear, "range_m", range_bins_m, min_size_px),
+                               incomplete)

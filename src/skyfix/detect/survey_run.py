@@ -180,6 +180,22 @@ def site_camera(site, site_dir: Path) -> tuple[Camera, LensCircle | None]:
     return site.camera_with_center((circle.cx_px, circle.cy_px)), circle
 
 
+MASK_NAME = "mask.png"
+
+
+def _write_mask(site_dir: Path, camera: Camera, config: DetectConfig, site: str,
+                circle: LensCircle | None) -> None:
+    """``site_dir/mask.png``: the detection mask (255 where detections are allowed: lens
+    circle, elevation, polygons), for the user to check and for ``skyfix evaluate detect``."""
+    import cv2
+
+    from skyfix.detect.video_detect import build_mask
+
+    tmp = site_dir / (MASK_NAME + ".tmp.png")
+    cv2.imwrite(str(tmp), build_mask(camera, config, site, circle))
+    os.replace(tmp, site_dir / MASK_NAME)
+
+
 def detect_survey(survey: Survey | str | Path, out_dir: str | Path, *, sites=None,
                   config: DetectConfig | None = None, workers: int | None = None,
                   dask_address: str | None = None, progress: bool = True,
@@ -226,6 +242,7 @@ def detect_survey(survey: Survey | str | Path, out_dir: str | Path, *, sites=Non
             log.error("site %s: %s", name, exc)
             result.failed.append({"site": name, "video": None, "error": str(exc)})
             continue
+        _write_mask(site_dir, camera, config, name, circle)
         for k, seg in enumerate(site.videos):
             task = _Task(seg, camera, name, config, k, circle, site_dir,
                          _fingerprint(seg, config, camera, circle), write_csv)

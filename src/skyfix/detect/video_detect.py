@@ -59,6 +59,7 @@ class VideoStatus:
     frames_decoded: int = 0
     decode_errors: list = field(default_factory=list)  # [[frame_index, message], ...]
     skipped_frames: int = 0
+    exposure_frames: int = 0  # frames whose reference was scaled for an exposure change
     n_detections: int = 0
     complete: bool = False
     error: str | None = None
@@ -116,7 +117,11 @@ def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> by
     if big > config.crop_max_px:  # a tree or a close aircraft: keep the PNG small and fast
         f = config.crop_max_px / big
         size = (max(1, round(crop.shape[1] * f)), max(1, round(crop.shape[0] * f)))
-        crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
+        # halve with pyrDown (low-passed) while more than 2x too large, then bilinear: the
+        # same anti-aliasing as INTER_AREA at a tenth of its cost for non-integer factors
+        while crop.shape[0] >= 2 * size[1] and crop.shape[1] >= 2 * size[0]:
+            crop = cv2.pyrDown(crop)
+        crop = cv2.resize(crop, size, interpolation=cv2.INTER_LINEAR)
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop),
                            [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression])
     return buf.tobytes() if ok else b""
@@ -135,8 +140,30 @@ class _Rows:
         return len(self.u)
 
 
+def _add_rows(rows: _Rows, index: int, t_unix_s: float, frame, blobs, config) -> None:
+    for b in blobs:
+        rows.frame_index.append(index)
+        rows.t.append(t_unix_s)
+        rows.u.append(b.u_px)
+        rows.v.append(b.v_px)
+        rows.bx.append(b.x)
+        rows.by.append(b.y)
+        rows.bw.append(b.w)
+        rows.bh.append(b.h)
+        rows.area.append(b.area_px)
+        rows.contrast.append(b.contrast)
+        rows.png.append(_crop_png(frame, b.x, b.y, b.w, b.h, config))
+
+
 def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) -> pa.Table:
     n = len(rows)
+    fi = np.asarray(rows.frame_index, np.int64)
+    if n and np.any(fi[1:] < fi[:-1]):  # warm-up frames finished late: back in frame order
+        order = np.argsort(fi, kind="stable")
+        for name in ("frame_index", "t", "u", "v", "bx", "by", "bw", "bh", "area", "contrast",
+                     "png"):
+            col = getattr(rows, name)
+            setattr(rows, name, [col[i] for i in order])
     u = np.asarray(rows.u, float)
     v = np.asarray(rows.v, float)
     if n:
@@ -221,21 +248,12 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
                     break
                 # the luma plane may have a row stride (line_size > width): OpenCV takes it
                 # as it is, no copy
-                for b in det.process(frame.gray):
-                    rows.frame_index.append(index)
-                    rows.t.append(float(t_unix[index]))
-                    rows.u.append(b.u_px)
-                    rows.v.append(b.v_px)
-                    rows.bx.append(b.x)
-                    rows.by.append(b.y)
-                    rows.bw.append(b.w)
-                    rows.bh.append(b.h)
-                    rows.area.append(b.area_px)
-                    rows.contrast.append(b.contrast)
-                    rows.png.append(_crop_png(frame, b.x, b.y, b.w, b.h, config))
+                for (fi, fr), blobs in det.process_delayed(frame.gray, (index, frame)):
+                    _add_rows(rows, fi, float(t_unix[fi]), fr, blobs, config)
                 status.frames_decoded = index + 1 - n_err
                 frames_in_chunk += 1
-                if frames_in_chunk >= config.chunk_frames:
+                # warm-up frames still waiting for their reference: their rows come later
+                if frames_in_chunk >= config.chunk_frames and not det.backfill_pending:
                     if len(rows):
                         if len(rows) + next_id % DET_ID_STRIDE >= DET_ID_STRIDE:
                             raise DataError(segment.video, f"more than {DET_ID_STRIDE - 1} "
@@ -262,6 +280,8 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
                 "wrong frames.csv)", frame=total))
     finally:
         reader.close()
+        for (fi, fr), blobs in det.flush_delayed():
+            _add_rows(rows, fi, float(t_unix[fi]), fr, blobs, config)
         if len(rows):
             yield _table(rows, site, name, camera, next_id)
             status.n_detections += len(rows)
@@ -269,6 +289,7 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
         if progress and frames_in_chunk:
             progress(frames_in_chunk)
         status.skipped_frames = det.skipped_frames
+        status.exposure_frames = det.exposure_frames
         status.noise_sigma = det.sigma
         status.threshold = det.threshold
     status.complete = status.error is None
