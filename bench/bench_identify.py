@@ -4,7 +4,9 @@
     python bench/bench_identify.py --train               # also time training the default recipe
     python bench/bench_identify.py --sim atsugi --work /tmp/bench-id   # simulator survey:
         simulate -> detect -> identify (track method and paper method) -> evaluate vs truth
+    python bench/bench_identify.py --crops tests/data/identify_crops   # Table 3 by size
     python bench/bench_identify.py --skip-basic --eval OUT:SIMDIR [OUT:SIMDIR ...]
+        [--compare-model OLD.onnx]
         re-run identify on existing detections (OUT/detect) with the current decision and
         with the previous one (before 2026-12-12), scored against SIMDIR/truth
 
@@ -62,9 +64,30 @@ def bench_speed(model=None, n=4096) -> dict:
             "threads": 1, "batch": 512, "n": n}
 
 
+def _best_recall(p: np.ndarray, y: np.ndarray, precision: float = 0.995) -> float:
+    """Highest recall over thresholds (cut between distinct scores) at >= precision."""
+    if not (y == 1).any():
+        return float("nan")
+    order = np.argsort(-p, kind="stable")
+    ps, ys = p[order], y[order]
+    tp = np.cumsum(ys == 1)
+    fp = np.cumsum(ys == 0)
+    ok = (tp / (tp + fp) >= precision) & np.r_[ps[1:] != ps[:-1], True]
+    return float(tp[ok].max() / (y == 1).sum()) if ok.any() else 0.0
+
+
+# object size bins (simulator truth size_px in labels.csv): a 2-4 px bird and a distant
+# aircraft are the same dot; from ~12 px the silhouette shows
+SIZE_BINS = (("< 6 px", 0.0, 6.0), ("6-12 px", 6.0, 12.0), (">= 12 px", 12.0, np.inf))
+
+
 def bench_table3(model=None, n_per_class=1600, seed=1001, crops_dir=None) -> dict:
-    from skyfix.identify.evaluate import evaluate_crops, format_table3
-    from skyfix.identify.train import synthetic_crops
+    """Table 3 overall and by object size (labels.csv size_px) on a held-out crop set."""
+    import pandas as pd
+
+    from skyfix.identify.classify import Classifier
+    from skyfix.identify.evaluate import confusion_table, format_table3
+    from skyfix.identify.train import load_crop_dir, synthetic_crops
 
     with tempfile.TemporaryDirectory() as tmp:
         if crops_dir:
@@ -72,22 +95,33 @@ def bench_table3(model=None, n_per_class=1600, seed=1001, crops_dir=None) -> dic
         else:
             d = tmp
             source = synthetic_crops(d, n_per_class, seed)
-        t = evaluate_crops(d, model)
-        # also the best recall at precision >= 99.5 % (threshold sweep)
-        from skyfix.identify.classify import Classifier
-        from skyfix.identify.train import load_crop_dir
-
         clf = Classifier(model)
-        x, y, _ = load_crop_dir(d, clf.input_size)
+        x, y, files = load_crop_dir(d, clf.input_size)
         p = clf.predict_proba_array(x)
-    order = np.argsort(-p)
-    tp = np.cumsum(y[order] == 1)
-    fp = np.cumsum(y[order] == 0)
-    prec = tp / (tp + fp)
-    ok = prec >= 0.995
-    t["best_recall_at_precision_995"] = float(tp[ok].max() / (y == 1).sum()) if ok.any() else 0.0
-    t["source"] = source
+        lab_path = Path(d) / "labels.csv"
+        size = None
+        if lab_path.is_file():
+            lab = pd.read_csv(lab_path).set_index("file")
+            rel = [f"{Path(f).parent.name}/{Path(f).name}" for f in files]
+            size = lab.loc[rel, "size_px"].to_numpy(float)
+            kind = lab.loc[rel, "fine_class"].to_numpy(str)
+    t = confusion_table(y == 1, p >= clf.threshold)
+    t.update(threshold=clf.threshold, model=str(clf.path), source=source,
+             best_recall_at_precision_995=_best_recall(p, y))
     print(format_table3(t))
+    if size is not None:
+        t["by_size"] = {}
+        for name, lo, hi in SIZE_BINS:
+            m = (size >= lo) & (size < hi)
+            c = confusion_table(y[m] == 1, p[m] >= clf.threshold)
+            c["best_recall_at_precision_995"] = _best_recall(p[m], y[m])
+            t["by_size"][name] = c
+            print(f"\n{name}: {c['n_aircraft']} aircraft, {c['n_other']} other; best recall at "
+                  f"precision >= 99.5 %: {100 * c['best_recall_at_precision_995']:.1f} %")
+            print(format_table3(c))
+        t["false_aircraft_by_kind"] = {
+            str(k): f"{int(np.sum((p >= clf.threshold) & (kind == k)))}/{int(np.sum(kind == k))}"
+            for k in sorted(set(kind[y == 0]))}
     return t
 
 
@@ -121,17 +155,20 @@ def bench_tracker(seeds=range(6)) -> dict:
     return tot
 
 
-def bench_train(n_per_class=3000, epochs=24, threads=1) -> dict:
-    from skyfix.identify.train import synthetic_crops, train
+def bench_train(n_per_class=3000, n_val_per_class=1500, epochs=24, threads=1,
+                workers=2) -> dict:
+    """Time the default recipe (``skyfix train --synthetic``): rendering vs training."""
+    from skyfix.identify.train import synthetic_crop_sets, train
 
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        source = synthetic_crops(Path(d) / "crops", n_per_class, 0)
+        sets = synthetic_crop_sets(d, n_per_class, n_val_per_class, 0, workers=workers)
         t1 = time.perf_counter()
-        rep = train(Path(d) / "crops", Path(d) / "m.onnx", epochs=epochs, seed=0, threads=threads,
-                    progress=False)
+        rep = train(sets["train_dir"], Path(d) / "m.onnx", epochs=epochs, seed=0,
+                    threads=threads, progress=False, val_dir=sets["val_dir"])
         t2 = time.perf_counter()
-    rep.update(crop_generation_s=t1 - t0, total_s=t2 - t0, source=source)
+    rep.update(crop_generation_s=t1 - t0, render_s_per_set=sets["render_s_per_set"],
+               total_s=t2 - t0, source=sets["source"], load_after=os.getloadavg())
     return rep
 
 
@@ -171,13 +208,22 @@ PREVIOUS_DECISION = {"decision": {"w_slow": 0.0, "w_curv": 0.0, "w_jitter": 0.0,
                                   "net_min_duration_s": 2.0, "confidence_slope": 1.0}}
 
 
-def bench_eval(out: Path, sim: Path, paper_band_deg: float | None = None) -> dict:
-    """identify (current and previous decision, optionally the paper's method) on OUT/detect."""
+def bench_eval(out: Path, sim: Path, paper_band_deg: float | None = None,
+               compare_model: str | None = None) -> dict:
+    """identify (current and previous decision, optionally the paper's method) on OUT/detect.
+
+    ``compare_model``: also an older model with its own threshold as the CNN zero point (how
+    the decision ran before 2026-12-12 11:30 UTC), e.g. the previous default.onnx.
+    """
     from skyfix.identify import IdentifyConfig, identify_run
     from skyfix.identify.evaluate import evaluate_identify
 
     configs = [("current", IdentifyConfig()),
                ("previous", IdentifyConfig.from_dict(PREVIOUS_DECISION))]
+    if compare_model:
+        configs.append((f"model {Path(compare_model).name}", IdentifyConfig.from_dict(
+            {"model": str(compare_model),
+             "decision": {"cnn_reference_prob": 0.0, "cnn_dot_reference_prob": 0.0}})))
     if paper_band_deg is not None:
         configs.append(("paper", IdentifyConfig.from_dict(
             {"method": "paper", "band": {"elevation_deg": paper_band_deg}})))
@@ -203,6 +249,8 @@ def main() -> None:
                     help="existing detections OUT/detect and simulator folder SIMDIR")
     ap.add_argument("--paper-band", type=float, default=None,
                     help="--eval: also the paper's method, band at this elevation (deg)")
+    ap.add_argument("--compare-model", default=None, metavar="OLD.onnx",
+                    help="--eval: also this model with its own threshold as zero point")
     ap.add_argument("--crops", default=None, help="held-out crop set for Table 3 (else "
                     "1600 per class from the simulator, seed 1001)")
     a = ap.parse_args()
@@ -214,13 +262,15 @@ def main() -> None:
                                                       "precision_aircraft", "accuracy",
                                                       "threshold",
                                                       "best_recall_at_precision_995",
-                                                      "source")}))
+                                                      "source", "by_size",
+                                                      "false_aircraft_by_kind") if k in t},
+                                       default=float))
         print("tracker", json.dumps(bench_tracker()))
     if a.train:
         print("train", json.dumps(bench_train(), default=str))
     for pair in a.eval:
         out, sim = pair.split(":", 1)
-        r = bench_eval(Path(out), Path(sim), a.paper_band)
+        r = bench_eval(Path(out), Path(sim), a.paper_band, a.compare_model)
         for name, v in r.items():
             d = v["detections"]
             print(f"eval {Path(sim).name} {name}: detection precision {d['precision_aircraft']:.4f} "

@@ -55,15 +55,52 @@ def test_preprocess_pads_to_square_and_scales():
 
 
 def test_default_model_on_held_out_simulator_crops():
-    # 150 + 150 simulator crops (skyfix.simulate.export_crops, seed 4242, never used in
-    # training); measured 93.0 % accuracy, 88.7 % recall, 97.1 % precision (BENCHMARKS.md)
+    # 800 + 800 crops of today's simulator (skyfix.simulate.export_crops(n_per_class=800,
+    # seed=2026): other scenes than the training seed 0 and validation seed 1), padded to a
+    # square and resized to the model's 32 x 32 as the classifier does (same network input,
+    # 1.8 MB). Measured with the shipped model (BENCHMARKS.md, 2026-12-12 "Retrained"):
+    # recall 59.1 %, precision 99.8 % (1 false positive), accuracy 79.5 %; the model before
+    # (trained on the older simulator) scores precision 82.2 % here and fails these floors.
+    import pandas as pd
+
     from skyfix.identify.evaluate import evaluate_crops
 
     c = evaluate_crops(DATA / "identify_crops")
-    assert c["n_aircraft"] == 150 and c["n_other"] == 150
-    assert c["accuracy"] >= 0.88
-    assert c["recall_aircraft"] >= 0.83
-    assert c["precision_aircraft"] >= 0.93
+    assert c["n_aircraft"] == 800 and c["n_other"] == 800
+    assert c["precision_aircraft"] >= 0.985
+    assert c["recall_aircraft"] >= 0.53
+    assert c["accuracy"] >= 0.75
+    # by object size: from 12 px the silhouette shows (measured 68.4 % / 99.6 %); below 6 px
+    # a bird and an aircraft are the same dot (measured 35.6 % recall, no false positive)
+    lab = pd.read_csv(DATA / "identify_crops" / "labels.csv")
+    clf = Classifier()
+    x, _ = preprocess_crops([cv2.imread(str(DATA / "identify_crops" / f)) for f in lab.file])
+    pred = clf.predict_proba_array(x) >= clf.threshold
+    air = (lab["class"] == "aircraft").to_numpy()
+    big, dot = (lab.size_px >= 12).to_numpy(), (lab.size_px < 6).to_numpy()
+    assert np.mean(pred[air & big]) >= 0.62
+    assert np.sum(pred[~air & big]) <= 4
+    assert np.sum(pred[~air & dot]) <= 3          # dots: the model abstains, the track decides
+
+
+def test_shipped_model_is_what_the_synthetic_recipe_writes():
+    # `skyfix train --synthetic` must reproduce the shipped model: its metadata names the
+    # recipe the CLI runs (crop counts, seeds, epochs, validation set)
+    import json
+
+    from skyfix.cli.train import (SYNTHETIC_EPOCHS, SYNTHETIC_N_PER_CLASS,
+                                  SYNTHETIC_N_VAL_PER_CLASS)
+
+    clf = Classifier()
+    src = clf.metadata["skyfix:trained_on"]
+    assert src == (f"skyfix.simulate.export_crops(n_per_class={SYNTHETIC_N_PER_CLASS}, seed=0); "
+                   f"validation skyfix.simulate.export_crops("
+                   f"n_per_class={SYNTHETIC_N_VAL_PER_CLASS}, seed=1)")
+    rep = json.loads(clf.metadata["skyfix:train_report"])
+    assert rep["epochs"] == SYNTHETIC_EPOCHS and rep["seed"] == 0
+    assert rep["n_train"] == 2 * SYNTHETIC_N_PER_CLASS
+    assert rep["n_val"] == 2 * SYNTHETIC_N_VAL_PER_CLASS   # thousands: a 99.5 % cut means
+    assert rep["val_precision"] >= 0.995 and 0.5 <= clf.threshold < 1  # something
 
 
 def test_confusion_table_reproduces_the_papers_table_3():

@@ -2,6 +2,7 @@
 fitted decision on simulator tracks, calibration of its confidence."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -103,6 +104,8 @@ _THRESHOLD = 0.753858  # the shipped model's threshold when these votes were tak
 
 
 def _sim_decide(config):
+    # votes of the model of that time, so its threshold is their zero point
+    config = replace(config, decision=replace(config.decision, cnn_reference_prob=_THRESHOLD))
     t = pd.DataFrame(_SIM_TRACKS, columns=_COLS)
     t.insert(0, "track_id", np.arange(len(t)))
     votes = {int(k): np.full(int(n), p) for k, n, p in zip(t.track_id, t.n_votes, t.p_vote)}
@@ -174,9 +177,32 @@ def test_cnn_reference_prob_decouples_the_decision_from_the_model_threshold():
     cfg = IdentifyConfig.from_dict({"decision": {"cnn_reference_prob": 0.75}})
     a = decide_tracks(feats, votes, 0.75, cfg)
     b = decide_tracks(feats, votes, 0.996, cfg)         # a retrained model's strict threshold
-    c = decide_tracks(feats, votes, 0.996, IdentifyConfig())
+    own = IdentifyConfig.from_dict({"decision": {"cnn_reference_prob": 0.0}})
+    c = decide_tracks(feats, votes, 0.996, own)
     assert np.allclose(a.score, b.score)
-    assert (c.score < a.score - 2).all()                 # by default the threshold is the zero
+    assert (c.score < a.score - 2).all()                 # 0: the model's threshold is the zero
+    d = decide_tracks(feats, votes, 0.996, IdentifyConfig())   # default: fixed zero points
+    assert IdentifyConfig().decision.cnn_reference_prob == 0.4
+    assert (d.score > a.score).all()
+
+
+def test_dot_zero_point_applies_to_small_blobs_only():
+    # the zero point runs from cnn_dot_reference_prob (blobs up to cnn_full_size_px) to
+    # cnn_reference_prob (from small_blob_px), logit-linear in between
+    cfg = IdentifyConfig.from_dict({"decision": {"cnn_reference_prob": 0.5,
+                                                 "cnn_dot_reference_prob": 0.25,
+                                                 "w_dot": 0.0}})
+    rows = [_row(track_id=i, size_median_px=px) for i, px in enumerate((8.0, 10.0, 12.0, 40.0))]
+    votes = {i: np.full(20, 0.5) for i in range(4)}
+    d = decide_tracks(pd.DataFrame(rows), votes, 0.95, cfg)
+    lg = lambda q: math.log(q / (1 - q))  # noqa: E731
+    assert d.cnn_score.iloc[0] == pytest.approx(-lg(0.25), rel=1e-6)   # 8 px: the dot zero
+    assert d.cnn_score.iloc[1] == pytest.approx(-0.5 * lg(0.25), rel=1e-6)
+    assert d.cnn_score.iloc[2] == pytest.approx(0.0, abs=1e-9)        # 12 px: p = 0.5 is zero
+    assert d.cnn_score.iloc[3] == pytest.approx(0.0, abs=1e-9)
+    from skyfix.errors import ConfigError
+    with pytest.raises(ConfigError, match="cnn_dot_reference_prob"):
+        IdentifyConfig.from_dict({"decision": {"cnn_dot_reference_prob": -0.1}})
     from skyfix.errors import ConfigError
     with pytest.raises(ConfigError, match="cnn_reference_prob"):
         IdentifyConfig.from_dict({"decision": {"cnn_reference_prob": 1.0}})

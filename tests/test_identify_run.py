@@ -130,6 +130,36 @@ def test_train_cli_rejects_bad_arguments(tmp_path):
     assert main(["train", str(tmp_path / "none"), "-o", str(tmp_path / "m.onnx")]) == 2
 
 
+@pytest.mark.parametrize("opt, value", [("--epochs", "-1"), ("--epochs", "0"),
+                                        ("--epochs", "2.5"), ("--threads", "0"),
+                                        ("--n-per-class", "-5"), ("--n-val-per-class", "0"),
+                                        ("--workers", "0"), ("--seed", "-3")])
+def test_train_cli_rejects_nonsense_numbers_naming_the_option(tmp_path, capsys, opt, value):
+    # `--epochs -1` used to train 0 steps and report an untrained model as written
+    make_crop_set(tmp_path / "cr", 6, seed=3)
+    out = tmp_path / "m.onnx"
+    with pytest.raises(SystemExit) as exc:
+        main(["train", str(tmp_path / "cr"), "-o", str(out), f"{opt}={value}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert opt in err and value in err
+    assert not out.exists()
+
+
+def test_train_function_rejects_nonsense_options(tmp_path):
+    pytest.importorskip("torch")
+    from skyfix.identify.train import train
+
+    make_crop_set(tmp_path / "cr", 6, seed=3)
+    for kw, key in (({"epochs": 0}, "epochs"), ({"epochs": -1}, "epochs"),
+                    ({"batch_size": 0}, "batch_size"), ({"lr": -1.0}, "lr"),
+                    ({"lr": float("nan")}, "lr"), ({"val_fraction": 1.0}, "val_fraction"),
+                    ({"max_steps": 0}, "max_steps"), ({"threads": 0}, "threads")):
+        with pytest.raises(ConfigError, match=key):
+            train(tmp_path / "cr", tmp_path / "m.onnx", progress=False, **kw)
+    assert not (tmp_path / "m.onnx").exists()
+
+
 def test_track_decision_combines_votes_and_features():
     from skyfix.identify.run import decide_tracks
 
@@ -147,3 +177,23 @@ def test_track_decision_combines_votes_and_features():
     assert out["class"].tolist() == ["aircraft", "other", "other", "other", "other"]
     assert out["confidence"].between(0.5, 1).all()
     assert out["n_votes"].tolist() == [20, 20, 3, 20, 20]
+
+
+def test_train_cli_with_a_separate_validation_set(tmp_path, capsys):
+    pytest.importorskip("torch")
+    import json as _json
+
+    from skyfix.identify.classify import Classifier
+
+    make_crop_set(tmp_path / "cr", 16, seed=3)
+    make_crop_set(tmp_path / "val", 12, seed=4)
+    out = tmp_path / "m.onnx"
+    assert main(["train", str(tmp_path / "cr"), "-o", str(out), "--epochs", "1",
+                 "--threads", "1", "--val-dir", str(tmp_path / "val")]) == 0
+    assert "32 training and 24 validation crops" in capsys.readouterr().out
+    rep = _json.loads(Classifier(out).metadata["skyfix:train_report"])
+    assert rep["n_train"] == 32 and rep["n_val"] == 24 and rep["val_source"] == "val"
+    assert main(["train", str(tmp_path / "cr"), "-o", str(tmp_path / "x.onnx"), "--epochs", "1",
+                 "--val-dir", str(tmp_path / "nope")]) == 2
+    assert main(["train", "--synthetic", "-o", str(tmp_path / "y.onnx"),
+                 "--val-dir", str(tmp_path / "val")]) == 2

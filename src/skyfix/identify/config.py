@@ -57,9 +57,12 @@ def _positive(v, file, key, *, allow_zero=False, integer=False):
 class DecisionConfig:
     """Track-level decision: class from CNN votes plus track features.
 
-    ``z = prior_logit + w_cnn * mean(logit p - logit threshold) * min(1, n_votes / full_votes)
-    (threshold: the model's ``skyfix:threshold``, or ``cnn_reference_prob`` when > 0, so that a
-    retrained model with a different crop threshold keeps the decision's zero point)
+    ``z = prior_logit + w_cnn * mean(logit p - logit p_zero) * min(1, n_votes / full_votes)
+    (p_zero: ``cnn_reference_prob`` (0.4) for blobs from ``small_blob_px`` up,
+    ``cnn_dot_reference_prob`` (0.25) up to ``cnn_full_size_px``, logit-linear in between;
+    0 = the model's own ``skyfix:threshold``. Tuned with the shipped model on the training
+    surveys: a crop threshold chosen for 99.5 % crop precision is set by sub-pixel birds and
+    is far too strict as a track's zero point)
     * clip((size_median_px - cnn_dot_px) / (cnn_full_size_px - cnn_dot_px), 0, 1)`` (a blob a
     few pixels wide is a dot: a bird and an aircraft look the same, so its votes count less)
     - short_penalty [duration < min_duration_s or fewer than min_detections]
@@ -101,7 +104,8 @@ class DecisionConfig:
 
     prior_logit: float = 0.0
     w_cnn: float = 1.0
-    cnn_reference_prob: float = 0.0
+    cnn_reference_prob: float = 0.4
+    cnn_dot_reference_prob: float = 0.25
     vote_clip: float = 0.02
     full_votes: int = 5
     min_duration_s: float = 1.0
@@ -152,7 +156,7 @@ class DecisionConfig:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise ConfigError(file, f"{where}.{k}", "a number", v)
                 kw[k] = float(v)
-            elif k == "cnn_reference_prob":
+            elif k in ("cnn_reference_prob", "cnn_dot_reference_prob"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
                     raise ConfigError(file, f"{where}.{k}",
                                       "a probability in [0, 1) (0: the model's threshold)", v)

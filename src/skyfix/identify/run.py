@@ -51,15 +51,26 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     f = feats.copy()
     n_votes, mean_p, cnn_score, score = [], [], [], []
     ref = c.cnn_reference_prob if c.cnn_reference_prob > 0 else threshold
-    lt = float(_logit(np.clip(ref, 1e-6, 1 - 1e-6)))
+    lt_large = float(_logit(np.clip(ref, 1e-6, 1 - 1e-6)))
+    ref_dot = c.cnn_dot_reference_prob if c.cnn_dot_reference_prob > 0 else ref
+    lt_dot = float(_logit(np.clip(ref_dot, 1e-6, 1 - 1e-6)))
     for _, row in f.iterrows():
         p = votes.get(int(row.track_id), np.zeros(0))
         p = p[np.isfinite(p)]
         n = len(p)
         if n:
+            px = row.get("size_median_px", np.nan)
+            # zero point: cnn_dot_reference_prob up to cnn_full_size_px, cnn_reference_prob
+            # from small_blob_px, logit-linear in between
+            lt = lt_large
+            if np.isfinite(px) and c.small_blob_px > c.cnn_full_size_px:
+                w = min(1.0, max(0.0, (px - c.cnn_full_size_px)
+                                 / (c.small_blob_px - c.cnn_full_size_px)))
+                lt = lt_dot + w * (lt_large - lt_dot)
+            elif np.isfinite(px) and px < c.small_blob_px:
+                lt = lt_dot
             lp = _logit(np.clip(p, c.vote_clip, 1 - c.vote_clip)) - lt
             s_cnn = float(np.mean(lp)) * min(1.0, n / max(c.full_votes, 1))
-            px = row.get("size_median_px", np.nan)
             if np.isfinite(px) and c.cnn_full_size_px > c.cnn_dot_px:
                 s_cnn *= min(1.0, max(0.0, (px - c.cnn_dot_px)
                                       / (c.cnn_full_size_px - c.cnn_dot_px)))

@@ -3,8 +3,10 @@
 ``train(crops_dir, out_onnx, epochs=..., seed=...)`` reads CROPS_DIR/aircraft/*.png and
 CROPS_DIR/other/*.png (the paper's layout), trains the compact CNN from scratch with
 augmentation (any rotation, flips, scale, colour gain, noise), picks the aircraft threshold on a
-held-out validation split (highest recall at precision >= ``target_precision``), and exports a
-single self-contained ONNX file whose metadata carries classes, input size and threshold.
+held-out validation split or a separate validation folder (``val_dir``; highest recall at
+precision >= ``target_precision``), and exports a single self-contained ONNX file whose
+metadata carries classes, input size and threshold. :func:`synthetic_crop_sets` renders the
+default model's training and validation crops from the simulator, in parallel processes.
 
 Only this module imports torch, and only inside its functions.
 """
@@ -24,7 +26,8 @@ from skyfix.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["train", "synthetic_crops", "load_crop_dir", "build_model", "export_onnx", "IMAGE_SUFFIXES"]
+__all__ = ["train", "synthetic_crops", "synthetic_crop_sets", "load_crop_dir", "build_model",
+           "export_onnx", "IMAGE_SUFFIXES"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 CLASSES = ("other", "aircraft")
@@ -175,11 +178,35 @@ def export_onnx(model, out_onnx: str | Path, size: int, metadata: dict) -> Path:
     return out
 
 
+def _check_options(epochs, batch_size, size, width, lr, val_fraction, target_precision,
+                   threads, max_steps) -> None:
+    """ConfigError naming the option for nonsense numeric training options."""
+    def is_int(v):
+        return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+    for key, v in (("epochs", epochs), ("batch_size", batch_size), ("width", width)):
+        if not is_int(v) or v < 1:
+            raise ConfigError(None, key, "a positive integer", v)
+    if not is_int(size) or size < 8:
+        raise ConfigError(None, "size", "an integer >= 8 (input side in pixels)", size)
+    if threads is not None and (not is_int(threads) or threads < 1):
+        raise ConfigError(None, "threads", "a positive integer", threads)
+    if max_steps is not None and (not is_int(max_steps) or max_steps < 1):
+        raise ConfigError(None, "max_steps", "a positive integer", max_steps)
+    if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
+        raise ConfigError(None, "lr", "a positive learning rate", lr)
+    if not (isinstance(val_fraction, (int, float)) and 0 <= val_fraction < 1):
+        raise ConfigError(None, "val_fraction", "a fraction in [0, 1)", val_fraction)
+    if not (isinstance(target_precision, (int, float)) and 0 < target_precision <= 1):
+        raise ConfigError(None, "target_precision", "a precision in (0, 1]", target_precision)
+
+
 def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed: int = 0,
           batch_size: int = 128, size: int = 32, width: int = 16, lr: float = 3e-3,
           val_fraction: float = 0.1, target_precision: float = 0.995,
           threads: int | None = None, max_steps: int | None = None,
-          progress: bool = True, trained_on: str = "") -> dict:
+          progress: bool = True, trained_on: str = "",
+          val_dir: str | Path | None = None) -> dict:
     """Train the crop classifier from CROPS_DIR and write a single-file ONNX model.
 
     Parameters
@@ -190,6 +217,8 @@ def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed
     seed : seeds the split, initialization, batches and augmentation
     max_steps : stop after this many optimizer steps (quick tests)
     threads : torch CPU threads (default: all cores, at most 8)
+    val_dir : a separate validation CROPS_DIR for the threshold (then every crop of
+        crops_dir trains and ``val_fraction`` is not used); it is read after training
 
     Returns
     -------
@@ -199,13 +228,18 @@ def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed
     import torch
     import torch.nn.functional as F
 
+    _check_options(epochs, batch_size, size, width, lr, val_fraction, target_precision,
+                   threads, max_steps)
     t0 = time.perf_counter()
     torch.manual_seed(seed)
     torch.set_num_threads(threads or min(8, os.cpu_count() or 1))
     x, y, _ = load_crop_dir(crops_dir, size)
     rng = np.random.default_rng(seed)
     idx = rng.permutation(len(y))
-    n_val = int(round(len(y) * val_fraction)) if len(y) >= 20 else 0
+    if val_dir is None:
+        n_val = int(round(len(y) * val_fraction)) if len(y) >= 20 else 0
+    else:
+        n_val = 0
     val, tr = idx[:n_val], idx[n_val:]
     xt, yt = torch.from_numpy(x[tr]), torch.from_numpy(y[tr])
     model = build_model(width)
@@ -241,13 +275,20 @@ def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed
         if step >= total:
             break
     model.eval()
+    t_train = time.perf_counter() - t0
+    if val_dir is not None:
+        xv, yv, _ = load_crop_dir(val_dir, size)
+    else:
+        xv, yv = x[val], y[val]
+    n_val = len(yv)
     report = {"n_train": int(len(tr)), "n_val": int(n_val), "epochs": epochs, "steps": step,
-              "seed": seed, "size": size, "width": width}
+              "seed": seed, "size": size, "width": width, "batch_size": batch_size, "lr": lr,
+              "val_source": str(Path(val_dir).name) if val_dir is not None else "split"}
     threshold = 0.5
     if n_val:
         with torch.no_grad():
-            pv = model(torch.from_numpy(x[val]))[:, 1].numpy()
-        yv = y[val]
+            pv = np.concatenate([model(torch.from_numpy(xv[i:i + 1024]))[:, 1].numpy()
+                                 for i in range(0, n_val, 1024)])
         threshold = _pick_threshold(pv, yv, target_precision)
         pred = pv >= threshold
         tp = int(np.sum(pred & (yv == 1)))
@@ -256,7 +297,8 @@ def train(crops_dir: str | Path, out_onnx: str | Path, *, epochs: int = 30, seed
         report.update(val_accuracy=float(np.mean(pred == (yv == 1))),
                       val_recall=tp / max(tp + fn, 1), val_precision=tp / max(tp + fp, 1))
     report["threshold"] = threshold
-    report["train_time_s"] = round(time.perf_counter() - t0, 1)
+    report["train_time_s"] = round(t_train, 1)
+    report["total_time_s"] = round(time.perf_counter() - t0, 1)
     report["threads"] = torch.get_num_threads()
     meta = {"skyfix:classes": ",".join(CLASSES), "skyfix:input_size": size,
             "skyfix:threshold": f"{threshold:.6g}", "skyfix:input": "BGR float [0,1] NCHW",
@@ -285,3 +327,49 @@ def synthetic_crops(out_dir: str | Path, n_per_class: int, seed: int = 0) -> str
 
     make_crop_set(out_dir, n_per_class, seed)
     return f"skyfix.identify.synthetic.make_crop_set(n_per_class={n_per_class}, seed={seed})"
+
+
+def _render_job(job):
+    out_dir, n, seed = job
+    t0 = time.perf_counter()
+    source = synthetic_crops(out_dir, n, seed)
+    return source, time.perf_counter() - t0
+
+
+def synthetic_crop_sets(out_dir: str | Path, n_per_class: int = 3000,
+                        n_val_per_class: int = 1500, seed: int = 0,
+                        workers: int = 2) -> dict:
+    """Render the default model's training and validation crops, in parallel processes.
+
+    Training crops: ``export_crops(n_per_class, seed)`` into ``out_dir/train``; validation
+    crops (for the threshold only): ``export_crops(n_val_per_class, seed + 1)`` into
+    ``out_dir/val`` (other scenes: the simulator seeds each scene with ``seed * 100003 +
+    scene``). Same arguments, same crops.
+
+    Returns dict: train_dir, val_dir, source (for ``skyfix:trained_on``), render_s (wall),
+    render_s_per_set.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    for key, v in (("n_per_class", n_per_class), ("n_val_per_class", n_val_per_class),
+                   ("workers", workers)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ConfigError(None, key, "a positive integer", v)
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(None, "seed", "a non-negative integer", seed)
+    out = Path(out_dir)
+    jobs = [(str(out / "train"), int(n_per_class), int(seed)),
+            (str(out / "val"), int(n_val_per_class), int(seed) + 1)]
+    t0 = time.perf_counter()
+    if workers > 1:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
+                                 mp_context=mp.get_context("spawn")) as ex:
+            results = list(ex.map(_render_job, jobs))
+    else:
+        results = [_render_job(j) for j in jobs]
+    return {"train_dir": out / "train", "val_dir": out / "val",
+            "source": f"{results[0][0]}; validation {results[1][0]}",
+            "render_s": time.perf_counter() - t0,
+            "render_s_per_set": [round(r[1], 1) for r in results]}
