@@ -65,6 +65,9 @@ def test_config_defaults_validate_and_toml_round_trip(tmp_path):
     ("k_sigma = -1\n", "k_sigma"),
     ("lag_frames = 0\n", "lag_frames"),
     ("min_threshold = 'x'\n", "min_threshold"),
+    ("clutter_fraction = 0\n", "clutter_fraction"),
+    ("static_frames = 2.5\n", "static_frames"),
+    ("static_px = -0.1\n", "static_px"),
     ("thresold = 3\n", "thresold"),  # typo: unknown key
     ("[masks]\nA = [[[0, 0], [1, 1]]]\n", "masks.A[0]"),
     ("min_area_px = 10\nmax_area_px = 5\n", "max_area_px"),
@@ -246,11 +249,123 @@ def test_fast_median_and_quantile_equal_numpy_to_the_bit():
 def test_band_cache_matches_the_border_band():
     from skyfix.detect.core import _band
 
-    for hh, ww in [(12, 12), (13, 40), (60, 7)]:
-        ys, xs, A = _band(hh, ww)
+    for hh, ww in [(12, 12), (13, 40), (60, 7), (5, 5), (4, 9), (3, 30)]:
+        ys, xs, A, AtA = _band(hh, ww)
         band = np.zeros((hh, ww), bool)
         band[:2] = band[-2:] = True
         band[:, :2] = band[:, -2:] = True
         ey, ex = np.nonzero(band)
         assert np.array_equal(ys, ey) and np.array_equal(xs, ex)
         assert np.array_equal(A, np.stack([np.ones(len(ex)), ex, ey], 1))
+        assert np.array_equal(AtA, A.T @ A)
+
+
+def test_plane_closed_form_matches_lstsq():
+    """The cached-inverse and the closed-form 3x3 solves give the least-squares plane."""
+    from skyfix.detect.core import _band, _plane, _solve3
+
+    rng = np.random.default_rng(3)
+    for hh, ww in [(12, 12), (40, 17), (150, 210)]:
+        ys, xs, A, AtA = _band(hh, ww)
+        z = 80 + 0.3 * xs - 0.7 * ys + rng.normal(0, 2, len(xs))
+        ref = np.linalg.lstsq(A, z, rcond=None)[0]
+        assert np.allclose(_plane(A, z, AtA), ref, rtol=0, atol=1e-9)
+        keep = rng.random(len(xs)) < 0.6
+        ref2 = np.linalg.lstsq(A[keep], z[keep], rcond=None)[0]
+        assert np.allclose(_plane(A[keep], z[keep]), ref2, rtol=0, atol=1e-9)
+    # a degenerate ring (all points on one column): no plane, the median level instead
+    A1 = np.stack([np.ones(5), np.full(5, 3.0), np.arange(5.0)], 1)
+    assert _solve3(A1.T @ A1, A1.T @ np.arange(5.0)) is None
+    assert _plane(A1, np.array([1.0, 2, 9, 4, 5]))[0] == 4.0
+
+
+# --- static clutter: not held, not searched wider ------------------------------------------
+
+def _spot(img, u, v, amp, sigma=1.5):
+    """Add a Gaussian spot of peak ``amp`` grey levels centred at (u, v) (pixel centres)."""
+    y, x = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    img += amp * np.exp(-((x - u) ** 2 + (y - v) ** 2) / (2 * sigma ** 2))
+
+
+def _flicker_frames(n, seed=4):
+    """A fixed dark spot whose contrast flickers (-40 / -75 grey levels) in frames 0-3 of
+    every 12 (a skyline corner that the difference sees now and then), and one drifting
+    0.05 px/frame with the same flicker (a distant aircraft flying nearly head-on)."""
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        img = np.full((H, W), 150.0) + rng.normal(0, 1.0, (H, W))
+        amp = -75.0 if i % 12 in (0, 2) else -40.0
+        _spot(img, 100.3, 150.6, amp)
+        _spot(img, 200.0 + 0.05 * i, 120.0 + 0.02 * i, amp)
+        yield i, np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_static_flicker_is_not_held_but_a_slow_drift_is():
+    found = {}
+    for static in (0, 30):
+        cfg = DetectConfig(mode="diff", hold_frames=60, static_frames=static)
+        det = FrameDetector(circle_mask(), cfg)
+        hits = {"still": set(), "drift": set()}
+        for i, img in _flicker_frames(150):
+            for b in det.process(img):
+                if math.hypot(b.u_px - 100.3, b.v_px - 150.6) < 1.0:
+                    hits["still"].add(i)
+                if math.hypot(b.u_px - (200.0 + 0.05 * i), b.v_px - (120.0 + 0.02 * i)) < 1.0:
+                    hits["drift"].add(i)
+        found[static] = {k: len(v & set(range(60, 150))) / 90 for k, v in hits.items()}
+    # without the rule both are held in (nearly) every frame between the steps
+    assert found[0]["still"] > 0.9 and found[0]["drift"] > 0.9, found
+    # with it the still spot is reported only where the difference finds it (the flicker:
+    # 4 frames in 12), the drifting one is still held
+    assert found[30]["still"] < 0.45, found
+    assert found[30]["drift"] > 0.9, found
+
+
+def test_wide_retry_skipped_at_a_swaying_tree_not_for_an_aircraft():
+    """A tree (a swaying crown on a still trunk that reaches beyond the ROI) becomes static
+    clutter: its region is no longer searched again wider; a large aircraft crossing open sky
+    is measured exactly as without the rule."""
+    y, x = np.mgrid[0:H, 0:W]
+
+    def frames(n):
+        rng = np.random.default_rng(5)
+        for i in range(n):
+            img = np.full((H, W), 150.0) + rng.normal(0, 1.0, (H, W))
+            du = 3 * ((i % 4) - 1.5)  # the crown sways +-4.5 px
+            img[140:290, 94:106] -= 70.0  # the trunk
+            img -= 70.0 * (((x - 100 - du) / 25.0) ** 2 + ((y - 140) / 25.0) ** 2 <= 1)
+            if i >= 240:  # an aircraft-sized ellipse from frame 240 on, 3 px/frame
+                u, v = 190 + 3 * (i - 240), 70.0
+                img -= 60.0 * (((x - u) / 22.0) ** 2 + ((y - v) / 6.0) ** 2 <= 1)
+            yield i, np.clip(img, 0, 255).astype(np.uint8)
+
+    res = {}
+    for cl in (0, 100):
+        det = FrameDetector(circle_mask(150), DetectConfig(mode="diff", clutter_frames=cl,
+                                                           hold_frames=0))
+        wide = {"tree": 0, "air": 0}
+        orig = det._object
+
+        def obj(gray, X0, Y0, X1, Y1, x0, y0, x1, y1, orig=orig, wide=wide):
+            if 64 in (x0 - X0, X1 - x1, y0 - Y0, Y1 - y1):  # a widened retry
+                wide["tree" if x1 < 150 else "air"] += 1
+            return orig(gray, X0, Y0, X1, Y1, x0, y0, x1, y1)
+
+        det._object = obj
+        air = []
+        for i, img in frames(270):
+            if i == 150:
+                for k in wide:
+                    wide[k] = 0  # count from frame 150 on (clutter map built)
+            for b in det.process(img):
+                if i >= 240 and abs(b.v_px - 70.0) < 3 and b.u_px > 160:
+                    air.append((i, b.u_px, b.v_px, b.area_px))
+        res[cl] = (dict(wide), air)
+        if cl:
+            assert det._box_clutter(36, 55, 64, 85)  # the crown's edges, work pixels
+            assert not det._box_clutter(95, 30, 125, 40)  # the aircraft's path
+            assert det.is_clutter(124.0, 140.0) and not det.is_clutter(230.0, 70.0)
+    assert res[0][0]["tree"] > 50, res[0][0]
+    assert res[100][0]["tree"] < res[0][0]["tree"] / 4, res[100][0]
+    # the aircraft is measured the same with and without the rule
+    assert len(res[0][1]) >= 25 and res[0][1] == res[100][1]

@@ -180,3 +180,32 @@ def test_frame_size_must_match_camera(video, tmp_path):
                                                center_px=(320, 240)))
     with pytest.raises(DetectionError, match="320x320 px but camera.toml says 640x480"):
         detect_video(seg, other, "A")
+
+
+@pytest.mark.parametrize("level", [0, 1, 3])
+def test_crop_png_is_lossless_at_every_level(level):
+    """The crops' PNG settings (level, "sub" filter, run-length strategy) keep every pixel."""
+    from skyfix.detect.video_detect import _crop_png
+
+    rng = np.random.default_rng(level)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (200, 300, 3), dtype=np.uint8), (0, 0), 1.5)
+    img[80:120, 100:160] = (30, 40, 200)
+
+    class Frame:  # the part of DecodedFrame that _crop_png uses
+        def crop_bgr(self, x, y, w, h):
+            return img[max(0, y):y + h, max(0, x):x + w]
+
+    cfg = DetectConfig(png_compression=level)
+    for box in [(100, 80, 60, 40), (5, 3, 10, 8), (0, 0, 150, 150)]:
+        data = _crop_png(Frame(), *box, cfg)
+        assert data[:8] == b"\x89PNG\r\n\x1a\n"
+        got = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        x, y, w, h = box
+        cw = max(cfg.crop_min_px, math.ceil(w * (1 + 2 * cfg.crop_margin)))
+        ch = max(cfg.crop_min_px, math.ceil(h * (1 + 2 * cfg.crop_margin)))
+        x0, y0 = round(x + w / 2 - cw / 2), round(y + h / 2 - ch / 2)
+        want = Frame().crop_bgr(x0, y0, cw, ch)
+        if max(want.shape[:2]) <= cfg.crop_max_px:
+            assert np.array_equal(got, want)
+        else:  # scaled down to crop_max_px, still decoded exactly as encoded
+            assert max(got.shape[:2]) == cfg.crop_max_px

@@ -69,6 +69,18 @@ class DetectConfig:
     hold_max_area_px : only objects up to this area are held.
     hold_min_hits : only objects the difference found in at least this many frames (counting
         through holds) are held: a one-off change (cloud texture) is not.
+    static_px, static_frames : a held place measured within ``static_px`` pixels of one
+        position for ``static_frames`` frames is static clutter (a flickering skyline corner
+        stays within 0.1 px for seconds; the simulator's head-on jet at 930-1000 m, the
+        slowest aircraft there is, leaves 0.5 px within 10 frames) and is no longer held
+        (0 frames: off). The difference's own detections there are still reported.
+    clutter_frames : static-clutter map: per ``join_px`` cell of the image, a count of the
+        frames in which the difference changed there, decaying with this time constant
+        (frames; 0: off). A cell that changed in more than ``clutter_fraction`` of the
+        frames (of the last ~``clutter_frames``; known from ``clutter_frames / 5`` frames
+        on) is static clutter (a swaying tree): a changed region there whose object the ROI
+        border cuts is not searched again wider (it is measured as the ROI shows it).
+    clutter_fraction : see ``clutter_frames`` (0-1).
     min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
     elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
     lens_margin_px : ignore a band this wide inside the lens circle's rim.
@@ -95,7 +107,11 @@ class DetectConfig:
     min_diff_px: int = 2
     hold_frames: int = 60
     hold_max_area_px: float = 100.0
-    hold_min_hits: int = 3
+    hold_min_hits: int = 2
+    static_px: float = 0.5
+    static_frames: int = 30
+    clutter_frames: int = 300
+    clutter_fraction: float = 0.5
     min_area_px: float = 3.0
     max_area_px: float = 40000.0
     elevation_min_deg: float = 0.0
@@ -140,6 +156,10 @@ class DetectConfig:
         num("hold_frames", 0, 10**6, integer=True)
         num("hold_max_area_px", 0.0)
         num("hold_min_hits", 1, 10**6, integer=True)
+        num("static_px", 0.0, 100.0)
+        num("static_frames", 0, 10**6, integer=True)
+        num("clutter_frames", 0, 10**6, integer=True)
+        num("clutter_fraction", 0.0, 1.0, lo_open=True)
         num("min_area_px", 0.0)
         num("max_area_px", 1.0)
         if self.max_area_px < self.min_area_px:

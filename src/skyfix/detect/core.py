@@ -17,7 +17,11 @@ Per frame, on the grey luma plane:
    the motion per frame, and rejects blobs with no object in the current frame (ghosts).
 
 5. hold: a confirmed object that stops changing (a distant aircraft flying head-on) is
-   re-measured around its last box for up to ``hold_frames`` frames.
+   re-measured around its last box for up to ``hold_frames`` frames, unless it is static
+   clutter (measured within ``static_px`` of one position for ``static_frames`` frames).
+
+A static-clutter map (per grid cell, the decayed count of frames the difference changed
+there) spares the wider re-measure of regions cut by their ROI border inside swaying trees.
 
 All image-sized work is OpenCV; Python runs once per blob.
 """
@@ -161,13 +165,34 @@ class Blob:
     peak: float = 0.0        # peak |frame - sky| of the object (grey levels)
 
 
-def _plane(A: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Least-squares plane coefficients (normal equations; A is [1, x, y] with x, y small)."""
-    AtA = A.T @ A
-    try:
-        return np.linalg.solve(AtA, A.T @ z)
-    except np.linalg.LinAlgError:
+def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Solve the symmetric 3x3 system ``M c = b`` in closed form (adjugate / determinant);
+    None when ``M`` is singular. ~1 us instead of np.linalg.solve's ~10 us of call overhead."""
+    (a, p, q), (_, e, r), (_, _, f) = M.tolist()
+    b0, b1, b2 = b.tolist()
+    # cofactors of the symmetric matrix [[a, p, q], [p, e, r], [q, r, f]]
+    c00 = e * f - r * r
+    c01 = q * r - p * f
+    c02 = p * r - e * q
+    det = a * c00 + p * c01 + q * c02
+    if not abs(det) > 1e-12 * abs(a * e * f):
+        return None
+    c11 = a * f - q * q
+    c12 = p * q - a * r
+    c22 = a * e - p * p
+    return np.array([(c00 * b0 + c01 * b1 + c02 * b2) / det,
+                     (c01 * b0 + c11 * b1 + c12 * b2) / det,
+                     (c02 * b0 + c12 * b1 + c22 * b2) / det])
+
+
+def _plane(A: np.ndarray, z: np.ndarray, AtA: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares plane coefficients (normal equations; A is [1, x, y] with x, y small),
+    the 3x3 system solved in closed form; ``AtA``: ``A.T @ A`` when known (cached per ROI
+    shape by :func:`_band`). A degenerate ring (one line of points): its median level."""
+    coef = _solve3(A.T @ A if AtA is None else AtA, A.T @ z)
+    if coef is None:
         return np.array([float(np.median(z)), 0.0, 0.0])
+    return coef
 
 
 def _median(x: np.ndarray) -> float:
@@ -186,22 +211,32 @@ def _median(x: np.ndarray) -> float:
 
 _BAND_PX = 2
 _ARANGE_F32 = np.arange(2048, dtype=np.float32)  # ROI coordinates (larger ROIs: np.arange)
-_BAND_CACHE: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_BAND_CACHE: dict[tuple[int, int], tuple] = {}
 
 
-def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row-major (ys, xs) of the ``_BAND_PX`` border band of an (hh, ww) ROI and its plane
-    design matrix ``[1, x, y]`` (float64), cached per ROI shape (ROIs repeat shapes a lot)."""
+def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Row-major (ys, xs) of the ``_BAND_PX`` border band of an (hh, ww) ROI, its plane
+    design matrix ``[1, x, y]`` (float64) and its normal matrix ``A.T @ A`` (for
+    :func:`_plane`), cached per ROI shape (ROIs repeat shapes a lot)."""
     key = (hh, ww)
     hit = _BAND_CACHE.get(key)
     if hit is None:
         b = _BAND_PX
-        band = np.zeros((hh, ww), bool)
-        band[:b] = band[-b:] = True
-        band[:, :b] = band[:, -b:] = True
-        ys, xs = np.nonzero(band)
+        if hh > 2 * b and ww > 2 * b:  # built directly: rows 0..b-1, the sides, the last b
+            full = np.arange(ww)
+            sides = np.r_[np.arange(b), np.arange(ww - b, ww)]
+            mid = np.arange(b, hh - b)
+            xs = np.concatenate([np.tile(full, b), np.tile(sides, hh - 2 * b),
+                                 np.tile(full, b)])
+            ys = np.concatenate([np.repeat(np.arange(b), ww), np.repeat(mid, 2 * b),
+                                 np.repeat(np.arange(hh - b, hh), ww)])
+        else:
+            band = np.zeros((hh, ww), bool)
+            band[:b] = band[-b:] = True
+            band[:, :b] = band[:, -b:] = True
+            ys, xs = np.nonzero(band)
         A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
-        hit = (ys, xs, A)
+        hit = (ys, xs, A, A.T @ A)
         if len(_BAND_CACHE) > 4096:
             _BAND_CACHE.clear()
         _BAND_CACHE[key] = hit
@@ -289,6 +324,14 @@ class FrameDetector:
         self._cell = max(1, int(config.join_px) // s)
         h, w = self.work_shape
         self._grid = np.zeros((-(-h // self._cell), -(-w // self._cell)), np.uint8)
+        # static-clutter map: decayed count of the frames each grid cell changed in
+        self.clutter = np.zeros(self._grid.shape, np.float32)
+        nc = config.clutter_frames
+        self._clutter_on = nc > 0
+        self._clutter_decay = np.float32(np.exp(-1.0 / nc)) if nc > 0 else np.float32(0)
+        self._clutter_n = 0  # frames counted so far
+        self._clutter_limit = np.inf  # no cell is clutter until clutter_frames / 5 frames
+        self._in_early = False
         self._d = np.empty((h, w), np.uint8)
         self._b = np.empty((h, w), np.uint8)
         self._small = np.empty((h, w), np.uint8) if s > 1 else None
@@ -302,8 +345,9 @@ class FrameDetector:
         self._since_noise = 0
         self.skipped_frames = 0
         self.frames_processed = 0
-        self._held: list[tuple[Blob, int, int]] = []
-        self._held_early: list[tuple[Blob, int, int]] = []
+        # hold state: (blob, age, hits, anchor u, anchor v, frames within static_px of it)
+        self._held: list[tuple] = []
+        self._held_early: list[tuple] = []
         self._early: list[tuple[np.ndarray, object]] = []  # warm-up frames (process_delayed)
         self._n_seen = 0
         self._small_early = np.empty((h, w), np.uint8) if s > 1 else None
@@ -440,10 +484,12 @@ class FrameDetector:
             small = cv2.resize(gray[:h, :w], self.work_shape[::-1], dst=self._small_early,
                                interpolation=cv2.INTER_AREA)
         held, self._held = self._held, self._held_early
+        self._in_early = True  # the clutter map counts each frame once: in its own turn
         try:
             return self._detect(gray, small, ref_small)
         finally:
             self._held_early, self._held = self._held, held
+            self._in_early = False
 
     def _detect(self, gray: np.ndarray, small: np.ndarray, ref: np.ndarray) -> list[Blob]:
         cfg = self.config
@@ -462,6 +508,8 @@ class FrameDetector:
         pts = cv2.findNonZero(self._b)
         out: list[Blob] = []
         s = self.s
+        if pts is None:
+            self._clutter_update(None)
         if pts is not None:
             boxes = self._group(pts.reshape(-1, 2))
             if len(boxes) > cfg.max_blobs_per_frame:
@@ -488,21 +536,43 @@ class FrameDetector:
         frame: once the difference image has found it in at least ``hold_min_hits`` frames
         (a confirmed object, not a one-off cloud texture), it is re-measured in the current
         frame around its last box (the same sky-fit barycentre) until it changes again.
+
+        Static clutter is not held: each tracked place keeps an anchor (its position when it
+        last moved by more than ``static_px``); a place measured within ``static_px`` of its
+        anchor for ``static_frames`` frames (a flickering skyline corner, a tree's edge: the
+        same sub-pixel position for seconds, where even a head-on aircraft drifts) is
+        remembered as static while the difference keeps finding it, and not re-measured. The
+        difference's own detections there are still reported.
         """
         cfg = self.config
         if cfg.hold_frames <= 0:
             return found
-        # hits: frames in which the difference found this object (through holds in between)
-        hits = [1 + max((h for o, _, h in self._held if _overlap(o, b)), default=0)
-                for b in found]
-        ages = [0] * len(found)
+        r2 = cfg.static_px ** 2
+        S = cfg.static_frames if cfg.static_frames > 0 else np.inf
+        held = self._held
+        # per found blob: the held entry (found earlier) it continues, if any
+        state = []
+        for b in found:
+            prev = [e for e in held if _overlap(e[0], b)]
+            if prev:
+                e = max(prev, key=lambda e: e[2])
+                nhit = 1 + e[2]
+                if (b.u_px - e[3]) ** 2 + (b.v_px - e[4]) ** 2 <= r2:
+                    state.append((b, 0, nhit, e[3], e[4], e[5] + 1))
+                else:  # it moved: a new anchor
+                    state.append((b, 0, nhit, b.u_px, b.v_px, 0))
+            else:
+                state.append((b, 0, 1, b.u_px, b.v_px, 0))
         s = self.s
         H, W = self.shape
-        for blob, age, nhit in self._held:
+        for blob, age, nhit, u0, v0, span in held:
             if (age >= cfg.hold_frames or nhit < cfg.hold_min_hits
                     or blob.area_px > cfg.hold_max_area_px):
                 continue
             if any(_overlap(blob, o) for o in found):
+                continue
+            if span >= S:  # static clutter: remembered, not measured
+                state.append((blob, age + 1, nhit, u0, v0, span + 1))
                 continue
             wx0, wy0 = blob.x // s, blob.y // s
             wx1 = min(W // s, -(-(blob.x + blob.w) // s))
@@ -512,10 +582,71 @@ class FrameDetector:
                     and abs(b.v_px - blob.v_px) <= 0.5 * blob.h + 2
                     and not any(_overlap(b, o) for o in found)):
                 found.append(b)
-                ages.append(age + 1)
-                hits.append(nhit)
-        self._held = list(zip(found, ages, hits))
+                if (b.u_px - u0) ** 2 + (b.v_px - v0) ** 2 <= r2:
+                    state.append((b, age + 1, nhit, u0, v0, span + 1))
+                else:
+                    state.append((b, age + 1, nhit, b.u_px, b.v_px, 0))
+        self._held = state
         return found
+
+    def _clutter_update(self, cells) -> None:
+        """Count this frame's changed grid cells ``(cy, cx)`` (None: none) in the clutter map.
+
+        The limit is ``clutter_fraction`` of the count a cell changed in every frame so far
+        would have (``clutter_fraction * clutter_frames`` in the steady state), so a tree is
+        known as clutter from ``clutter_frames / 5`` frames (10 s / 5 = 2 s) on.
+        """
+        if not self._clutter_on or self._in_early:
+            return
+        self.clutter *= self._clutter_decay
+        if cells is not None:
+            self.clutter[cells] += 1.0  # once per cell (buffered fancy-index add)
+        self._clutter_n += 1
+        nc = self.config.clutter_frames
+        if 5 * self._clutter_n >= nc:
+            full = (1.0 - float(self._clutter_decay) ** self._clutter_n) / (
+                1.0 - float(self._clutter_decay))
+            self._clutter_limit = self.config.clutter_fraction * full
+
+    def is_clutter(self, u_px: float, v_px: float) -> bool:
+        """Whether full-resolution pixel (u, v) lies in a static-clutter cell (see
+        ``DetectConfig.clutter_frames``)."""
+        c = self._cell * self.s
+        gy, gx = int(v_px) // c, int(u_px) // c
+        gh, gw = self.clutter.shape
+        return 0 <= gy < gh and 0 <= gx < gw and self.clutter[gy, gx] >= self._clutter_limit
+
+    def _box_clutter(self, wx0: int, wy0: int, wx1: int, wy1: int) -> bool:
+        """Whether the changed work box [wx0, wx1) x [wy0, wy1) lies in static clutter: at
+        least half of its grid cells that changed in the last ``clutter_frames`` frames are
+        static-clutter cells (a swaying tree, whose trunk and crown also fill the box)."""
+        if not self._clutter_on:
+            return False
+        g = self._cell
+        cells = self.clutter[wy0 // g:(wy1 - 1) // g + 1, wx0 // g:(wx1 - 1) // g + 1]
+        recent = np.count_nonzero(cells >= 1.0)
+        return recent > 0 and 2 * np.count_nonzero(cells >= self._clutter_limit) >= recent
+
+    def _cut_is_clutter(self, sel: np.ndarray, X0: int, Y0: int) -> bool:
+        """Whether the object pixels ``sel`` (an ROI at full-resolution X0, Y0) that lie on
+        the ROI's border are mostly in static-clutter cells: what the border cut off is then
+        a tree or the skyline, and a wider search would only measure more of it."""
+        if not self._clutter_on:
+            return False
+        hh, ww = sel.shape
+        ys = [np.flatnonzero(sel[:, 0]), np.flatnonzero(sel[:, -1]),
+              np.zeros(np.count_nonzero(sel[0]), np.intp),
+              np.full(np.count_nonzero(sel[-1]), hh - 1)]
+        xs = [np.zeros(ys[0].size, np.intp), np.full(ys[1].size, ww - 1),
+              np.flatnonzero(sel[0]), np.flatnonzero(sel[-1])]
+        c = self._cell * self.s
+        gy = (Y0 + np.concatenate(ys)) // c
+        gx = (X0 + np.concatenate(xs)) // c
+        gh, gw = self.clutter.shape
+        np.minimum(gy, gh - 1, out=gy)
+        np.minimum(gx, gw - 1, out=gx)
+        v = self.clutter[gy, gx]
+        return v.size > 0 and 2 * np.count_nonzero(v >= self._clutter_limit) > v.size
 
     def _group(self, pts: np.ndarray) -> np.ndarray:
         """Join above-threshold pixels (N, 2) [x, y] into blobs; returns (M, 4) x0, y0, x1, y1.
@@ -529,6 +660,7 @@ class FrameDetector:
         cy = pts[:, 1] // g
         grid = self._grid
         grid[cy, cx] = 255
+        self._clutter_update((cy, cx))
         n, labels, _, _ = cv2.connectedComponentsWithStats(grid, connectivity=8,
                                                            ltype=cv2.CV_32S)
         lab = labels[cy, cx]
@@ -567,6 +699,14 @@ class FrameDetector:
             obj, a, touches, sky_sigma = res
             if not touches or g >= WIDE_GROW_PX:
                 break
+            # what the ROI border cut off is a tree or the skyline (static clutter): looking
+            # wider would measure more of it at ~10x the cost (73 % of the time in clutter).
+            # Not for objects of a distant aircraft's size: a slow one keeps its cells
+            # changing as a tree does (the head-on jet on atsugi reaches the limit)
+            if (np.count_nonzero(obj) > cfg.hold_max_area_px
+                    and (self._box_clutter(wx0, wy0, wx1, wy1)
+                         or self._cut_is_clutter(obj, X0, Y0))):
+                break
             g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
         area = int(obj.sum())
         if area < max(1, cfg.min_area_px) or area > cfg.max_area_px:
@@ -590,22 +730,24 @@ class FrameDetector:
         cur = gray[Y0:Y1, X0:X1].astype(np.float32)
         m = self.mask[Y0:Y1, X0:X1] > 0
         hh, ww = cur.shape
-        bys, bxs, bA = _band(hh, ww)
+        bys, bxs, bA, bAtA = _band(hh, ww)
         inside = m[bys, bxs]
         n_ring = int(np.count_nonzero(inside))
         if n_ring == len(bys):  # the usual case: the whole band is unmasked
-            ys, xs, A = bys, bxs, bA
+            ys, xs, A, AtA = bys, bxs, bA, bAtA
         elif n_ring >= 6:
             ys, xs, A = bys[inside], bxs[inside], bA[inside]
+            AtA = None
         else:
             ring = m & ~self._inner(hh, ww, X0, Y0, x0, y0, x1, y1)
             if ring.sum() < 6:
                 return None
             ys, xs = np.nonzero(ring)
             A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
+            AtA = None
         vals = cur[ys, xs]
         # local sky: least-squares plane on the ring, once refitted without outliers
-        coef = _plane(A, vals)
+        coef = _plane(A, vals, AtA)
         r = vals - A @ coef
         med = _median(r)
         sigma = max(0.5, 1.4826 * _median(np.abs(r - med)))

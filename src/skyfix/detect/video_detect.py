@@ -103,6 +103,18 @@ def build_mask(camera: Camera, config: DetectConfig, site: str,
     return mask
 
 
+def _png_params(config: DetectConfig) -> list[int]:
+    """imencode parameters of the crops: zlib level ``png_compression`` with the PNG "sub"
+    filter and zlib's run-length strategy (lossless; 0.64x the time of OpenCV's default
+    adaptive filter at 1.1x the bytes, BENCHMARKS.md "## detect")."""
+    p = [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression]
+    if config.png_compression > 0:
+        p += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+        if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
+            p += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    return p
+
+
 def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> bytes:
     """PNG bytes of the BGR crop: bbox grown by crop_margin per side, >= crop_min_px a side."""
     m = config.crop_margin
@@ -122,8 +134,7 @@ def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> by
         while crop.shape[0] >= 2 * size[1] and crop.shape[1] >= 2 * size[0]:
             crop = cv2.pyrDown(crop)
         crop = cv2.resize(crop, size, interpolation=cv2.INTER_LINEAR)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop),
-                           [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop), _png_params(config))
     return buf.tobytes() if ok else b""
 
 
