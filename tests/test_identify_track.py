@@ -144,3 +144,79 @@ def test_split_blobs_of_a_large_object_stay_one_track_with_parts():
     assert m.track_id.nunique() == 1 and (m.track_id >= 0).all()
     assert (p.track_id == -1).all() and (p.part_of_track == m.track_id.iloc[0]).all()
     assert f.track_id.nunique() == 1 and f.track_id.iloc[0] != m.track_id.iloc[0]
+
+
+def _arc(p0, d, rate_deg_s, t):
+    """Rays along the great circle from unit p0 in tangent direction d at rate_deg_s."""
+    p0 = np.asarray(p0, float) / np.linalg.norm(p0)
+    d = np.asarray(d, float) - p0 * (np.asarray(d, float) @ p0)
+    d /= np.linalg.norm(d)
+    a = np.radians(rate_deg_s * np.asarray(t, float))[:, None]
+    return np.cos(a) * p0 + np.sin(a) * d
+
+
+def test_split_where_motion_changes_cuts_switches_and_turns_not_straight_tracks():
+    """A track that follows one object then another (crossing swap: new great circle), a
+    track that turns back, and a straight one; only the first two are cut, at the change."""
+    from skyfix.identify.track import split_where_motion_changes
+
+    t = np.arange(0, 20, 0.1)
+    up = np.array([0.0, 0.0, 1.0])
+    p0 = np.array([0.0, math.cos(40 * DEG), math.sin(40 * DEG)])        # az 0, el 40
+    a = _arc(p0, up, 2.0, t[t < 10])                                    # climbs north
+    kink = a[-1]
+    b = _arc(kink, np.cross(up, kink), 3.0, t[t >= 10] - 10)            # then east-ish
+    switch = np.vstack([a, b])
+    p1 = np.array([math.cos(20 * DEG), 0.0, math.sin(20 * DEG)])        # az 90, el 20
+    straight = _arc(p1, up, 2.5, t)
+    p2 = np.array([-math.cos(30 * DEG), 0.0, math.sin(30 * DEG)])       # az 270
+    out_and_back = np.vstack([_arc(p2, up, 2.0, t[t < 12]),
+                              _arc(p2, up, 2.0, 24 - t[t >= 12])])
+    rng = np.random.default_rng(3)
+    rays = np.vstack([switch, straight, out_and_back])
+    rays = rays + rng.normal(0, 0.05 * DEG, rays.shape)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    tt = np.tile(t, 3) + 1.7e9
+    tid = np.repeat([0, 1, 2], len(t))
+    part = np.full(len(tt), -1)
+    # a split blob of track 0 late in the track (parts follow their track's cut)
+    rays, tt = np.vstack([rays, switch[150]]), np.r_[tt, tt[150]]
+    tid, part = np.r_[tid, -1], np.r_[part, 0]
+
+    off = split_where_motion_changes(tid, part, tt, rays, TrackerConfig())
+    assert len(np.unique(off[0][off[0] >= 0])) == 3  # split_depth 0: nothing cut
+    new_tid, new_part = split_where_motion_changes(tid, part, tt, rays,
+                                                   TrackerConfig(split_depth=3))
+    n = len(t)
+    s0, s1, s2 = new_tid[:n], new_tid[n:2 * n], new_tid[2 * n:3 * n]
+    assert len(set(s1)) == 1                                    # straight: untouched
+    assert len(set(s0[t < 9.9])) == 1 and len(set(s0[t > 10.1])) == 1 and s0[0] != s0[-1]
+    assert len(set(s2[t < 11.7])) == 1 and len(set(s2[t > 12.3])) == 1 and s2[0] != s2[-1]
+    assert new_part[-1] == s0[150] and new_tid[-1] == -1
+    assert len(np.unique(new_tid[new_tid >= 0])) == 5
+    assert sorted(np.unique(new_tid[new_tid >= 0])) == list(range(5))
+
+
+def test_tracker_split_depth_cuts_a_track_at_a_turn():
+    """End to end: one object that turns onto another great circle is one track by default
+    and two (cut at the turn) with split_depth."""
+    t = np.arange(0, 20, 0.1)
+    up = np.array([0.0, 0.0, 1.0])
+    p0 = np.array([0.0, math.cos(40 * DEG), math.sin(40 * DEG)])
+    a = _arc(p0, up, 2.0, t[t < 10])
+    b = _arc(a[-1], np.cross(up, a[-1]), 2.0, t[t >= 10] - 10 + 0.1)
+    df = _table({1: (t, np.vstack([a, b]))})
+    one = track_detections(df)
+    assert set(one["track_id"]) == {0}
+    two = track_detections(df, TrackerConfig(split_depth=2))
+    tr = two["track_id"].to_numpy()
+    ts = two["t_unix_s"].to_numpy() - 1.7e9
+    assert len(set(tr)) == 2 and len(set(tr[ts < 9.8])) == 1 and len(set(tr[ts > 10.2])) == 1
+
+
+def test_split_config_zero_means_off_and_negatives_are_errors():
+    assert TrackerConfig.from_dict({"split_depth": 0}).split_depth == 0
+    with pytest.raises(ConfigError, match="split_depth"):
+        TrackerConfig.from_dict({"split_depth": -1})
+    with pytest.raises(ConfigError, match="split_min_s"):
+        TrackerConfig.from_dict({"split_min_s": 0})

@@ -16,6 +16,8 @@ a second blob inside the extent of a moving track's blob is absorbed, tracks tha
 together inside each other's extent are merged, and per frame the largest blob is the
 track's detection, the others its parts (``part_of_track``). Tracks shorter than
 ``min_track_detections`` get ``track_id = -1``.
+With ``split_depth > 0`` (off by default) tracks are then cut where their motion changes
+(:func:`split_where_motion_changes`: a bird that took over an aircraft's track at a crossing).
 
 :func:`nearest_neighbour_tracks` is the simple baseline (greedy nearest neighbour on angular
 distance, no motion model), kept for comparison in tests and benchmarks.
@@ -33,9 +35,15 @@ from scipy.optimize import linear_sum_assignment
 from skyfix.errors import ConfigError, DataError
 
 __all__ = ["TrackerConfig", "Tracker", "track_detections", "nearest_neighbour_tracks",
-           "track_features", "rays_of", "rad_per_px", "blob_size_rad"]
+           "track_features", "rays_of", "rad_per_px", "blob_size_rad",
+           "split_where_motion_changes"]
 
 _BIG = 1e9
+_ZERO_OK = {"split_depth"}  # TrackerConfig fields where 0 (off) is allowed
+
+
+def _expected(name: str) -> str:
+    return "a number >= 0 (0: off)" if name in _ZERO_OK else "a positive number"
 
 
 @dataclass(frozen=True)
@@ -63,6 +71,14 @@ class TrackerConfig:
         frames (at least 2), they lie within each other's blob extent (the same rule as
         absorbing) and move together there (summed |step A - step B| <= 0.6 x the mean
         summed step): a large, close aircraft seen as several blobs becomes one track
+    split_depth : rounds of splitting tracks where their motion changes, 0 = off (default):
+        a track is cut in two where two great circles fit its rays far better than one
+        (RMS residual >= ``split_gc_min_deg`` and both pieces together <= ``split_gc_ratio``
+        of it), or where it turns back (the chords before and after the cut point more than
+        ``split_reversal_deg`` apart, each > 2 deg); pieces are at least ``split_min_s`` and
+        ``split_min_detections`` long. Undoes identity switches where a bird crosses an
+        aircraft (a track that is a bird, then the aircraft). Off by default: it raises
+        recall but exposes bird pieces to the decision (see docs/identify.md)
     """
 
     sigma_meas_deg: float = 0.25
@@ -79,13 +95,19 @@ class TrackerConfig:
     absorb_factor: float = 1.0
     absorb_min_rate_deg_s: float = 2.0
     merge_fraction: float = 0.5
+    split_depth: int = 0
+    split_gc_min_deg: float = 1.5
+    split_gc_ratio: float = 0.3
+    split_reversal_deg: float = 135.0
+    split_min_s: float = 3.0
+    split_min_detections: int = 15
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v <= 0:
-                raise ConfigError(None, f"tracker.{f.name}", "a positive number", v)
+                    or v < 0 or (v == 0 and f.name not in _ZERO_OK):
+                raise ConfigError(None, f"tracker.{f.name}", _expected(f.name), v)
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where: str = "tracker") -> "TrackerConfig":
@@ -95,8 +117,8 @@ class TrackerConfig:
             if k not in known:
                 raise ConfigError(file, f"{where}.{k}", f"one of {sorted(known)}", k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v <= 0:
-                raise ConfigError(file, f"{where}.{k}", "a positive number", v)
+                    or v < 0 or (v == 0 and k not in _ZERO_OK):
+                raise ConfigError(file, f"{where}.{k}", _expected(k), v)
             kw[k] = int(v) if known[k].type in ("int", int) else float(v)
         return cls(**kw)
 
@@ -516,8 +538,83 @@ def track_detections(df: pd.DataFrame, config: TrackerConfig | dict | None = Non
         trk.step(float(t[rows[0]]), rays[rows], rows, sigma[rows], size_rad[rows])
     labels = trk.labels(len(df), rays, t)
     labels = merge_overlapping(labels, rays, t, size_rad, sigma, config)
-    out["track_id"], out["part_of_track"] = primary_and_parts(labels, t, size_rad)
+    tid, part = primary_and_parts(labels, t, size_rad)
+    if config.split_depth > 0:
+        tid, part = split_where_motion_changes(tid, part, t, rays, config)
+    out["track_id"], out["part_of_track"] = tid, part
     return out
+
+
+def _split_time(t: np.ndarray, rays: np.ndarray, c: TrackerConfig) -> float | None:
+    """Where to cut one track (its primary detections, sorted by time), or None."""
+    n, m = len(t), c.split_min_detections
+    if n < 2 * m or t[-1] - t[0] < 2 * c.split_min_s:
+        return None
+    k = np.arange(m, n - m + 1)  # cut before index k
+    k = k[(t[k - 1] - t[0] >= c.split_min_s) & (t[-1] - t[k] >= c.split_min_s)]
+    if len(k) == 0:
+        return None
+    # turns back: chords before and after the cut point (nearly) opposite
+    c1, c2 = rays[k] - rays[0], rays[-1] - rays[k]
+    l1, l2 = np.linalg.norm(c1, axis=1), np.linalg.norm(c2, axis=1)
+    cos = np.sum(c1 * c2, axis=1) / np.maximum(l1 * l2, 1e-12)
+    cos = np.where((l1 > math.radians(2.0)) & (l2 > math.radians(2.0)), cos, 2.0)
+    j = int(np.argmin(cos))
+    if cos[j] < math.cos(math.radians(c.split_reversal_deg)):
+        return 0.5 * (t[k[j] - 1] + t[k[j]])
+    # two great circles: smallest eigenvalue of the scatter sum(r r^T) is the sum of squared
+    # distances (sines) to the best-fit great circle; prefix sums give every cut at once
+    cum = np.concatenate([np.zeros((1, 3, 3)),
+                          np.cumsum(rays[:, :, None] * rays[:, None, :], axis=0)])
+    whole = math.sqrt(max(np.linalg.eigvalsh(cum[-1])[0], 0.0) / n)
+    if whole < math.radians(c.split_gc_min_deg):
+        return None
+    l1 = np.maximum(np.linalg.eigvalsh(cum[k])[:, 0], 0.0)
+    l2 = np.maximum(np.linalg.eigvalsh(cum[-1][None] - cum[k])[:, 0], 0.0)
+    both = np.sqrt((l1 + l2) / n)
+    j = int(np.argmin(both))
+    if both[j] > c.split_gc_ratio * whole:
+        return None
+    return 0.5 * (t[k[j] - 1] + t[k[j]])
+
+
+def split_where_motion_changes(track_id: np.ndarray, part_of_track: np.ndarray,
+                               t: np.ndarray, rays: np.ndarray, config: TrackerConfig
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Cut tracks where their motion changes (see ``TrackerConfig.split_depth``).
+
+    ``track_id`` / ``part_of_track`` as from :func:`primary_and_parts` (one primary per
+    track and time); ``rays`` unit ENU (N, 3), ``t`` seconds. Returns new ids, consecutive
+    from 0 in order of first detection; parts follow their track's cut.
+    """
+    tid, part = np.asarray(track_id).copy(), np.asarray(part_of_track).copy()
+    if not (tid >= 0).any():
+        return tid, part
+    nxt = int(max(tid.max(), part.max())) + 1
+    todo = [int(k) for k in np.unique(tid[tid >= 0])]
+    for _ in range(int(config.split_depth)):
+        new = []
+        for k in todo:
+            r = np.nonzero(tid == k)[0]
+            r = r[np.argsort(t[r], kind="stable")]
+            ts = _split_time(t[r], rays[r], config)
+            if ts is None:
+                continue
+            late = t > ts
+            tid[(tid == k) & late] = nxt
+            part[(part == k) & late] = nxt
+            new += [k, nxt]
+            nxt += 1
+        todo = new
+        if not todo:
+            break
+    own = np.where(tid >= 0, tid, part)
+    remap: dict[int, int] = {}
+    for i in np.argsort(t, kind="stable"):
+        if own[i] >= 0:
+            remap.setdefault(int(own[i]), len(remap))
+    lut = lambda a: np.array([remap[int(v)] if v >= 0 else -1 for v in a], np.int64)  # noqa: E731
+    return lut(tid), lut(part)
 
 
 def merge_overlapping(track_id: np.ndarray, rays: np.ndarray, t: np.ndarray,
