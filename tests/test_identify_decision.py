@@ -206,3 +206,63 @@ def test_dot_zero_point_applies_to_small_blobs_only():
     from skyfix.errors import ConfigError
     with pytest.raises(ConfigError, match="cnn_reference_prob"):
         IdentifyConfig.from_dict({"decision": {"cnn_reference_prob": 1.0}})
+
+
+# Tracks of the survey5train training survey (seed 8) with [tracker] split_depth = 6, as
+# track_features computed them: a bird piece freed by the split (diving 26 -> 10 deg
+# elevation in 8 s, a 2.8 px dot) and three aircraft: a far dot climbing 4 -> 58 deg (it
+# approaches), a dot descending 29 -> 15 deg, a 24 px departure receding 22 -> 2 deg.
+# p_vote: the mean CNN vote, except the bird's 0.75: the constant vote that gives its
+# score without the climb term (+0.03; its 48 real votes, mean 0.69, gave +0.04).
+_CLIMB_COLS = ["name", "truth", "n_detections", "duration_s", "entry_elevation_deg",
+               "exit_elevation_deg", "min_elevation_deg", "max_elevation_deg",
+               "gc_residual_deg", "lengths_per_s", "net_ratio", "curvature_deg_per_deg",
+               "size_jitter", "detection_fraction", "size_median_px", "size_median_deg",
+               "n_votes", "p_vote"]
+_CLIMB_TRACKS = [
+    ("bird", "bird", 79, 8.0009, 25.8695, 10.2052, 10.2052, 25.8695, 0.685, 4.371, 1.0027,
+     6.5801, 0.1633, 0.9753, 2.8284, 0.4497, 48, 0.75),
+    ("far", "aircraft", 187, 18.601, 4.2741, 58.0183, 4.2741, 58.0183, 0.0958, 0.9627, 5.2003,
+     0.1886, 0.0999, 1.0, 3.7417, 0.5949, 48, 0.9423),
+    ("dot", "aircraft", 104, 10.6998, 29.1179, 15.437, 15.437, 29.1179, 0.0349, 2.9371, 1.035,
+     1.0569, 0.1517, 0.963, 2.6458, 0.4207, 48, 0.9452),
+    ("departure", "aircraft", 34, 3.4002, 22.1845, 2.0842, 2.0842, 22.1845, 0.1879, 1.1474,
+     1.3516, 0.6906, 0.0338, 0.9714, 24.4131, 3.8816, 34, 0.792),
+]
+
+
+def _climb_decide(config):
+    t = pd.DataFrame(_CLIMB_TRACKS, columns=_CLIMB_COLS)
+    t.insert(0, "track_id", np.arange(len(t)))
+    votes = {int(k): np.full(int(n), p) for k, n, p in zip(t.track_id, t.n_votes, t.p_vote)}
+    d = decide_tracks(t.drop(columns=["name", "truth", "p_vote", "n_votes"]), votes, 0.948,
+                      config)
+    return t, d
+
+
+def test_climb_term_rejects_a_dot_diving_down_the_low_sky_and_keeps_aircraft():
+    t, d = _climb_decide(IdentifyConfig())
+    # net elevation change / duration / blob size, in body lengths per second
+    assert d.elevation_lengths_per_s.iloc[0] == pytest.approx(
+        (25.8695 - 10.2052) / 8.0009 / 0.4497, rel=1e-9)
+    assert dict(zip(t.name, d["class"])) == {"bird": "other", "far": "aircraft",
+                                             "dot": "aircraft", "departure": "aircraft"}
+    # without the term the bird is an aircraft track (the split's false track)
+    off = IdentifyConfig(decision=DecisionConfig(w_climb=0))
+    _, d0 = _climb_decide(off)
+    assert d0["class"].iloc[0] == "aircraft"
+    assert np.allclose(d0.score.iloc[1:], d.score.iloc[1:])    # aircraft untouched
+    # the bound: level flight at speed_tolerance_per_s (4) lengths/s is allowed 4 sin(el) in
+    # elevation, a climb of climb_tolerance_per_s (2) adds 2 cos(el); just under it, no cost
+    el = 20.0
+    allowed = 4 * math.sin(math.radians(el)) + 2 * math.cos(math.radians(el))
+    rows = [_row(track_id=k, size_median_px=3.0, size_median_deg=0.5, duration_s=20.0,
+                 entry_elevation_deg=el, exit_elevation_deg=el + f * allowed * 20 * 0.5,
+                 min_elevation_deg=el, max_elevation_deg=el) for k, f in ((1, 0.99), (2, 1.5))]
+    dd = _decide(rows, [0.95, 0.95])
+    c = IdentifyConfig().decision
+    assert dd.score.iloc[0] - dd.score.iloc[1] == pytest.approx(
+        c.w_climb * 0.5 * allowed / c.climb_tolerance_per_s, rel=1e-6)
+    # large blobs are exempt (frame differencing splits them: their blob size is no length)
+    big = [dict(r, size_median_px=30.0) for r in rows]
+    assert np.allclose(*_decide(big, [0.95, 0.95]).score.to_numpy())

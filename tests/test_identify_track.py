@@ -183,7 +183,7 @@ def test_split_where_motion_changes_cuts_switches_and_turns_not_straight_tracks(
     rays, tt = np.vstack([rays, switch[150]]), np.r_[tt, tt[150]]
     tid, part = np.r_[tid, -1], np.r_[part, 0]
 
-    off = split_where_motion_changes(tid, part, tt, rays, TrackerConfig())
+    off = split_where_motion_changes(tid, part, tt, rays, TrackerConfig(split_depth=0))
     assert len(np.unique(off[0][off[0] >= 0])) == 3  # split_depth 0: nothing cut
     new_tid, new_part = split_where_motion_changes(tid, part, tt, rays,
                                                    TrackerConfig(split_depth=3))
@@ -199,16 +199,19 @@ def test_split_where_motion_changes_cuts_switches_and_turns_not_straight_tracks(
 
 def test_tracker_split_depth_cuts_a_track_at_a_turn():
     """End to end: one object that turns onto another great circle is one track by default
-    and two (cut at the turn) with split_depth."""
+    and two (cut at the turn) with split_depth (the default since 2026-12-12)."""
     t = np.arange(0, 20, 0.1)
     up = np.array([0.0, 0.0, 1.0])
     p0 = np.array([0.0, math.cos(40 * DEG), math.sin(40 * DEG)])
     a = _arc(p0, up, 2.0, t[t < 10])
     b = _arc(a[-1], np.cross(up, a[-1]), 2.0, t[t >= 10] - 10 + 0.1)
     df = _table({1: (t, np.vstack([a, b]))})
-    one = track_detections(df)
+    one = track_detections(df, TrackerConfig(split_depth=0))
     assert set(one["track_id"]) == {0}
     two = track_detections(df, TrackerConfig(split_depth=2))
+    assert TrackerConfig().split_depth > 0
+    default = track_detections(df)["track_id"].to_numpy()
+    assert np.array_equal(default, two["track_id"].to_numpy())
     tr = two["track_id"].to_numpy()
     ts = two["t_unix_s"].to_numpy() - 1.7e9
     assert len(set(tr)) == 2 and len(set(tr[ts < 9.8])) == 1 and len(set(tr[ts > 10.2])) == 1

@@ -82,8 +82,13 @@ class DecisionConfig:
     dot_duration_s) (a dot has no appearance evidence: only a long steady track says aircraft)
     - w_fraction * max(0, fraction_tolerance - detection_fraction) / fraction_tolerance (a
     small bird near the detection limit flickers; an aircraft is seen in nearly every frame)
-    (the last two only for tracks of blobs up to ``small_blob_px``: on large blobs frame
-    differencing itself splits and merges the silhouette, which drives both);
+    - w_climb * min(climb_cap, max(0, elevation_lengths_per_s - speed_tolerance_per_s *
+    sin(max_elevation) - climb_tolerance_per_s * cos(min_elevation)) / climb_tolerance_per_s)
+    (elevation_lengths_per_s: net elevation change / duration / blob size; level flight at
+    v body lengths/s moves v sin(el) lengths/s in elevation, a climb or descent of w
+    lengths/s adds w cos(el): a dot diving straight down the low sky is a bird)
+    (the last three only for tracks of blobs up to ``small_blob_px``: on large blobs frame
+    differencing itself splits and merges the silhouette, which drives them);
     confidence = sigmoid(confidence_slope * z) (slope fitted on simulator tracks).
     (lengths_per_s: body lengths per second, range-free: aircraft ~1-4, birds 5-30);
     aircraft when z >= 0.
@@ -135,6 +140,9 @@ class DecisionConfig:
     jitter_cap: float = 4.0
     fraction_tolerance: float = 0.6
     w_fraction: float = 4.0
+    climb_tolerance_per_s: float = 2.0
+    w_climb: float = 4.0
+    climb_cap: float = 4.0
     confidence_slope: float = 1.5
     untracked_min_prob: float = 1.0
     extend_s: float = 3.0

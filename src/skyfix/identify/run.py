@@ -40,6 +40,19 @@ def _vote_rows(idx: np.ndarray, k: int) -> np.ndarray:
     return idx[np.unique(np.linspace(0, len(idx) - 1, k).round().astype(int))]
 
 
+def _elevation_lengths_per_s(row) -> float:
+    """Net elevation rate of a track in body lengths per second (NaN without the columns)."""
+    try:
+        d_el = abs(float(row.exit_elevation_deg) - float(row.entry_elevation_deg))
+        dur, size = float(row.duration_s), float(row.size_median_deg)
+        float(row.min_elevation_deg), float(row.max_elevation_deg)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return float("nan")
+    if not (dur > 0 and size > 0):
+        return float("nan")
+    return d_el / dur / size
+
+
 def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: float,
                   config: IdentifyConfig) -> pd.DataFrame:
     """Add n_votes, cnn_mean_prob, cnn_score, score, class, confidence to track features.
@@ -49,7 +62,7 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     """
     c = config.decision
     f = feats.copy()
-    n_votes, mean_p, cnn_score, score = [], [], [], []
+    n_votes, mean_p, cnn_score, score, elev_lps = [], [], [], [], []
     ref = c.cnn_reference_prob if c.cnn_reference_prob > 0 else threshold
     lt_large = float(_logit(np.clip(ref, 1e-6, 1 - 1e-6)))
     ref_dot = c.cnn_dot_reference_prob if c.cnn_dot_reference_prob > 0 else ref
@@ -107,12 +120,22 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
         fr = row.get("detection_fraction", np.nan)
         if small and np.isfinite(fr) and c.fraction_tolerance > 0 and c.w_fraction > 0:
             z -= c.w_fraction * max(0.0, c.fraction_tolerance - fr) / c.fraction_tolerance
+        elr = _elevation_lengths_per_s(row)
+        if small and np.isfinite(elr) and c.climb_tolerance_per_s > 0 and c.w_climb > 0:
+            # level flight at speed v (body lengths/s) moves a body v sin(el) lengths/s in
+            # elevation; a climb or descent of w lengths/s adds w cos(el)
+            lo, hi = np.radians(row.min_elevation_deg), np.radians(row.max_elevation_deg)
+            allowed = (c.speed_tolerance_per_s * np.sin(np.clip(hi, 0, np.pi / 2))
+                       + c.climb_tolerance_per_s * np.cos(np.clip(lo, 0, np.pi / 2)))
+            z -= c.w_climb * min(c.climb_cap, max(0.0, elr - allowed) / c.climb_tolerance_per_s)
+        elev_lps.append(elr)
         n_votes.append(n)
         mean_p.append(float(np.mean(p)) if n else np.nan)
         cnn_score.append(s_cnn)
         score.append(z)
     z = np.asarray(score, float)
     prob = 1 / (1 + np.exp(-c.confidence_slope * z))
+    f["elevation_lengths_per_s"] = np.asarray(elev_lps, float)
     f["n_votes"] = np.asarray(n_votes, np.int64)
     f["cnn_mean_prob"] = mean_p
     f["cnn_score"] = cnn_score

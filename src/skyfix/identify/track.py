@@ -16,7 +16,7 @@ a second blob inside the extent of a moving track's blob is absorbed, tracks tha
 together inside each other's extent are merged, and per frame the largest blob is the
 track's detection, the others its parts (``part_of_track``). Tracks shorter than
 ``min_track_detections`` get ``track_id = -1``.
-With ``split_depth > 0`` (off by default) tracks are then cut where their motion changes
+With ``split_depth > 0`` (6 by default; 0 = off) tracks are then cut where their motion changes
 (:func:`split_where_motion_changes`: a bird that took over an aircraft's track at a crossing).
 
 :func:`nearest_neighbour_tracks` is the simple baseline (greedy nearest neighbour on angular
@@ -71,14 +71,14 @@ class TrackerConfig:
         frames (at least 2), they lie within each other's blob extent (the same rule as
         absorbing) and move together there (summed |step A - step B| <= 0.6 x the mean
         summed step): a large, close aircraft seen as several blobs becomes one track
-    split_depth : rounds of splitting tracks where their motion changes, 0 = off (default):
+    split_depth : rounds of splitting tracks where their motion changes (default 6; 0 = off):
         a track is cut in two where two great circles fit its rays far better than one
         (RMS residual >= ``split_gc_min_deg`` and both pieces together <= ``split_gc_ratio``
         of it), or where it turns back (the chords before and after the cut point more than
         ``split_reversal_deg`` apart, each > 2 deg); pieces are at least ``split_min_s`` and
         ``split_min_detections`` long. Undoes identity switches where a bird crosses an
-        aircraft (a track that is a bird, then the aircraft). Off by default: it raises
-        recall but exposes bird pieces to the decision (see docs/identify.md)
+        aircraft (a track that is a bird, then the aircraft). On by default since the
+        decision's climb term rejects the straight bird pieces it frees (docs/identify.md)
     """
 
     sigma_meas_deg: float = 0.25
@@ -95,7 +95,7 @@ class TrackerConfig:
     absorb_factor: float = 1.0
     absorb_min_rate_deg_s: float = 2.0
     merge_fraction: float = 0.5
-    split_depth: int = 0
+    split_depth: int = 6
     split_gc_min_deg: float = 1.5
     split_gc_ratio: float = 0.3
     split_reversal_deg: float = 135.0
