@@ -6,7 +6,7 @@
         simulate -> detect -> identify (track method and paper method) -> evaluate vs truth
     python bench/bench_identify.py --crops tests/data/identify_crops   # Table 3 by size
     python bench/bench_identify.py --skip-basic --eval OUT:SIMDIR [OUT:SIMDIR ...]
-        [--compare-model OLD.onnx] [--split-depth 6]
+        [--compare-model OLD.onnx] [--split-depth 0]
         re-run identify on existing detections (OUT/detect) with the current decision and
         with the previous one (before 2026-12-12), scored against SIMDIR/truth
 
@@ -209,13 +209,13 @@ PREVIOUS_DECISION = {"decision": {"w_slow": 0.0, "w_curv": 0.0, "w_jitter": 0.0,
 
 
 def bench_eval(out: Path, sim: Path, paper_band_deg: float | None = None,
-               compare_model: str | None = None, split_depth: int = 0) -> dict:
+               compare_model: str | None = None, split_depth: int | None = None) -> dict:
     """identify (current and previous decision, optionally the paper's method) on OUT/detect.
 
     ``compare_model``: also an older model with its own threshold as the CNN zero point (how
     the decision ran before 2026-12-12 11:30 UTC), e.g. the previous default.onnx.
     ``split_depth``: also the tracker with ``split_depth`` (tracks cut where their motion
-    changes; off by default).
+    changes; the default config uses split_depth 6, so pass 0 to compare without).
     """
     from skyfix.identify import IdentifyConfig, identify_run
     from skyfix.identify.evaluate import evaluate_identify
@@ -226,7 +226,7 @@ def bench_eval(out: Path, sim: Path, paper_band_deg: float | None = None,
         configs.append((f"model {Path(compare_model).name}", IdentifyConfig.from_dict(
             {"model": str(compare_model),
              "decision": {"cnn_reference_prob": 0.0, "cnn_dot_reference_prob": 0.0}})))
-    if split_depth:
+    if split_depth is not None:
         configs.append((f"tracker split_depth {split_depth}", IdentifyConfig.from_dict(
             {"tracker": {"split_depth": split_depth}})))
     if paper_band_deg is not None:
@@ -256,8 +256,9 @@ def main() -> None:
                     help="--eval: also the paper's method, band at this elevation (deg)")
     ap.add_argument("--compare-model", default=None, metavar="OLD.onnx",
                     help="--eval: also this model with its own threshold as zero point")
-    ap.add_argument("--split-depth", type=int, default=0,
-                    help="--eval: also the tracker with this split_depth (0: not run)")
+    ap.add_argument("--split-depth", type=int, default=None,
+                    help="--eval: also the tracker with this split_depth (0: no split; the "
+                         "default config splits)")
     ap.add_argument("--crops", default=None, help="held-out crop set for Table 3 (else "
                     "1600 per class from the simulator, seed 1001)")
     a = ap.parse_args()
