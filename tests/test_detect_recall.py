@@ -14,7 +14,7 @@ import pytest
 
 from skyfix.detect.config import DetectConfig
 from skyfix.detect.core import FrameDetector
-from skyfix.detect.evaluate import evaluate_detections, label_conditions
+from skyfix.detect.evaluate import evaluate_detections, label_conditions, match_detections
 from skyfix.detect.synthetic import SynthObject, render_frames, sky_image
 from skyfix.detect.video_detect import DETECTION_SCHEMA
 
@@ -123,6 +123,46 @@ def test_evaluation_warns_about_unfinished_videos(tmp_path):
     assert ev.format().startswith("WARNING: incomplete")
     out, truth = _write_run(tmp_path / "b", [(0, 20.0, 20.0)], labels, complete=False)
     assert "cut at frame 3" in evaluate_detections(out, truth).incomplete[0]
+
+
+def _dets(rows):
+    return pd.DataFrame([{"video": "seg-0001.mp4", "frame_index": f, "det_id": i, "u_px": u,
+                          "v_px": v, "area_px": a} for i, (f, u, v, a) in enumerate(rows)])
+
+
+def test_match_rule_needs_radius_from_extent_and_a_compatible_area():
+    # a 40 x 12 px aircraft (visible bbox area 480 px^2) passing in front of a swaying tree
+    tree = _label(1, "tree", 135, 65, size=90.0, box=(85, 15, 90, 90))
+    labels = [_label(f, "aircraft", 120, 50, size=40.0, box=(100, 44, 40, 12)) for f in range(4)]
+    labels.insert(1, tree)
+    dets = _dets([
+        (0, 121.0, 51.0, 300.0),    # the aircraft's own blob: matches
+        (1, 125.0, 55.0, 3850.0),   # the tree's 3850 px blob, 7 px away: not the aircraft
+        (2, 142.0, 50.0, 300.0),    # 22 px away: inside 0.5 x 40 + 3 = 23 px
+        (3, 144.5, 50.0, 300.0),    # 24.5 px away: beyond half the extent + blur
+    ])
+    lab, d = match_detections(dets, pd.DataFrame(labels))
+    air = lab[lab["class"] == "aircraft"].set_index("frame_index")
+    assert list(air["det_id"]) == [0, -1, 2, -1]
+    assert air.loc[0, "err_px"] == pytest.approx(math.hypot(1, 1))
+    # the huge blob is the tree's (inside its box), not a second part of the aircraft
+    assert list(d["truth_class"]) == ["aircraft", "tree", "aircraft", ""]
+    # the old loose rule (0.75 x size, no area test) would have credited both
+    lab_old, _ = match_detections(dets, pd.DataFrame(labels), match_size_factor=0.75,
+                                  match_blur_px=0.0, match_area_factor=math.inf)
+    assert list(lab_old[lab_old["class"] == "aircraft"]["det_id"]) == [0, 1, 2, 3]
+
+
+def test_match_rule_tiny_dot_gets_the_absolute_area_allowance():
+    # a 2 px aircraft (visible bbox 2 x 1): its blurred 20 px blob matches, a 60 px one not
+    labels = [_label(f, "aircraft", 50, 50, size=2.0, box=(49, 50, 2, 1)) for f in range(2)]
+    lab, _ = match_detections(_dets([(0, 51.0, 50.0, 20.0), (1, 51.0, 50.0, 60.0)]),
+                              pd.DataFrame(labels))
+    assert list(lab["det_id"]) == [0, -1]
+    # without area_px (older detection tables) only the radius applies
+    lab, _ = match_detections(_dets([(1, 51.0, 50.0, 60.0)]).drop(columns="area_px"),
+                              pd.DataFrame(labels))
+    assert list(lab["det_id"]) == [-1, 0]
 
 
 def test_label_conditions_without_mask_or_visible_fraction():

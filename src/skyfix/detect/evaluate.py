@@ -1,8 +1,21 @@
 """Detection quality against simulator truth: recall, precision, centroid error.
 
-Matching, per site and frame: every (detection, visible truth object) pair closer than
-``max(match_min_px, match_size_factor * size_px)`` is a candidate; pairs are taken nearest
-first, one-to-one. Then
+Matching, per site and frame (:func:`match_detections`, also used by
+:func:`skyfix.identify.evaluate.evaluate_identify`): a detection is a candidate for a visible
+aircraft only if
+
+- its centroid lies within ``max(match_min_px, match_size_factor * size_px + match_blur_px)``
+  of the truth centroid (``size_px`` is the larger side of the object's *visible* image
+  extent, so 0.5 x extent is the object's own half-width, plus a few pixels of blur), and
+- its blob (``area_px``) is not much larger than the object's visible image:
+  ``area_px <= match_area_factor * bbox_w_px * bbox_h_px + match_area_min_px`` (the visible
+  bbox area bounds the visible silhouette; the absolute allowance covers tiny dots whose
+  blurred, frame-differenced blob is a few pixels wide). A blob that is mostly something else
+  (a swaying tree that an aircraft passes behind) is not a detection of that object.
+
+Distractors (birds, insects, cars, trees: counted neither way) keep the loose radius
+``max(match_min_px, other_size_factor * size_px)`` and no area test: their blobs are often a
+swaying part of a large object. Candidates are taken nearest first, one-to-one. Then
 
 - recall (aircraft): matched visible aircraft labels / visible aircraft labels;
 - precision (aircraft): detections matched to an aircraft / (those + false detections); false
@@ -36,7 +49,8 @@ import pandas as pd
 
 from skyfix.errors import DataError
 
-__all__ = ["DetectionEvaluation", "evaluate_detections", "match_detections", "label_conditions",
+__all__ = ["DetectionEvaluation", "evaluate_detections", "match_detections", "area_compatible",
+           "label_conditions",
            "DEFAULT_RANGE_BINS_M", "DEFAULT_CONTRAST_BINS"]
 
 DEFAULT_RANGE_BINS_M = (0.0, 250.0, 500.0, 1000.0, 2000.0, 5000.0, math.inf)
@@ -107,9 +121,41 @@ def _f(x) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{x:.3f}"
 
 
-def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *, match_min_px: float = 3.0,
-                     match_size_factor: float = 0.75) -> tuple[pd.DataFrame, pd.DataFrame]:
+MATCH_MIN_PX = 3.0        # smallest match radius (px)
+MATCH_SIZE_FACTOR = 0.5   # match radius per px of visible extent: the object's half-width
+MATCH_BLUR_PX = 3.0       # added to the radius: blur, frame-differencing smear (px)
+MATCH_AREA_FACTOR = 4.0   # blob area at most this x the visible bbox area ...
+MATCH_AREA_MIN_PX = 25.0  # ... plus this (px^2): a tiny dot's blurred blob
+OTHER_SIZE_FACTOR = 0.75  # distractors: match radius per px of size (no area test)
+
+
+def area_compatible(area_px, bbox_w_px, bbox_h_px, *, match_area_factor: float = MATCH_AREA_FACTOR,
+                    match_area_min_px: float = MATCH_AREA_MIN_PX) -> np.ndarray:
+    """Whether detection blobs of ``area_px`` (px^2) can be detections of truth objects whose
+    visible part spans ``bbox_w_px`` x ``bbox_h_px``: ``area_px <= match_area_factor * w * h
+    + match_area_min_px``. Unknown areas (NaN) are compatible. Vectorized (numpy broadcast)."""
+    a = np.asarray(area_px, float)
+    lim = (match_area_factor * np.asarray(bbox_w_px, float) * np.asarray(bbox_h_px, float)
+           + match_area_min_px)
+    return ~(a > lim)
+
+
+def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *,
+                     match_min_px: float = MATCH_MIN_PX,
+                     match_size_factor: float = MATCH_SIZE_FACTOR,
+                     match_blur_px: float = MATCH_BLUR_PX,
+                     match_area_factor: float = MATCH_AREA_FACTOR,
+                     match_area_min_px: float = MATCH_AREA_MIN_PX,
+                     other_size_factor: float = OTHER_SIZE_FACTOR,
+                     aircraft_class: str = "aircraft") -> tuple[pd.DataFrame, pd.DataFrame]:
     """One-to-one nearest-first matching of detections and visible labels of one site.
+
+    The aircraft match rule (radius from the visible extent, blob area compatible with the
+    visible area; see the module doc; distractors keep ``other_size_factor * size_px``) uses
+    the area test only where the columns exist: without ``area_px``
+    in ``dets`` or ``bbox_w_px``/``bbox_h_px`` in ``labels`` the area test is skipped.
+    The same area test decides whether an unmatched blob inside an aircraft's box is a second,
+    partial detection of it ("aircraft-part").
 
     Returns (labels with ``det_id``, ``err_px``, ``du_px``, ``dv_px`` (NaN/-1 unmatched),
     detections with ``truth_class`` ("" when unmatched)).
@@ -121,11 +167,23 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *, match_min_px: 
     keys = ["frame_index"]
     if "video" in lab and "video" in dets and lab["video"].notna().all():
         keys = ["video", "frame_index"]
-    d = dets[keys + ["det_id", "u_px", "v_px"]].rename(columns={"u_px": "du", "v_px": "dv"})
-    pairs = d.merge(lab[keys + ["_li", tu, tv, "size_px"]], on=keys)
+    use_area = "area_px" in dets and {"bbox_w_px", "bbox_h_px"} <= set(lab.columns)
+    dcols = keys + ["det_id", "u_px", "v_px"] + (["area_px"] if use_area else [])
+    d = dets[dcols].rename(columns={"u_px": "du", "v_px": "dv"})
+    lcols = (keys + ["_li", "class", tu, tv, "size_px"]
+             + (["bbox_w_px", "bbox_h_px"] if use_area else []))
+    pairs = d.merge(lab[lcols], on=keys)
     pairs["dist"] = np.hypot(pairs["du"] - pairs[tu], pairs["dv"] - pairs[tv])
-    lim = np.maximum(match_min_px, match_size_factor * pairs["size_px"].to_numpy(float))
-    pairs = pairs[pairs["dist"].to_numpy() <= lim].sort_values("dist", kind="stable")
+    size = pairs["size_px"].to_numpy(float)
+    is_air = (pairs["class"] == aircraft_class).to_numpy()
+    lim = np.maximum(match_min_px, np.where(is_air, match_size_factor * size + match_blur_px,
+                                            other_size_factor * size))
+    ok = pairs["dist"].to_numpy() <= lim
+    if use_area:
+        ok &= ~is_air | area_compatible(pairs["area_px"], pairs["bbox_w_px"],
+                                        pairs["bbox_h_px"], match_area_factor=match_area_factor,
+                                        match_area_min_px=match_area_min_px)
+    pairs = pairs[ok].sort_values("dist", kind="stable")
     taken_d, taken_l, rows = set(), set(), []
     for det_id, li, dist, du, dv, u, v in zip(pairs["det_id"], pairs["_li"], pairs["dist"],
                                               pairs["du"], pairs["dv"], pairs[tu], pairs[tv]):
@@ -146,12 +204,16 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *, match_min_px: 
     # detection of one aircraft: counted as false in the precision)
     free = dets[dets["truth_class"] == ""]
     if len(free) and {"bbox_x_px", "bbox_w_px"} <= set(lab.columns):
-        b = free[keys + ["det_id", "u_px", "v_px"]].merge(
+        b = free[keys + ["det_id", "u_px", "v_px"] + (["area_px"] if use_area else [])].merge(
             lab[keys + ["class", "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]], on=keys)
         inside = ((b.u_px >= b.bbox_x_px - 2) & (b.u_px <= b.bbox_x_px + b.bbox_w_px + 2)
                   & (b.v_px >= b.bbox_y_px - 2) & (b.v_px <= b.bbox_y_px + b.bbox_h_px + 2))
+        if use_area:  # a blob far larger than the aircraft is not a part of it
+            inside &= (b["class"] != aircraft_class).to_numpy() | area_compatible(
+                b["area_px"], b["bbox_w_px"], b["bbox_h_px"],
+                match_area_factor=match_area_factor, match_area_min_px=match_area_min_px)
         b = b[inside].copy()
-        b["c"] = np.where(b["class"] == "aircraft", "aircraft-part", b["class"])
+        b["c"] = np.where(b["class"] == aircraft_class, "aircraft-part", b["class"])
         b = b.sort_values("c").drop_duplicates("det_id")  # "aircraft-part" sorts first
         part = dict(zip(b["det_id"], b["c"]))
         sel = dets["truth_class"] == ""
@@ -216,8 +278,12 @@ def _bin_table(m: pd.DataFrame, col: str, edges, min_size_px: float) -> pd.DataF
 
 def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=None,
                         range_bins_m=DEFAULT_RANGE_BINS_M, contrast_bins=DEFAULT_CONTRAST_BINS,
-                        min_size_px: float = 5.0, match_min_px: float = 3.0,
-                        match_size_factor: float = 0.75,
+                        min_size_px: float = 5.0, match_min_px: float = MATCH_MIN_PX,
+                        match_size_factor: float = MATCH_SIZE_FACTOR,
+                        match_blur_px: float = MATCH_BLUR_PX,
+                        match_area_factor: float = MATCH_AREA_FACTOR,
+                        match_area_min_px: float = MATCH_AREA_MIN_PX,
+                        other_size_factor: float = OTHER_SIZE_FACTOR,
                         aircraft_class: str = "aircraft") -> DetectionEvaluation:
     """Compare ``OUT/detect`` with ``DIR/truth/<site>/labels.parquet`` (see module doc).
 
@@ -228,6 +294,7 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
     sites : site names (default: every site with both detections and labels)
     range_bins_m, contrast_bins : bin edges
     min_size_px : centroid RMS over aircraft at least this large (truth size_px)
+    match_* : the match rule (see the module doc and :func:`match_detections`)
     """
     from skyfix.detect.survey_run import read_detections
 
@@ -266,9 +333,14 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
         if missing:
             raise DataError(lp, f"missing columns {sorted(missing)}")
         dets = read_detections(out_dir, site, columns=[
-            "video", "frame_index", "det_id", "u_px", "v_px", "contrast"])
+            "video", "frame_index", "det_id", "u_px", "v_px", "area_px", "contrast"])
         m, d = match_detections(dets, labels, match_min_px=match_min_px,
-                                match_size_factor=match_size_factor)
+                                match_size_factor=match_size_factor,
+                                match_blur_px=match_blur_px,
+                                match_area_factor=match_area_factor,
+                                match_area_min_px=match_area_min_px,
+                                other_size_factor=other_size_factor,
+                                aircraft_class=aircraft_class)
         m["site"] = site
         d["site"] = site
         air_m = m["class"] == aircraft_class
