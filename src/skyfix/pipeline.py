@@ -133,17 +133,16 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     return LocateResult(out, traj, timings, reused, failed)
 
 
-def failure_where(f: dict) -> str:
-    return f"{f['site']}/{f['video']}" if f.get("video") else f"site {f['site']}"
-
-
 def _mark_incomplete(summary: Path, failed: list) -> None:
     """Put an INCOMPLETE banner at the top of summary.txt, naming what was not detected."""
     lines = [f"INCOMPLETE RUN: {len(failed)} video(s) or site(s) were not detected whole; "
              "the results below use only what could be read:"]
-    lines += [f"  {failure_where(f)}: {f.get('error', 'incomplete')}" for f in failed]
+    from skyfix.detect.survey_run import describe_failure
+    from skyfix.fsutil import atomic_write_bytes
+
+    lines += [f"  {describe_failure(f)}" for f in failed]
     old = summary.read_text() if summary.is_file() else ""
-    summary.write_text("\n".join(lines) + "\n\n" + old)
+    atomic_write_bytes(summary, ("\n".join(lines) + "\n\n" + old).encode())
 
 
 # --- demo -----------------------------------------------------------------------------

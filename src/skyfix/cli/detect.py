@@ -30,6 +30,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from skyfix.detect import DetectConfig, detect_survey
+    from skyfix.detect.survey_run import describe_failure
     from skyfix.errors import ConfigError
     from skyfix.survey import load_survey
 
@@ -61,7 +62,6 @@ def run(args) -> int:
             line += f"; {n_bad} video(s) INCOMPLETE"
         print(line)
     for f in res.failed:
-        where = f"{f['site']}/{f['video']}" if f.get("video") else f"site {f['site']}"
-        print(f"skyfix detect: error: {where}: {f['error']}", file=sys.stderr)
+        print(f"skyfix detect: error: {describe_failure(f)}", file=sys.stderr)
     print(f"wrote {args.out}/detect/")
     return 1 if res.failed else 0

@@ -8,7 +8,8 @@ def register(sub) -> None:
         "locate", help="3D flight paths from a survey (detect, identify, fuse)",
         description="Run detection, aircraft identification and multi-site fusion on a "
                     "survey and write OUT/trajectory.csv (.geojson, .kml), OUT/fuse/ and "
-                    "OUT/summary.txt. Finished stages in OUT are reused.")
+                    "OUT/summary.txt. Finished stages in OUT are reused. Exit status 1 "
+                    "when a video could not be detected whole (summary.txt says INCOMPLETE).")
     p.add_argument("survey", help="the survey.toml")
     p.add_argument("-o", "--out", required=True, metavar="OUT", help="run folder")
     p.add_argument("--sites", nargs="+", metavar="SITE", help="use only these sites")
@@ -34,12 +35,11 @@ def run(args) -> int:
                  dask_address=args.dask, progress=not args.quiet)
     import sys
 
-    from skyfix.pipeline import failure_where
+    from skyfix.detect.survey_run import describe_failure
 
     print((Path(args.out) / "summary.txt").read_text(), end="")
     if not len(res.trajectory):
         print("no aircraft located (see OUT/fuse/pairs.csv and OUT/identify)")
     for f in res.failed:
-        print(f"skyfix locate: error: {failure_where(f)}: {f.get('error', 'incomplete')}",
-              file=sys.stderr)
+        print(f"skyfix locate: error: {describe_failure(f)}", file=sys.stderr)
     return 0 if res.complete else 1

@@ -33,7 +33,7 @@ from skyfix.survey import Survey, VideoSegment
 
 log = logging.getLogger(__name__)
 
-__all__ = ["detect_survey", "read_detections", "parquet_complete", "site_camera",
+__all__ = ["detect_survey", "describe_failure", "read_detections", "parquet_complete", "site_camera",
            "DetectSurveyResult"]
 
 LENS_FRAMES = 30
@@ -59,6 +59,12 @@ class DetectSurveyResult(dict):
 
     statuses: list
     failed: list
+
+
+def describe_failure(f: dict) -> str:
+    """``SITE/VIDEO: error`` (or ``site SITE: error``) for one entry of ``.failed``."""
+    where = f"{f['site']}/{f['video']}" if f.get("video") else f"site {f['site']}"
+    return f"{where}: {f.get('error', 'incomplete')}"
 
 
 def _fingerprint(segment: VideoSegment, config: DetectConfig, camera: Camera,
