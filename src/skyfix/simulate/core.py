@@ -273,7 +273,7 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
     seg_len = (int(round(scen.video.segment_s * scen.fps)) if scen.video.segment_s > 0
                else len(t_true))
     labels: list[dict] = []
-    videos, vid_of_frame, idx_in_vid = [], [], []
+    videos: list = []
     writer = None
     n_in_seg = 0
     from skyfix.survey import write_frames_csv
