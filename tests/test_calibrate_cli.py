@@ -211,6 +211,26 @@ def test_orientation_cli_goes_on_without_prior_when_the_video_has_no_rim(tmp_pat
     assert load_camera_toml(out).lens.cx_px == NOMINAL.lens.cx_px
 
 
+def test_orientation_cli_prefers_the_detect_stages_lens_circle_to_decoding(tmp_path, capsys):
+    from skyfix.detect.lens_circle import LensCircle, write_lens_circle_json
+
+    true = install_error_camera(NOMINAL)
+    # the survey's video has no rim: decoding it would give no prior; detect's
+    # lens_circle.json beside the detections has the true centre and must be used instead
+    site = _survey_with_video(tmp_path, np.full((960, 960, 3), 90, np.uint8))
+    obs = _adsb_files(tmp_path, true)
+    write_lens_circle_json(tmp_path / "lens_circle.json",
+                           LensCircle(true.lens.cx_px, true.lens.cy_px, 430.0, 0.1, "edge-fit", 400))
+    out = tmp_path / "fixed.toml"
+    assert main(["calibrate", "orientation", "--camera", str(tmp_path / "A" / "camera.toml"),
+                 *site, *obs, "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "lens circle in" in text and "no centre prior from" not in text
+    got = load_camera_toml(out)
+    assert got.lens.cx_px == pytest.approx(true.lens.cx_px, abs=0.3)
+    assert got.heading_deg == pytest.approx(true.heading_deg, abs=0.05)
+
+
 def test_orientation_cli_needs_a_site_and_observations(tmp_path, capsys):
     cam_in = tmp_path / "camera.toml"
     cam_in.write_text(camera_to_toml(NOMINAL))

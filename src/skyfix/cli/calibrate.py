@@ -83,8 +83,8 @@ def register(sub) -> None:
                         "is fitted jointly, held by this prior")
     o.add_argument("--center-from", type=Path, metavar="VIDEO_OR_IMAGE",
                    help="measure the centre prior as the lens circle of this video/image "
-                        "(default: --sun-video, else the site's first video in --survey, "
-                        "else a lens_circle.json of the detect stage beside --detections)")
+                        "(default: --sun-video, else the detect stage's lens_circle.json "
+                        "beside --detections, else the site's first video in --survey)")
     o.add_argument("--center-prior-sigma-px", type=float, default=0.2,
                    help="how far the principal point may sit from the lens circle's centre "
                         "(1-sigma, px; added in quadrature to the rim fit's own error; "
@@ -372,13 +372,20 @@ def _center_prior(args):
     src, explicit = args.center_from, args.center_from is not None
     if src is None and args.sun_video:
         src = args.sun_video[0]
-    if src is None and args.survey and args.site:
+    # the detect stage already fitted this site's lens circle: reuse it rather than decode
+    # the survey's video a second time
+    j = _lens_circle_json_near(args.detections, args.site) if src is None else None
+    if src is None and j is None and args.survey and args.site:
         from skyfix.survey import load_survey
 
         vids = load_survey(args.survey).site(args.site).videos
         src = vids[0].video if vids else None
-    circle = None
-    if src is not None:
+    if j is not None:
+        from skyfix.detect.lens_circle import read_lens_circle_json
+
+        circle = read_lens_circle_json(j)
+        where = f"lens circle in {j}"
+    elif src is not None:
         from skyfix.calibrate.center import lens_center
 
         try:
@@ -392,13 +399,7 @@ def _center_prior(args):
             return None
         where = f"lens circle of {src}"
     else:
-        j = _lens_circle_json_near(args.detections, args.site)
-        if j is None:
-            return None
-        from skyfix.detect.lens_circle import read_lens_circle_json
-
-        circle = read_lens_circle_json(j)
-        where = f"lens circle in {j}"
+        return None
     # the rim fit's own error (RMS residual over ~n points on the circle) and the assumed
     # offset of the principal point from the rim's centre, in quadrature
     n = max(int(getattr(circle, "n_points", 0) or 0), 3)
