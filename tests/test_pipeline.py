@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -129,3 +131,26 @@ def test_demo_on_tiny_reports_both_methods(tmp_path, capsys):
     assert np.isfinite(res.errors.iloc[-1].rms_3d_m)
     b = res.clock.set_index("site").loc["B"]
     assert abs(b.error_ms) < 10
+    # the evaluate CLIs on the same run give the demo's own figures and clean errors
+    js = tmp_path / "loc.json"
+    rc = main(["evaluate", "locate", str(tmp_path / "demo" / "run"),
+               str(tmp_path / "demo" / "survey"), "--json", str(js)])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "scenario 'tiny'" in printed
+    doc = json.loads(js.read_text())
+    assert np.isclose(doc["errors"][-1]["rms_3d_m"], res.errors.iloc[-1].rms_3d_m)
+    assert np.isclose(doc["clock"][1]["error_ms"], b.error_ms)
+    ji = tmp_path / "ident.json"
+    rc = main(["evaluate", "identify", str(tmp_path / "demo" / "run"),
+               str(tmp_path / "demo" / "survey" / "truth"), "--json", str(ji)])
+    printed = capsys.readouterr().out
+    ident = json.loads(ji.read_text())
+    assert rc == 0 and "Precision [%]" in printed
+    assert ident["tracks"]["passes_found"] >= 1
+    assert ident["detections"]["tp"] + ident["detections"]["fn"] > 50
+    rc = main(["evaluate", "locate", str(tmp_path / "nothing"), str(tmp_path / "demo" / "survey")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "trajectory.csv" in err and "Traceback" not in err
+    rc = main(["evaluate", "identify", str(tmp_path / "demo" / "run"), str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "sites.toml" in err and "Traceback" not in err

@@ -20,7 +20,8 @@ import pandas as pd
 from skyfix.errors import SkyfixError
 from skyfix.survey import Survey, load_survey
 
-__all__ = ["locate", "LocateResult", "demo", "DemoResult", "paper_method_points"]
+__all__ = ["locate", "LocateResult", "demo", "DemoResult", "evaluate_locate",
+           "paper_method_points"]
 
 
 @dataclass
@@ -209,8 +210,7 @@ def demo(out_dir: str | Path | None = None, *, scenario: str = "atsugi", seed: i
     Writes ``DIR/survey`` (the simulated survey and its truth), ``DIR/run`` (the locate run
     folder) and ``DIR/run/demo_report.txt``; prints the report.
     """
-    from skyfix.fuse.evaluate import summarize_errors, trajectory_errors
-    from skyfix.simulate import load_scenario, read_truth, simulate
+    from skyfix.simulate import load_scenario, simulate
 
     out = Path(out_dir) if out_dir is not None else Path("skyfix-demo")
     timings = {}
@@ -223,26 +223,79 @@ def demo(out_dir: str | Path | None = None, *, scenario: str = "atsugi", seed: i
     timings["simulate"] = time.perf_counter() - t0
     res = locate(sim.survey_path, out / "run", workers=workers, progress=progress)
     timings.update(res.timings_s)
-    survey = load_survey(sim.survey_path)
-    truth = read_truth(sim.truth_dir)
-    traj = res.trajectory
+    ev = evaluate_locate(out / "run", sim.truth_dir, survey_path=sim.survey_path,
+                         trajectory=res.trajectory, name=scen.name, timings=timings)
+    (out / "run" / "demo_report.txt").write_text(ev.report)
+    print(ev.report)
+    return replace(ev, out_dir=out)
+
+
+def evaluate_locate(run_dir: str | Path, truth_dir: str | Path, *,
+                    survey_path: str | Path | None = None, trajectory: pd.DataFrame | None = None,
+                    name: str | None = None, timings: dict | None = None) -> DemoResult:
+    """Compare a locate run with simulator truth, beside the paper's formula on the same rays.
+
+    Parameters
+    ----------
+    run_dir : the locate run folder (``trajectory.csv``, ``fuse/``, per-site tables)
+    truth_dir : the simulator's ``DIR`` or ``DIR/truth``
+    survey_path : survey.toml of the run (default: ``DIR/survey.toml`` beside the truth)
+    trajectory : the trajectory table (default: read ``run_dir/trajectory.csv``)
+    name, timings : shown in the report (default name: the survey folder's)
+
+    Returns
+    -------
+    DemoResult (``out_dir`` = run_dir): RMS errors binned by the aircraft's largest distance
+    to the sites, the same for the paper's eqs. 3-5 on the same rays, and the clock offsets
+    against truth (relative to the reference site).
+    """
+    from skyfix.errors import DataError
+    from skyfix.fuse.evaluate import summarize_errors, trajectory_errors
+    from skyfix.simulate import read_truth
+
+    run = Path(run_dir)
+    truth = read_truth(truth_dir)
+    if survey_path is None:
+        survey_path = truth.path.parent / "survey.toml"
+        if not survey_path.is_file():
+            raise DataError(survey_path, "no survey.toml beside the simulator truth; "
+                                         "give the survey explicitly")
+    survey = load_survey(survey_path)
+    if trajectory is None:
+        tp = run / "trajectory.csv"
+        if not tp.is_file():
+            raise DataError(tp, "no trajectory here: run `skyfix locate` first")
+        trajectory = pd.read_csv(tp)
+    traj = trajectory
+    if name is None:
+        import tomllib
+        try:
+            name = tomllib.loads(truth.scenario_text).get("name")
+        except tomllib.TOMLDecodeError:
+            name = None
+        name = name or Path(survey_path).resolve().parent.name
+    timings = dict(timings or {})
     if not len(traj):
-        report = (f"skyfix demo: scenario {scen.name!r}: no aircraft was located. The identify "
+        report = (f"skyfix: scenario {name!r}: no aircraft was located. The identify "
                   f"stage classified no track as an aircraft at two sites (see "
-                  f"{out / 'run' / 'identify'}/<site>_tracks.csv and "
-                  f"{out / 'run' / 'fuse' / 'pairs.csv'}); there is nothing to compare with "
+                  f"{run / 'identify'}/<site>_tracks.csv and "
+                  f"{run / 'fuse' / 'pairs.csv'}); there is nothing to compare with "
                   "the truth.\n")
-        (out / "run" / "demo_report.txt").write_text(report)
-        print(report)
         empty = pd.DataFrame()
-        return DemoResult(out, traj, empty, empty, empty, report, timings)
-    offs = pd.read_csv(out / "run" / "fuse" / "clock_offsets.csv")
+        return DemoResult(run, traj, empty, empty, empty, report, timings)
+    offs_path = run / "fuse" / "clock_offsets.csv"
+    if not offs_path.is_file():
+        raise DataError(offs_path, "missing: the fuse stage did not finish in this run folder")
+    offs = pd.read_csv(offs_path)
     ref = offs.loc[offs.reference.astype(bool), "site"].iloc[0]
+    missing = sorted(set(offs.site) - set(truth.clock_offsets_s))
+    if missing:
+        raise DataError(truth.path / "sites.toml", f"no truth for site(s) {missing} of the run")
     t_off = truth.clock_offsets_s[ref]
     sites_enu = survey.sites_enu
     err = trajectory_errors(traj, truth, sites_enu=sites_enu, time_offset_s=t_off)
     errors = summarize_errors(err)
-    paper = paper_method_points(out / "run", survey, traj) if len(traj) else np.zeros((0, 3))
+    paper = paper_method_points(run, survey, traj)
     perr = trajectory_errors(traj, truth, sites_enu=sites_enu, time_offset_s=t_off, points=paper)
     ok = np.isfinite(perr["err_3d_m"].to_numpy(float))
     paper_errors = summarize_errors(perr[ok])
@@ -251,11 +304,9 @@ def demo(out_dir: str | Path | None = None, *, scenario: str = "atsugi", seed: i
         "true_ms": [1e3 * (truth.clock_offsets_s[s] - t_off) for s in offs.site],
         "status": offs.status})
     clock["error_ms"] = clock.estimated_ms - clock.true_ms
-    report = _demo_report(scen.name, traj, errors, paper_errors, clock, ref, timings,
+    report = _demo_report(name, traj, errors, paper_errors, clock, ref, timings,
                           len(perr) - int(ok.sum()), len(perr))
-    (out / "run" / "demo_report.txt").write_text(report)
-    print(report)
-    return DemoResult(out, traj, errors, paper_errors, clock, report, timings)
+    return DemoResult(run, traj, errors, paper_errors, clock, report, timings)
 
 
 def _fmt_table(df: pd.DataFrame, sigma: bool = True) -> list[str]:
@@ -271,7 +322,7 @@ def _fmt_table(df: pd.DataFrame, sigma: bool = True) -> list[str]:
 
 
 def _demo_report(name, traj, errors, paper_errors, clock, ref, timings, n_paper_fail, n) -> str:
-    lines = [f"skyfix demo: scenario {name!r}",
+    lines = [f"skyfix: scenario {name!r}",
              f"located tracks: {traj['track_id'].nunique() if len(traj) else 0}, "
              f"epochs: {len(traj)}", "",
              "RMS error against the simulator's truth, skyfix (N-view, clock offsets "
@@ -288,5 +339,6 @@ def _demo_report(name, traj, errors, paper_errors, clock, ref, timings, n_paper_
         sig = f"+-{r.sigma_ms:5.2f}" if np.isfinite(r.sigma_ms) else "       "
         lines.append(f"  {r.site:>8s} {r.estimated_ms:+8.2f} ms {sig} {r.true_ms:+8.2f} ms "
                      f"{r.error_ms:+7.2f} ms  {r.status}")
-    lines += ["", "time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
+    if timings:
+        lines += ["", "time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
     return "\n".join(lines) + "\n"

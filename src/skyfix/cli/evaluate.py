@@ -1,7 +1,7 @@
-"""``skyfix evaluate detect|classify``: measure a stage against ground truth.
+"""``skyfix evaluate detect|classify|identify|locate``: measure a stage against ground truth.
 
-The subcommands live in ``_evaluate_detect.py`` (detect stage) and ``_evaluate_classify.py``
-(identify stage); each defines ``register(subparsers)`` like a top-level command module.
+The subcommands live in ``_evaluate_<stage>.py`` (detect, classify: the crop classifier,
+identify, locate); each defines ``register(subparsers)`` like a top-level command module.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ def register(sub) -> None:
     p = sub.add_parser("evaluate", help="measure a stage against ground truth",
                        description=__doc__)
     inner = p.add_subparsers(dest="evaluate_command", metavar="STAGE")
-    for name in ("_evaluate_detect", "_evaluate_classify"):
+    for name in ("_evaluate_detect", "_evaluate_classify", "_evaluate_identify",
+                 "_evaluate_locate"):
         try:
             module = importlib.import_module(f"skyfix.cli.{name}")
         except ModuleNotFoundError as exc:
