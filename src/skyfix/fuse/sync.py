@@ -81,6 +81,13 @@ class _Problem:
     the other sites are interpolated linearly with their interpolated rays' own sigma. Both
     keep the cost free of a ripple at the frame period (the interpolation phase changes the
     noise of interpolated rays, which would otherwise dominate the clock signal).
+
+    Where the anchor does not see the object (its track starts later, ends earlier or has a
+    gap) but two or more other sites do, the next site of the group is the anchor, on its
+    own frame times there, and so on: every pair of sites counts (B-C where A is blind),
+    not only the pairs with the first anchor. Those extra entries share the group's
+    members; an entry's earlier anchors are masked out of it, and its epochs where an
+    earlier anchor sees the object are dropped (:meth:`set_mask`), so no epoch counts twice.
     """
 
     def __init__(self, groups, site_names, sites_enu, config, offsets0, ref, model="clock"):
@@ -91,25 +98,52 @@ class _Problem:
         # sigmas, every epoch as it is (the offset that best closes this group's rays,
         # aspect-difference lag included: what its triangulation needs)
         self.model = model
-        self.groups = ([{s: _white_copy(tr) for s, tr in m.items()} for m in groups]
-                       if model == "clock" else list(groups))
-        self.k_corr = []
-        for m in groups:
-            steps = np.concatenate([np.diff(tr.t_s) for tr in m.values() if len(tr) > 1]
-                                   or [np.array([1.0])])
-            self.k_corr.append(max(1.0, config.corr_time_s / float(np.median(steps)))
-                               if model == "clock" else 1.0)
+        members = ([{s: _white_copy(tr) for s, tr in m.items()} for m in groups]
+                   if model == "clock" else list(groups))
         self.site_names = site_names
         self.o = sites_enu
         self.cfg = config
-        self.anchor = []
-        self.epochs = []
-        for m in self.groups:
-            name = site_names[ref] if site_names[ref] in m else next(
+        # one entry per (group, anchor): members, anchor index, epochs (anchor clock),
+        # k_corr, earlier anchors of the group (masked out of this entry)
+        self.groups, self.anchor, self.epochs, self.k_corr, self.prior = [], [], [], [], []
+        lim = config.max_clock_offset_s + 0.05
+        shifts = np.linspace(-lim, lim, 9)
+        for m in members:
+            steps = np.concatenate([np.diff(tr.t_s) for tr in m.values() if len(tr) > 1]
+                                   or [np.array([1.0])])
+            kc = (max(1.0, config.corr_time_s / float(np.median(steps)))
+                  if model == "clock" else 1.0)
+            first = site_names[ref] if site_names[ref] in m else next(
                 n for n in site_names if n in m)
-            a = site_names.index(name)
-            self.anchor.append(a)
-            self.epochs.append(m[name].t_s.copy())
+            order = [first] + [n for n in site_names if n in m and n != first]
+            for j, name in enumerate(order):
+                a = site_names.index(name)
+                t = m[name].t_s.copy()
+                prior = [site_names.index(n) for n in order[:j]]
+                if prior:
+                    others = [n for n in order[j + 1:]]
+                    if not others:
+                        break
+                    # this anchor's frames where an earlier anchor may be blind (at any
+                    # offset the fit may try) and another site may see the object
+                    tr_ = t - offsets0[a]
+                    blind = np.zeros(len(t), bool)
+                    seen = np.zeros(len(t), bool)
+                    for sh in shifts:
+                        for p in prior:
+                            blind |= ~m[site_names[p]].sample(
+                                tr_ + sh + offsets0[p], config.max_gap_s, "linear")[2]
+                        for n in others:
+                            seen |= m[n].sample(tr_ + sh + offsets0[site_names.index(n)],
+                                                config.max_gap_s, "linear")[2]
+                    t = t[blind & seen]
+                    if len(t) == 0:
+                        continue
+                self.groups.append(m)
+                self.anchor.append(a)
+                self.epochs.append(t)
+                self.k_corr.append(kc)
+                self.prior.append(prior)
         total = sum(len(t) for t in self.epochs)
         if total > config.clock_max_epochs:  # thin evenly, keep the geometry's spread
             step = total / config.clock_max_epochs
@@ -132,11 +166,16 @@ class _Problem:
     def set_mask(self, offsets):
         m = 0.05
         masks = []
-        for members, a, t in zip(self.groups, self.anchor, self.epochs):
+        for members, a, t, prior in zip(self.groups, self.anchor, self.epochs, self.prior):
             _, _, v0 = self._sample(members, a, t, offsets, -m)
             _, _, v1 = self._sample(members, a, t, offsets, +m)
             v = v0 & v1
             v[:, a] = True
+            if prior:
+                # epochs an earlier anchor of the group sees (at either shift: a margin
+                # at the edges of its coverage) are its entry's, not this one's
+                covered = (v0[:, prior] | v1[:, prior]).any(-1)
+                v &= ~covered[:, None]
             v &= (v.sum(-1) >= 2)[:, None]
             masks.append(v)
         self.masks = masks
