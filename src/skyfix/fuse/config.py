@@ -74,8 +74,26 @@ class FuseConfig:
     # the sites see, as a time shift), as a fraction of its extent / speed. Measured on the
     # atsugi simulations (2026-12-12, 4 surveys): 2.6-3.6 %
     lag_prior_fraction: float = 0.03
+    # fit the clocks a second time without the ray samples that the triangulation rejects
+    # at the first fit's offsets, where they come in runs lasting clock_refit_min_run_s
+    # (skyfix.fuse.core._without_misclosed; single outliers the fit's robust loss handles)
+    clock_refit_without_outliers: bool = True
+    clock_refit_min_run_s: float = 0.2
+    # ... unless a site of the group would lose more than this fraction of its samples
+    clock_refit_max_fraction: float = 0.2
     clock_blocks: int = 10
     clock_max_epochs: int = 4000
+    # extent consistency (skyfix.fuse.core.extent_consistency): a ray whose blob is larger
+    # than the object's physical extent seen from the other sites allows (angular extent x
+    # triangulated range, beyond ``extent_ratio_tolerance`` x it plus ``extent_tolerance_px``)
+    # gets ``extent_excess_fraction`` x the excess added to its sigma (0 = off): a blob
+    # merged with clutter or smeared has its centroid off by up to half the excess
+    extent_excess_fraction: float = 0.5
+    extent_ratio_tolerance: float = 1.5
+    extent_tolerance_px: float = 2.0
+    # ... and a ray whose blob exceeds this x the expected extent (+ the pixel tolerance)
+    # is dropped (0 = never)
+    extent_reject_ratio: float = 2.5
     # triangulation and outliers
     outlier_p: float = 1e-3
     min_convergence_deg: float = 1.0
@@ -136,6 +154,16 @@ class FuseConfig:
         cfg = replace(default, **kw)
         if not 0 < cfg.outlier_p < 1:
             raise ConfigError(file, f"{where}.outlier_p", "a probability in (0, 1)", cfg.outlier_p)
+        if cfg.extent_reject_ratio and cfg.extent_reject_ratio < cfg.extent_ratio_tolerance:
+            raise ConfigError(file, f"{where}.extent_reject_ratio",
+                              "0 (off) or a ratio >= extent_ratio_tolerance",
+                              cfg.extent_reject_ratio)
+        if cfg.extent_ratio_tolerance < 1:
+            raise ConfigError(file, f"{where}.extent_ratio_tolerance", "a ratio >= 1",
+                              cfg.extent_ratio_tolerance)
+        if not 0 < cfg.clock_refit_max_fraction <= 1:
+            raise ConfigError(file, f"{where}.clock_refit_max_fraction", "a fraction in (0, 1]",
+                              cfg.clock_refit_max_fraction)
         if not 0 < cfg.assoc_min_fraction <= 1:
             raise ConfigError(file, f"{where}.assoc_min_fraction", "a fraction in (0, 1]",
                               cfg.assoc_min_fraction)

@@ -8,6 +8,14 @@ chi-square(2) quantile ``1 - outlier_p`` is dropped (worst first) and the point 
 an epoch whose total chi-square (``2 n - 3`` degrees of freedom) still fails is dropped
 (with two rays this is the only test possible: which ray is wrong cannot be told).
 
+Blobs that are not (only) the aircraft: before the clock fit, a ray whose blob is larger
+than the object's physical extent seen from the other sites implies gets the excess in its
+sigma, or is dropped when it is mostly something else (:func:`extent_consistency`); the
+clocks are fitted again without runs of rays that the triangulation then rejects
+(``_without_misclosed``); outliers are judged on the model sigmas, without the extent
+term, which only weights the epochs kept. Measured on the demo survey (BENCHMARKS.md,
+``## locate``): a site's blob that slid onto the treeline behind the departing aircraft.
+
 Honest sigmas: each ray's sigma comes from its track's measured pixel noise through the lens
 model. Per track, the median of the epochs' chi-square over its median under the model is a
 variance factor; when it exceeds 1 (errors beyond the white pixel noise: calibration,
@@ -29,12 +37,13 @@ from scipy.stats import chi2 as chi2_dist
 from skyfix.fuse.associate import associate
 from skyfix.fuse.config import FuseConfig
 from skyfix.fuse.smooth import rts_smooth
-from skyfix.fuse.sync import (_aspect_sigma, _white_copy, estimate_clock_offsets,
+from skyfix.fuse.sync import (_aspect_sigma, estimate_clock_offsets,
                               estimate_group_offsets, group_epochs, sample_group)
 from skyfix.fuse.tracks import RayTrack, merge_tracks
 from skyfix.triangulate import Triangulation, TriangulationFlag, triangulate
 
-__all__ = ["FusedTrack", "FuseResult", "fuse_tracks", "triangulate_robust"]
+__all__ = ["FusedTrack", "FuseResult", "fuse_tracks", "triangulate_robust",
+           "extent_consistency"]
 
 log = logging.getLogger("skyfix.fuse")
 
@@ -225,6 +234,82 @@ def _drop_ground_objects(members, site_names, o, cfg):
     return keep, dropped
 
 
+def extent_consistency(members: dict[str, RayTrack], site_names: list[str], sites_enu,
+                       config: FuseConfig) -> dict[str, RayTrack]:
+    """The group's tracks with the sigma of rays whose blob is too large inflated.
+
+    The same object seen from two sites has about one physical extent: the blob's angular
+    extent times its range. Where one site's blob is much larger than the others' imply at
+    its range (merged with clutter behind it, a smeared close pass, a held blob that stays
+    when the object has gone), its centroid may be anywhere in the excess: each ray of site
+    k gets ``extent_excess_fraction * max(0, ext_k - tol * L_ref / r_k - tol_px * px_k)``
+    (rad) added to its sigma, ``L_ref`` being the median physical extent of the other
+    sites' rays at that time, ``r_k`` the range from a first triangulation at the site's
+    own sample times (clock offsets ignored: tens of ms move the range by metres, the ratio
+    not at all). The added part is kept in ``sigma_extent_rad`` (the smoother weights it
+    as time-correlated). Samples whose blob exceeds ``extent_reject_ratio`` x the
+    expected extent (+ the pixel tolerance) are dropped: such a blob is mostly something
+    else. Groups of one site, tracks without extents, or a fraction of 0 are returned as
+    they are.
+    """
+    frac = config.extent_excess_fraction
+    if frac <= 0 or len(members) < 2:
+        return members
+    o = np.asarray(sites_enu, float)
+    zero = np.zeros(len(site_names))
+    out = dict(members)
+    bad = int(TriangulationFlag.BEHIND_CAMERA | TriangulationFlag.BELOW_GROUND)
+    for name, tr in members.items():
+        if not np.any(tr.extent_rad > 0):
+            continue
+        k = site_names.index(name)
+        t = tr.t_s
+        rays, sig, valid = sample_group(members, site_names, t, zero, config.max_gap_s)
+        if not (valid.sum(-1) >= 2).any():
+            continue
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tri = triangulate(o, np.where(valid[..., None], rays, [0.0, 0.0, 1.0]),
+                              np.where(valid, sig, 1.0), valid, min_convergence_deg=0.0)
+            X = tri.point_enu
+            ok = (np.isfinite(X).all(-1) & ((tri.flags & bad) == 0) & (valid.sum(-1) >= 2))
+            r = np.linalg.norm(X[:, None, :] - o[None], axis=-1)          # (E, N)
+            L = np.full(valid.shape, np.nan)
+            for j, other in enumerate(site_names):
+                if other in members and j != k:
+                    ext = np.interp(t, members[other].t_s, members[other].extent_rad)
+                    L[:, j] = np.where(valid[:, j] & (ext > 0), ext * r[:, j], np.nan)
+            has = np.isfinite(L).any(-1) & ok
+            L_ref = np.nanmedian(np.where(has[:, None], L, 0.0), axis=-1)
+            expected = L_ref / r[:, k]
+            tol = config.extent_tolerance_px * tr.px_rad
+            excess = tr.extent_rad - config.extent_ratio_tolerance * expected - tol
+            reject = has & (config.extent_reject_ratio > 0) & (
+                tr.extent_rad > config.extent_reject_ratio * expected + tol)
+        s_ext = np.where(has & np.isfinite(excess), frac * np.clip(excess, 0.0, None), 0.0)
+        if not np.any(s_ext > 0):
+            continue
+        keep = ~reject if (~reject).sum() >= 2 else np.ones(len(t), bool)
+        out[name] = RayTrack(tr.site, tr.track_id, tr.t_s[keep], tr.rays_enu[keep],
+                             np.hypot(tr.sigma_rad, s_ext)[keep], tr.sigma_corr_rad[keep],
+                             tr.extent_rad[keep], tr.px_rad[keep],
+                             np.hypot(tr.sigma_extent_rad, s_ext)[keep])
+        log.debug("site %s track %s: %d of %d rays' blobs larger than the other sites "
+                  "imply (sigma raised by up to %.2f deg), %d dropped", name, tr.track_id,
+                  int((s_ext > 0).sum()), len(t), np.degrees(s_ext.max()),
+                  int((~keep).sum()))
+    return out
+
+
+def _site_part(members, site_names, t, offsets, attr):
+    """A per-sample attribute of each site's track (E, N) at reference times ``t``."""
+    out = np.zeros((len(t), len(site_names)))
+    for k, name in enumerate(site_names):
+        tr = members.get(name)
+        if tr is not None:
+            out[:, k] = np.interp(t + offsets[k], tr.t_s, getattr(tr, attr))
+    return out
+
+
 def _ml_process_noise(t, X, R, k_corr: float, grid) -> tuple:
     """The process noise density of highest innovation likelihood, judged on epochs one
     correlation time apart (``k_corr`` epochs) with their full covariance ``R``.
@@ -253,6 +338,123 @@ def _segments(t: np.ndarray, gap_s: float):
     return list(zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(t)]])))
 
 
+def _model_copy(tr: RayTrack) -> RayTrack:
+    """The track with only the white part of its ray sigmas: without the centroid wander
+    (``sigma_corr_rad``) and without the extent-consistency term."""
+    white = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_corr_rad ** 2
+                            - tr.sigma_extent_rad ** 2, 0, None))
+    return RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, np.maximum(white, 1e-9),
+                    np.zeros_like(white), tr.extent_rad, tr.px_rad)
+
+
+def _epoch_triangulation(m, site_names, o, offsets, cfg):
+    """Sample a group on common epochs and triangulate them with outlier rejection and the
+    track's variance factor. Returns (t, step, rays, sig, valid, diff, tri, vout, total,
+    ok, F), ``diff`` (E, N) being the slowly varying part of the ray sigmas (aspect and
+    extent terms), or None with fewer than ``min_fused_epochs`` epochs.
+
+    Outliers are judged on the rays' model sigmas (white noise, aspect term), not on the
+    extent-consistency term: that term says a blob's centroid is unreliable, it does not
+    make a ray that misses the others by many sigma consistent. The kept epochs are then
+    triangulated with it."""
+    step = cfg.epoch_step_s or float(np.median(np.concatenate(
+        [np.diff(tr.t_s) for tr in m.values() if len(tr) > 1])))
+    t = group_epochs(m, site_names, offsets, step, cfg.max_gap_s)
+    if len(t) < cfg.min_fused_epochs:
+        return None
+    diff = None
+    s_ext = np.zeros((len(t), len(site_names)))
+    if cfg.wander_common:
+        # rays: their white noise and the differential (aspect) part of the centroid
+        # error; the common part is a 3D covariance of the point (_common_cov)
+        mw = {s_: _model_copy(tr) for s_, tr in m.items()}
+        rays, sig, valid = sample_group(mw, site_names, t, offsets, cfg.max_gap_s)
+        diff = _aspect_sigma(mw, site_names, t, offsets, rays, valid,
+                             cfg.clock_aspect_fraction)
+        sig = np.hypot(sig, diff)
+        s_ext = np.where(valid, _site_part(m, site_names, t, offsets, "sigma_extent_rad"), 0.0)
+    else:
+        rays, sig, valid = sample_group(m, site_names, t, offsets, cfg.max_gap_s)
+    tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
+    F = 1.0
+    if cfg.inflate_from_residuals:
+        n = vout.sum(-1)
+        sel = ok & (n >= 2)
+        if sel.sum() >= 5:
+            F = max(float(np.median(total[sel] / chi2_dist.ppf(0.5, 2 * n[sel] - 3))), 1.0)
+        if F > 1.0:
+            sig = sig * np.sqrt(F)
+            tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
+    if np.any(s_ext > 0):
+        # the extent part is as slowly varying as the aspect part: both go into the
+        # correlated covariance (diff), and into the kept epochs' triangulation
+        sig = np.hypot(sig, s_ext * np.sqrt(F))
+        diff = np.hypot(diff, s_ext)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tri = triangulate(o, np.where(vout[..., None], rays, [0.0, 0.0, 1.0]),
+                              np.where(vout, sig, 1.0), vout,
+                              min_convergence_deg=cfg.min_convergence_deg)
+    return t, step, rays, sig, valid, diff, tri, vout, total, ok, F
+
+
+def _without_misclosed(m, site_names, o, offsets, cfg):
+    """The group's tracks without the samples behind rays that the triangulation rejects
+    (a ray dropped as an outlier, or every ray of an epoch whose misclosure fails the
+    chi-square test), for the clock fits. A blob merged with clutter for a second or two
+    misses the other sites' rays by many sigma; the clock fit, whose robust loss copes
+    with single outliers, would otherwise bend the offset to close such a run part-way.
+    Only runs lasting ``clock_refit_min_run_s`` are removed, and nothing when a site would
+    lose more than ``clock_refit_max_fraction`` of its samples (then the misclosure is
+    systematic: a camera's orientation, not a transient blob). Returns (members, number of
+    samples removed)."""
+    ep = _epoch_triangulation(m, site_names, o, offsets, cfg)
+    if ep is None:
+        return m, 0
+    t, step, _, _, valid, _, _, vout, _, ok, _ = ep
+    bad = valid & (~vout | ~ok[:, None])
+    # single outliers the clock fit's robust loss handles; runs of them bend it
+    bad = np.column_stack([_long_runs(t, bad[:, k], cfg.clock_refit_min_run_s)
+                           for k in range(bad.shape[1])])
+    out, n_removed = dict(m), 0
+    for k, name in enumerate(site_names):
+        tr = m.get(name)
+        if tr is None or not bad[:, k].any():
+            continue
+        tb = t[bad[:, k]] + offsets[k]            # this site's clock
+        i = np.searchsorted(tb, tr.t_s)
+        near = np.minimum(np.abs(tr.t_s - tb[np.clip(i, 0, len(tb) - 1)]),
+                          np.abs(tr.t_s - tb[np.clip(i - 1, 0, len(tb) - 1)]))
+        drop = near < 0.75 * step                  # the samples those epochs interpolate
+        if drop.mean() > cfg.clock_refit_max_fraction:
+            # misclosed at a large part of the track: a systematic error (a camera's
+            # orientation, a wrong association), not a blob on clutter: left as it is
+            return m, 0
+        if not drop.any() or (~drop).sum() < 2:
+            continue
+        keep = ~drop
+        out[name] = RayTrack(tr.site, tr.track_id, tr.t_s[keep], tr.rays_enu[keep],
+                             tr.sigma_rad[keep], tr.sigma_corr_rad[keep],
+                             tr.extent_rad[keep], tr.px_rad[keep],
+                             tr.sigma_extent_rad[keep])
+        n_removed += int(drop.sum())
+    return out, n_removed
+
+
+def _long_runs(t, flag, min_s):
+    """``flag`` (E,) kept only in runs of flagged epochs spanning at least ``min_s``
+    (unflagged gaps of up to a tenth of ``min_s``, at least 2.5 epoch steps, are bridged)."""
+    out = np.zeros(len(t), bool)
+    idx = np.flatnonzero(flag)
+    if not len(idx):
+        return out
+    bridge = max(0.1 * min_s, 2.5 * float(np.median(np.diff(t)))) if len(t) > 1 else 0.0
+    cuts = np.flatnonzero(np.diff(t[idx]) > bridge) + 1
+    for run in np.split(idx, cuts):
+        if t[run[-1]] - t[run[0]] >= min_s:
+            out[run[0]:run[-1] + 1] = flag[run[0]:run[-1] + 1]
+    return out
+
+
 def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                 config: FuseConfig | None = None) -> FuseResult:
     """Associate, synchronize, triangulate and smooth per-site ray tracks.
@@ -275,42 +477,34 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         members.append({s: merge_tracks(sorted(p, key=lambda r: r.t_start_s))
                         for s, p in by_site.items()})
     members, dropped = _drop_ground_objects(members, site_names, o, cfg)
+    members = [extent_consistency(m, site_names, o, cfg) for m in members]
     offsets_df = estimate_clock_offsets(members, site_names, o, cfg)
-    clock_offsets = offsets_df["offset_s"].to_numpy(float)
-
     n_groups = np.array([sum(1 for m in members if n in m and len(m) >= 2)
                          for n in site_names])
+    clean = members
+    if cfg.clock_refit_without_outliers and cfg.estimate_clock_offsets:
+        # refit the clocks on the rays the triangulation keeps (see _without_misclosed)
+        clean, removed = [], 0
+        for m in members:
+            off0 = estimate_group_offsets(m, site_names, o, cfg, offsets_df, n_groups)[0]
+            cm, nr = _without_misclosed(m, site_names, o, off0, cfg)
+            clean.append(cm)
+            removed += nr
+        if removed:
+            log.info("clock fit again without %d misclosed ray samples", removed)
+            offsets_df = estimate_clock_offsets(clean, site_names, o, cfg)
+    clock_offsets = offsets_df["offset_s"].to_numpy(float)
+
     fused: list[FusedTrack] = []
     assoc_rows = []
-    for m in members:
+    for m, cm in zip(members, clean):
         # the shift that closes this object's rays: clock + its apparent (aspect) lag
-        offsets, off_sigma, off_status = estimate_group_offsets(m, site_names, o, cfg,
+        offsets, off_sigma, off_status = estimate_group_offsets(cm, site_names, o, cfg,
                                                                 offsets_df, n_groups)
-        step = cfg.epoch_step_s or float(np.median(np.concatenate(
-            [np.diff(tr.t_s) for tr in m.values() if len(tr) > 1])))
-        t = group_epochs(m, site_names, offsets, step, cfg.max_gap_s)
-        if len(t) < cfg.min_fused_epochs:
+        ep = _epoch_triangulation(m, site_names, o, offsets, cfg)
+        if ep is None:
             continue
-        if cfg.wander_common:
-            # rays: their white noise and the differential (aspect) part of the centroid
-            # error; the common part is a 3D covariance of the point (_common_cov)
-            mw = {s_: _white_copy(tr) for s_, tr in m.items()}
-            rays, sig, valid = sample_group(mw, site_names, t, offsets, cfg.max_gap_s)
-            diff = _aspect_sigma(mw, site_names, t, offsets, rays, valid,
-                                 cfg.clock_aspect_fraction)
-            sig = np.hypot(sig, diff)
-        else:
-            rays, sig, valid = sample_group(m, site_names, t, offsets, cfg.max_gap_s)
-        tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
-        F = 1.0
-        if cfg.inflate_from_residuals:
-            n = vout.sum(-1)
-            sel = ok & (n >= 2)
-            if sel.sum() >= 5:
-                F = max(float(np.median(total[sel] / chi2_dist.ppf(0.5, 2 * n[sel] - 3))), 1.0)
-            if F > 1.0:
-                sig = sig * np.sqrt(F)
-                tri, vout, total, ok = triangulate_robust(o, rays, sig, valid, cfg)
+        t, step, rays, sig, valid, diff, tri, vout, total, ok, F = ep
         n_out_rays = int((valid & ~vout).sum())
         tri_valid = vout
         n_out_epochs = int((~ok).sum())

@@ -42,6 +42,12 @@ class RayTrack:
         object's centroid wander), which smoothing does not average away
     extent_rad : (n,) angular extent of the blob (larger bbox side), 0 when unknown; the
         clock fit's aspect-difference error model scales with it
+    px_rad : (n,) angular size of one pixel at each sample (rad), 0 when unknown (the
+        extent-consistency test's pixel tolerance, skyfix.fuse.core)
+    sigma_extent_rad : (n,) the part of sigma_rad added by the extent-consistency test
+        (:func:`skyfix.fuse.core.extent_consistency`): a blob larger than the object it
+        should be (merged with something, smeared) has its centroid off by up to half the
+        excess; correlated in time like the centroid wander
     """
 
     site: str
@@ -51,6 +57,8 @@ class RayTrack:
     sigma_rad: np.ndarray
     sigma_corr_rad: np.ndarray | None = None
     extent_rad: np.ndarray | None = None
+    px_rad: np.ndarray | None = None
+    sigma_extent_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         order = np.argsort(self.t_s, kind="stable")
@@ -67,6 +75,11 @@ class RayTrack:
         ex = 0.0 if self.extent_rad is None else self.extent_rad
         self.extent_rad = np.broadcast_to(np.asarray(ex, float),
                                           (len(order),))[order][keep].copy()
+        pr = 0.0 if self.px_rad is None else self.px_rad
+        self.px_rad = np.broadcast_to(np.asarray(pr, float), (len(order),))[order][keep].copy()
+        se = 0.0 if self.sigma_extent_rad is None else self.sigma_extent_rad
+        self.sigma_extent_rad = np.broadcast_to(np.asarray(se, float),
+                                                (len(order),))[order][keep].copy()
         self._segments = None
         self._seg_gap = None
 
@@ -254,7 +267,8 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
             corr_px = config.sigma_size_fraction * size
         px_rad = camera.angular_sigma_rad(u, v, 1.0) if camera is not None else 1 / 275.0
         out.append(RayTrack(site, int(tid), t, rays, px_rad * np.hypot(spx, corr_px),
-                            px_rad * corr_px, px_rad * (size if size is not None else 0.0)))
+                            px_rad * corr_px, px_rad * (size if size is not None else 0.0),
+                            px_rad))
     return out
 
 
@@ -285,4 +299,6 @@ def merge_tracks(parts: list[RayTrack]) -> RayTrack:
                     np.concatenate([p.rays_enu for p in parts]),
                     np.concatenate([p.sigma_rad for p in parts]),
                     np.concatenate([p.sigma_corr_rad for p in parts]),
-                    np.concatenate([p.extent_rad for p in parts]))
+                    np.concatenate([p.extent_rad for p in parts]),
+                    np.concatenate([p.px_rad for p in parts]),
+                    np.concatenate([p.sigma_extent_rad for p in parts]))

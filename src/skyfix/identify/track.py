@@ -39,7 +39,7 @@ __all__ = ["TrackerConfig", "Tracker", "track_detections", "nearest_neighbour_tr
            "split_where_motion_changes"]
 
 _BIG = 1e9
-_ZERO_OK = {"split_depth"}  # TrackerConfig fields where 0 (off) is allowed
+_ZERO_OK = {"split_depth", "max_size_ratio"}  # TrackerConfig fields where 0 (off) is allowed
 
 
 def _expected(name: str) -> str:
@@ -79,6 +79,12 @@ class TrackerConfig:
         ``split_min_detections`` long. Undoes identity switches where a bird crosses an
         aircraft (a track that is a bird, then the aircraft). On by default since the
         decision's climb term rejects the straight bird pieces it frees (docs/identify.md)
+    max_size_ratio : a detection whose angular blob size (sizes below
+        ``size_ratio_floor_deg`` count as that) differs from the size of the last blob a
+        track took by more than this factor, either way, is not assigned to that track
+        (0 = off). A position gate that widens with blob size otherwise lets a 15 000 px
+        aircraft passing overhead join a 4 px bird's track 18 deg away (docs/identify.md)
+    size_ratio_floor_deg : see ``max_size_ratio``
     """
 
     sigma_meas_deg: float = 0.25
@@ -101,6 +107,8 @@ class TrackerConfig:
     split_reversal_deg: float = 135.0
     split_min_s: float = 3.0
     split_min_detections: int = 15
+    max_size_ratio: float = 30.0
+    size_ratio_floor_deg: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -170,6 +178,7 @@ class Tracker:
         self.tid = np.zeros(0, np.int64)  # internal ids
         self._next = 0
         self.t_seen = np.zeros(0)  # time of the last detection of each track
+        self.size = np.zeros(0)  # angular size of the last blob each track took, rad
         self.last_state: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self.assoc: list[tuple[int, int]] = []  # (detection index, internal track id)
 
@@ -263,12 +272,17 @@ class Tracker:
         return ids
 
     def _assign(self, idx: np.ndarray, z: np.ndarray, free: np.ndarray,
-                r2: np.ndarray) -> list[tuple[int, int]]:
+                r2: np.ndarray, size: np.ndarray | None = None) -> list[tuple[int, int]]:
         """Assign free detections (indices into z) to tracks idx; returns (track row, det)."""
         if len(idx) == 0 or len(free) == 0:
             return []
         d2, cost, (y, Sinv, H) = self._cost(idx, z[free], r2[free])
         gated = d2 <= self.config.gate_chi2
+        if size is not None and self.config.max_size_ratio > 0:
+            lo = math.radians(self.config.size_ratio_floor_deg)
+            a = np.maximum(self.size[idx], lo)[:, None]
+            b = np.maximum(size[free], lo)[None, :]
+            gated &= np.maximum(a, b) <= self.config.max_size_ratio * np.minimum(a, b)
         if not gated.any():
             return []
         c = np.where(gated, cost, _BIG)
@@ -302,11 +316,12 @@ class Tracker:
             if not keep.all():
                 self.x, self.P, self.t_last = self.x[keep], self.P[keep], self.t_last[keep]
                 self.hits, self.tid, self.t_seen = self.hits[keep], self.tid[keep], self.t_seen[keep]
+                self.size = self.size[keep]
         self._predict(t_unix_s)
         free = np.arange(m)
         confirmed = np.nonzero(self.hits >= c.min_hits)[0]
         tentative = np.nonzero(self.hits < c.min_hits)[0]
-        matched = self._assign(confirmed, z, free, r2)
+        matched = self._assign(confirmed, z, free, r2, size)
         used = {d for _, d in matched}
         free = np.array([i for i in free if i not in used], np.int64)
         # split blobs: what lies within the blob extent of a confirmed track's detection
@@ -329,15 +344,17 @@ class Tracker:
                     absorbed.append(free[j])
             used |= set(absorbed)
             free = np.array([i for i in free if i not in used], np.int64)
-        matched2 = self._assign(tentative, z, free, r2)
+        matched2 = self._assign(tentative, z, free, r2, size)
         used |= {d for _, d in matched2}
         for k, d in matched + matched2:
             self.hits[k] += 1
             self.t_seen[k] = t_unix_s
+            self.size[k] = size[d]
             self.last_state[int(self.tid[k])] = (self.x[k].copy(), self.P[k].copy(), t_unix_s)
             self.assoc.append((int(det_index[d]), int(self.tid[k])))
         rest = np.array([i for i in range(m) if i not in used], np.int64)
         ids = self._spawn(z[rest], t_unix_s, r2[rest])
+        self.size = np.concatenate([self.size, size[rest]])
         for d, i in zip(rest, ids):
             self.assoc.append((int(det_index[d]), int(i)))
 
