@@ -1,6 +1,7 @@
 """Detection benchmarks (issue 4): speed, memory, accuracy. Prints figures for BENCHMARKS.md.
 
     python bench/bench_detect.py speed  [--video V.mp4] [--frames N]
+    python bench/bench_detect.py profile --video V.mp4 [--config detect.toml]
     python bench/bench_detect.py memory [--seconds S]
     python bench/bench_detect.py accuracy --sim DIR [--out OUT] [--mode diff]
 
@@ -165,6 +166,51 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
         tmp.cleanup()
 
 
+def bench_profile(video: Path, config: Path | None = None, top: int = 25) -> None:
+    """cProfile (CPU time) of the full per-video path on one core: the share of decode,
+    detection, crops and table rows, then the top functions by own time."""
+    import cProfile
+    import pstats
+
+    import cv2
+
+    from skyfix.detect import DetectConfig
+    from skyfix.detect.video_detect import iter_video_detections
+    from skyfix.survey import VideoSegment, frames_csv_for
+
+    cv2.setNumThreads(1)
+    pin = _pin_one_core()
+    seg = VideoSegment(video, frames_csv_for(video))
+    cam = _camera_for(video)
+    cfg = DetectConfig.from_toml(config) if config else DetectConfig()
+    pr = cProfile.Profile(time.process_time)
+    rows = 0
+    t = time.process_time()
+    pr.enable()
+    for tab in iter_video_detections(seg, cam, video.parent.name, cfg):
+        rows += tab.num_rows
+    pr.disable()
+    total = time.process_time() - t
+    st = pstats.Stats(pr)
+    cum = {}
+    for (file, _line, name), (_cc, _nc, _tt, ct, _callers) in st.stats.items():
+        cum[(Path(file).name, name)] = cum.get((Path(file).name, name), 0.0) + ct
+    parts = {
+        "decode (VideoReader)": cum.get(("video.py", "__iter__"), 0.0),
+        "detection (FrameDetector)": cum.get(("core.py", "process_delayed"), 0.0)
+        + cum.get(("core.py", "flush_delayed"), 0.0),
+        "  of which per-region measure": cum.get(("core.py", "_measure"), 0.0),
+        "crops (colour + PNG)": cum.get(("video_detect.py", "_crop_png"), 0.0),
+        "  of which imencode": cum.get(("~", "<built-in method cv2.imencode>"), 0.0)
+        or cum.get(("~", "<imencode>"), 0.0),
+        "rows (angles, Arrow table)": cum.get(("video_detect.py", "_table"), 0.0),
+    }
+    print(f"{video}: {pin}; {rows} rows; CPU {total:.2f} s under cProfile")
+    for k, v in parts.items():
+        print(f"  {k:32s} {v:6.2f} s  {100 * v / total:5.1f} %")
+    st.sort_stats("tottime").print_stats(top)
+
+
 def _rss_mb() -> float:
     with open("/proc/self/status") as fh:
         for line in fh:
@@ -230,6 +276,9 @@ def main() -> int:
     s.add_argument("--reps", type=int, default=3)
     s.add_argument("--no-mog2", action="store_true")
     s.add_argument("--config", type=Path, help="detect.toml (e.g. with the site's tree masks)")
+    pr = sub.add_parser("profile")
+    pr.add_argument("--video", type=Path, required=True)
+    pr.add_argument("--config", type=Path)
     m = sub.add_parser("memory")
     m.add_argument("--seconds", type=float, default=60.0)
     a = sub.add_parser("accuracy")
@@ -242,6 +291,8 @@ def main() -> int:
     if args.what == "speed":
         bench_speed(args.video, args.frames, tuple(args.modes.split(",")), args.reps,
                     not args.no_mog2, args.config)
+    elif args.what == "profile":
+        bench_profile(args.video, args.config)
     elif args.what == "memory":
         bench_memory(args.seconds)
     else:

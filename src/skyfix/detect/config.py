@@ -81,6 +81,12 @@ class DetectConfig:
         on) is static clutter (a swaying tree): a changed region there whose object the ROI
         border cuts is not searched again wider (it is measured as the ROI shows it).
     clutter_fraction : see ``clutter_frames`` (0-1).
+    clutter_suppress : a changed region of more than ``hold_max_area_px`` changed work
+        pixels with at least half of them in static-clutter cells (a swaying tree) is not
+        measured, nor are the mostly-clutter regions inside its box; its changed pixels
+        outside clutter cells (an aircraft or a bird passing the tree) are measured as
+        regions of their own. Smaller regions (a distant aircraft, even where its cells
+        reached the clutter limit) are always measured. False: measure every region.
     min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
     elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
     lens_margin_px : ignore a band this wide inside the lens circle's rim.
@@ -112,6 +118,7 @@ class DetectConfig:
     static_frames: int = 30
     clutter_frames: int = 300
     clutter_fraction: float = 0.5
+    clutter_suppress: bool = True
     min_area_px: float = 3.0
     max_area_px: float = 40000.0
     elevation_min_deg: float = 0.0
@@ -143,6 +150,8 @@ class DetectConfig:
         num("lag_frames", 1, 300, integer=True)
         if not isinstance(self.warmup_backfill, bool):
             raise ConfigError(file, "warmup_backfill", "true or false", self.warmup_backfill)
+        if not isinstance(self.clutter_suppress, bool):
+            raise ConfigError(file, "clutter_suppress", "true or false", self.clutter_suppress)
         num("background_alpha", 0.0, 1.0, lo_open=True)
         if self.diff_scale not in (1, 2) or isinstance(self.diff_scale, bool):
             raise ConfigError(file, "diff_scale", "1 or 2", self.diff_scale)

@@ -21,7 +21,9 @@ Per frame, on the grey luma plane:
    clutter (measured within ``static_px`` of one position for ``static_frames`` frames).
 
 A static-clutter map (per grid cell, the decayed count of frames the difference changed
-there) spares the wider re-measure of regions cut by their ROI border inside swaying trees.
+there) spares the wider re-measure of regions cut by their ROI border inside swaying trees,
+and (``clutter_suppress``) the measure of large changed regions that are mostly clutter: only
+their pixels outside clutter cells (an aircraft or a bird passing the tree) are measured.
 
 All image-sized work is OpenCV; Python runs once per blob.
 """
@@ -44,6 +46,10 @@ MIN_GROW_PX = 6
 MAX_GROW_PX = 24
 WIDE_GROW_PX = 64
 _K3 = np.ones((3, 3), np.uint8)
+# a changed pixel of a static-clutter region is "clean" (an aircraft or a bird passing the
+# tree, measured on its own) where its cell changed in less than a fifth of the frames that
+# make a cell clutter (< 10 % of the frames with clutter_fraction 0.5)
+CLEAN_FRACTION = 0.2
 
 
 class ReferenceModel:
@@ -280,6 +286,20 @@ def _quantile25(x: np.ndarray) -> float:
     return float(b - d * (1 - g)) if g >= 0.5 else float(a + d * g)
 
 
+def _label_areas(lab: np.ndarray, n: int, u16: bool) -> np.ndarray:
+    """Pixel count (n,) of each label 0..n-1 of a label image (uint16 when ``u16``, else
+    int32): ``np.bincount(lab.ravel(), minlength=n)``, from cv2.calcHist for 16-bit labels."""
+    if u16:
+        return cv2.calcHist([lab], [0], None, [n], [0, n]).ravel()
+    return np.bincount(lab.ravel(), minlength=n)
+
+
+def _grow_px(x0: int, y0: int, x1: int, y1: int) -> int:
+    """Margin (px) by which a changed box (full-resolution px) grows into its ROI: its own
+    half size, within [MIN_GROW_PX, MAX_GROW_PX]."""
+    return int(min(MAX_GROW_PX, max(MIN_GROW_PX, 0.5 * max(x1 - x0, y1 - y0))))
+
+
 def _overlap(a: Blob, b: Blob) -> bool:
     """Boxes overlap (with a 2 px margin)."""
     return (a.x - 2 < b.x + b.w and b.x - 2 < a.x + a.w
@@ -345,6 +365,8 @@ class FrameDetector:
         self._since_noise = 0
         self.skipped_frames = 0
         self.frames_processed = 0
+        self.clutter_regions = 0  # changed regions not measured as static clutter
+        self._regions = None
         # hold state: (blob, age, hits, anchor u, anchor v, frames within static_px of it)
         self._held: list[tuple] = []
         self._held_early: list[tuple] = []
@@ -520,10 +542,31 @@ class FrameDetector:
             # branches of a tree) then fall inside its box and are not measured again
             order = np.argsort(-(boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]),
                                kind="stable")
-            for x0, y0, x1, y1 in boxes[order]:
+            # static clutter (see _region_clutter) is not measured; its changed box covers the
+            # smaller clutter regions inside it as a measured object's box does
+            suppress = cfg.clutter_suppress and self._regions is not None
+            cl_boxes = []
+            todo = [tuple(int(c) for c in boxes[k]) + (int(k),) for k in order]
+            todo.reverse()
+            while todo:
+                x0, y0, x1, y1, k = todo.pop()
                 if any(o.x <= x0 * s and o.y <= y0 * s and x1 * s <= o.x + o.w
                        and y1 * s <= o.y + o.h for o in out):
                     continue
+                if suppress and k >= 0:
+                    big, mostly = self._region_clutter(k)
+                    if mostly and any(c[0] <= x0 and c[1] <= y0 and x1 <= c[2] and y1 <= c[3]
+                                      for c in cl_boxes):
+                        continue
+                    if big and mostly:
+                        # the box its measure would have covered (its ROI, work pixels)
+                        gw = _grow_px(x0 * s, y0 * s, x1 * s, y1 * s) // s
+                        cl_boxes.append((x0 - gw, y0 - gw, x1 + gw, y1 + gw))
+                        self.clutter_regions += 1
+                        # its changed pixels outside clutter cells (an aircraft or a bird that
+                        # joined the tree's region) are measured as regions of their own
+                        todo += [b + (-1,) for b in self._clean_parts(k)[::-1]]
+                        continue
                 blob = self._measure(gray, d, int(x0), int(y0), int(x1), int(y1), T, s)
                 if blob is not None and not any(_same(blob, o) for o in out):
                     out.append(blob)
@@ -648,6 +691,42 @@ class FrameDetector:
         v = self.clutter[gy, gx]
         return v.size > 0 and 2 * np.count_nonzero(v >= self._clutter_limit) > v.size
 
+    def _region_clutter(self, k: int) -> tuple[bool, bool]:
+        """(large, mostly clutter) of this frame's changed region ``k`` (of :meth:`_group`):
+        more than ``hold_max_area_px`` changed work pixels (the size guard: a distant slow
+        aircraft, whose cells can reach the clutter limit, is smaller), and at least half of
+        them in static-clutter cells."""
+        n_px, n_clutter = self._regions[0][k], self._regions[1][k]
+        return n_px > self.config.hold_max_area_px, 2 * n_clutter >= n_px
+
+    def _clean_parts(self, k: int) -> list[tuple[int, int, int, int]]:
+        """Work boxes (x0, y0, x1, y1) of the changed pixels of region ``k`` that lie outside
+        static-clutter cells, joined as :meth:`_group` joins them (touching ``join_px``
+        cells), with at least ``min_diff_px`` pixels each."""
+        counts, _, starts, xs, ys, dirty = self._regions
+        i0 = starts[k]
+        sl = slice(i0, i0 + counts[k])
+        clean = ~dirty[sl]
+        if np.count_nonzero(clean) < self.config.min_diff_px:
+            return []
+        px, py = xs[sl][clean], ys[sl][clean]
+        g = self._cell
+        cx, cy = px // g, py // g
+        gx0, gy0 = int(cx.min()), int(cy.min())
+        grid = np.zeros((int(cy.max()) - gy0 + 1, int(cx.max()) - gx0 + 1), np.uint8)
+        grid[cy - gy0, cx - gx0] = 255
+        n, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
+        lab = labels[cy - gy0, cx - gx0]
+        out = []
+        for j in range(1, n):
+            sel = lab == j
+            if np.count_nonzero(sel) >= self.config.min_diff_px:
+                qx, qy = px[sel], py[sel]
+                out.append((int(qx.min()), int(qy.min()), int(qx.max()) + 1, int(qy.max()) + 1))
+        # larger parts first, as in _detect
+        out.sort(key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
+        return out
+
     def _group(self, pts: np.ndarray) -> np.ndarray:
         """Join above-threshold pixels (N, 2) [x, y] into blobs; returns (M, 4) x0, y0, x1, y1.
 
@@ -661,8 +740,7 @@ class FrameDetector:
         grid = self._grid
         grid[cy, cx] = 255
         self._clutter_update((cy, cx))
-        n, labels, _, _ = cv2.connectedComponentsWithStats(grid, connectivity=8,
-                                                           ltype=cv2.CV_32S)
+        n, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
         lab = labels[cy, cx]
         grid[cy, cx] = 0  # reset the (sparse) grid for the next frame
         order = np.argsort(lab, kind="stable")
@@ -675,6 +753,18 @@ class FrameDetector:
         y0 = np.minimum.reduceat(ys, starts)
         y1 = np.maximum.reduceat(ys, starts) + 1
         keep = counts >= self.config.min_diff_px
+        # per kept region: changed pixels, those in static-clutter cells (this frame counted),
+        # first pixel in the label-sorted xs, ys; per pixel: not clean (CLEAN_FRACTION); for
+        # :meth:`_region_clutter` and :meth:`_clean_parts`
+        if self._clutter_on and np.isfinite(self._clutter_limit):
+            cv = self.clutter[cy, cx][order]
+            inc = cv >= self._clutter_limit
+            self._regions = (counts[keep].tolist(),
+                             np.add.reduceat(inc.astype(np.intp), starts)[keep].tolist(),
+                             starts[keep].tolist(), xs, ys,
+                             cv >= CLEAN_FRACTION * self._clutter_limit)
+        else:
+            self._regions = None
         return np.stack([x0, y0, x1, y1], 1)[keep]
 
     def _measure(self, gray, d, wx0, wy0, wx1, wy1, T, s) -> Blob | None:
@@ -689,7 +779,7 @@ class FrameDetector:
         cfg = self.config
         x0, y0, x1, y1 = wx0 * s, wy0 * s, wx1 * s, wy1 * s
         H, W = self.shape
-        g = int(min(MAX_GROW_PX, max(MIN_GROW_PX, 0.5 * max(x1 - x0, y1 - y0))))
+        g = _grow_px(x0, y0, x1, y1)
         for _attempt in range(2):
             X0, Y0 = max(0, x0 - g), max(0, y0 - g)
             X1, Y1 = min(W, x1 + g), min(H, y1 + g)
@@ -708,10 +798,12 @@ class FrameDetector:
                          or self._cut_is_clutter(obj, X0, Y0))):
                 break
             g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
-        area = int(obj.sum())
+        area = int(np.count_nonzero(obj))
         if area < max(1, cfg.min_area_px) or area > cfg.max_area_px:
             return None
-        ys, xs = np.nonzero(obj)
+        # object pixels in row-major order, as np.nonzero gives them (~5x faster)
+        pts = cv2.findNonZero(obj.view(np.uint8)).reshape(-1, 2)
+        xs, ys = pts[:, 0], pts[:, 1]
         a_obj = a[ys, xs]
         wgt = _coverage_weights(a_obj)
         sw = float(wgt.sum())
@@ -727,11 +819,11 @@ class FrameDetector:
 
     def _object(self, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
         cfg = self.config
-        cur = gray[Y0:Y1, X0:X1].astype(np.float32)
-        m = self.mask[Y0:Y1, X0:X1] > 0
-        hh, ww = cur.shape
+        g8 = gray[Y0:Y1, X0:X1]
+        mv = self.mask[Y0:Y1, X0:X1]
+        hh, ww = g8.shape
         bys, bxs, bA, bAtA = _band(hh, ww)
-        inside = m[bys, bxs]
+        inside = mv[bys, bxs] > 0
         n_ring = int(np.count_nonzero(inside))
         if n_ring == len(bys):  # the usual case: the whole band is unmasked
             ys, xs, A, AtA = bys, bxs, bA, bAtA
@@ -739,22 +831,23 @@ class FrameDetector:
             ys, xs, A = bys[inside], bxs[inside], bA[inside]
             AtA = None
         else:
-            ring = m & ~self._inner(hh, ww, X0, Y0, x0, y0, x1, y1)
+            ring = (mv > 0) & ~self._inner(hh, ww, X0, Y0, x0, y0, x1, y1)
             if ring.sum() < 6:
                 return None
             ys, xs = np.nonzero(ring)
             A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
             AtA = None
-        vals = cur[ys, xs]
+        vals = g8[ys, xs].astype(np.float32)
         # local sky: least-squares plane on the ring, once refitted without outliers
         coef = _plane(A, vals, AtA)
         r = vals - A @ coef
-        med = _median(r)
-        sigma = max(0.5, 1.4826 * _median(np.abs(r - med)))
-        ok = np.abs(r - med) <= 3 * sigma
-        if 6 <= ok.sum() < len(r):
-            coef = _plane(A[ok], vals[ok])
-            r = vals[ok] - A[ok] @ coef
+        dev = np.abs(r - _median(r))
+        sigma = max(0.5, 1.4826 * _median(dev))
+        ok = dev <= 3 * sigma
+        if 6 <= np.count_nonzero(ok) < len(r):
+            A, vals = A[ok], vals[ok]
+            coef = _plane(A, vals)
+            r = vals - A @ coef
             sigma = max(0.5, 1.4826 * _median(np.abs(r - _median(r))))
         # the plane in float64 (row + column terms, as (c0 + c1 x) + c2 y), rounded once to
         # float32 on output; then |cur - sky| in one OpenCV pass (same float32 arithmetic)
@@ -762,21 +855,33 @@ class FrameDetector:
         yr = _ARANGE_F32[:hh] if hh <= _ARANGE_F32.size else np.arange(hh, dtype=np.float32)
         row = coef[0] + coef[1] * xr
         col = coef[2] * yr
+        thr = max(cfg.object_k_sigma * sigma, 0.5 * cfg.min_threshold)
+        # the peak test first, on the changed box alone (the same float32 values as the whole
+        # ROI's): a ghost or a faint change (~40 % of the regions in clutter) stops here
+        bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
+        sky_b = np.empty((by1 - by0, bx1 - bx0), np.float32)
+        np.add(row[None, bx0:bx1], col[by0:by1, None], out=sky_b, casting="unsafe")
+        a_b = cv2.absdiff(g8[by0:by1, bx0:bx1].astype(np.float32), sky_b)
+        allowed_b = (a_b > thr) & (mv[by0:by1, bx0:bx1] > 0)
+        # at least one pixel at 1.5x the noise threshold (4.5 sigma)
+        peak = float(a_b[allowed_b].max()) if allowed_b.any() else 0.0
+        if peak <= 1.5 * thr:
+            return None
+        cur = g8.astype(np.float32)
         sky = np.empty((hh, ww), np.float32)
         np.add(row[None, :], col[:, None], out=sky, casting="unsafe")
         a = cv2.absdiff(cur, sky)
-        thr = max(cfg.object_k_sigma * sigma, 0.5 * cfg.min_threshold)
+        m = mv > 0
         # seed: pixels above half the object's peak contrast (in the changed box), so that
         # cloud texture next to a contrasty aircraft does not join it; then grow the seed by
         # one pixel into the pixels above the noise threshold (the soft, partly covered edge)
         allowed = (a > thr) & m
-        bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
-        box_a = np.where(allowed[by0:by1, bx0:bx1], a[by0:by1, bx0:bx1], 0.0)
-        peak = float(box_a.max()) if box_a.size else 0.0
-        if peak <= 1.5 * thr:  # at least one pixel at 1.5x the noise threshold (4.5 sigma)
-            return None
         seed = ((a > max(thr, 0.5 * peak)) & m).view(np.uint8)
-        n, lab = cv2.connectedComponents(seed, connectivity=8, ltype=cv2.CV_32S)
+        # 16-bit labels where they cannot overflow (an h x w image has at most
+        # ceil(h/2) ceil(w/2) 8-connected pieces): cheaper look-ups and histograms
+        small = ((hh + 1) // 2) * ((ww + 1) // 2) < 65535
+        ltype = cv2.CV_16U if small else cv2.CV_32S
+        n, lab = cv2.connectedComponents(seed, connectivity=8, ltype=ltype)
         lut = np.zeros(n, np.uint8)
         lut[lab[by0:by1, bx0:bx1].ravel()] = 1  # the seed pieces that reach into the box
         lut[0] = 0
@@ -793,13 +898,16 @@ class FrameDetector:
                 return None
             sel = obj.view(bool)
         else:
-            n, lab, st, _ = cv2.connectedComponentsWithStats(obj, connectivity=8,
-                                                             ltype=cv2.CV_32S)
-            lut = st[:, cv2.CC_STAT_AREA] >= min_px
+            # the pieces of at least min_px pixels (areas from a histogram of the labels:
+            # ~1/4 the cost of connectedComponentsWithStats, which also computes centroids)
+            n, lab = cv2.connectedComponents(obj, connectivity=8, ltype=ltype)
+            area = _label_areas(lab, n, small)
+            lut = area >= min_px
             lut[0] = False
             if not lut.any():
                 return None
-            sel = np.take(lut, lab)  # np.take: ~3x faster than lut[lab] on a 2-D label image
+            # all pieces kept (the usual case): the object is ``obj`` as it is
+            sel = obj.view(bool) if lut[1:].all() else np.take(lut, lab)
         # a kept piece touches an ROI side iff one of its pixels lies on that side
         touches = bool((X0 > 0 and sel[:, 0].any()) or (Y0 > 0 and sel[0].any())
                        or (X1 < self.shape[1] and sel[:, -1].any())

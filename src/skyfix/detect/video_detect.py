@@ -60,6 +60,7 @@ class VideoStatus:
     decode_errors: list = field(default_factory=list)  # [[frame_index, message], ...]
     skipped_frames: int = 0
     exposure_frames: int = 0  # frames whose reference was scaled for an exposure change
+    clutter_regions: int = 0  # changed regions not measured as static clutter (trees)
     n_detections: int = 0
     complete: bool = False
     error: str | None = None
@@ -301,6 +302,7 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
             progress(frames_in_chunk)
         status.skipped_frames = det.skipped_frames
         status.exposure_frames = det.exposure_frames
+        status.clutter_regions = det.clutter_regions
         status.noise_sigma = det.sigma
         status.threshold = det.threshold
     status.complete = status.error is None
