@@ -8,7 +8,7 @@ colour is made only for the crops that need it (:meth:`DecodedFrame.crop_bgr`).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -29,6 +29,7 @@ class DecodedFrame:
     index: int
     gray: np.ndarray
     _frame: object  # av.VideoFrame
+    _chroma: tuple | None = field(default=None, repr=False, compare=False)
 
     def crop_bgr(self, x: int, y: int, w: int, h: int) -> np.ndarray:
         """BGR uint8 crop (h, w, 3) of the frame; only this region is colour-converted."""
@@ -43,10 +44,12 @@ class DecodedFrame:
             if x1e - x0e < 2 or y1e - y0e < 2:
                 return np.zeros((max(0, y1 - y0), max(0, x1 - x0), 3), np.uint8)
             Y = self.gray[y0e:y1e, x0e:x1e]
-            U = _plane(f, 1, H // 2, W // 2)[y0e // 2:y1e // 2, x0e // 2:x1e // 2]
-            V = _plane(f, 2, H // 2, W // 2)[y0e // 2:y1e // 2, x0e // 2:x1e // 2]
+            if self._chroma is None:  # wrapped once per frame, not per crop
+                self._chroma = (_plane(f, 1, H // 2, W // 2), _plane(f, 2, H // 2, W // 2))
+            U = self._chroma[0][y0e // 2:y1e // 2, x0e // 2:x1e // 2]
+            V = self._chroma[1][y0e // 2:y1e // 2, x0e // 2:x1e // 2]
             up = lambda p: cv2.resize(p, (x1e - x0e, y1e - y0e), interpolation=cv2.INTER_NEAREST)
-            yuv = np.dstack([Y, up(U), up(V)])
+            yuv = cv2.merge([np.ascontiguousarray(Y), up(U), up(V)])
             bgr = cv2.cvtColor(yuv, cv2.COLOR_YUV2BGR)
             return bgr[y0 - y0e:y1 - y0e, x0 - x0e:x1 - x0e]
         img = f.to_ndarray(format="bgr24")
