@@ -211,7 +211,7 @@ def test_warmup_frames_are_differenced_against_the_frame_lag_ahead():
     # 0.12 px/frame: against the oldest frame (process) the first frames have moved < 1 px;
     # kept and differenced against the frame 20 ahead (process_delayed) they are found
     obj = SynthObject(100.3, 150.6, 0.12, 0.05, 2.5, 2.0, -40.0)
-    cfg = DetectConfig(mode="lag", lag_frames=20, hold_frames=0)
+    cfg = DetectConfig(mode="lag", lag_frames=20, hold_frames=0, long_lag_frames=0)
     plain, delayed = FrameDetector(_circle(), cfg), FrameDetector(_circle(), cfg)
     found_plain, found_delayed, order = set(), set(), []
     for i, img, truth in render_frames(45, [obj], width_px=W, height_px=H, seed=2):

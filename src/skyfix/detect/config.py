@@ -40,6 +40,20 @@ class DetectConfig:
         same cost), or "background" (running-average background, ``background_alpha``).
         Chosen on simulator figures (BENCHMARKS.md, "## detect").
     lag_frames : frames back for mode "lag" (>= 1; 1 equals "diff").
+    long_lag_frames : mode "lag": a second, longer lag (0: off; else > ``lag_frames``), for
+        objects too slow for ``lag_frames`` (a distant aircraft flying head-on, an airliner
+        a few km away: a few hundredths of a pixel per frame). Every frame is also
+        differenced against the frame this many back, but only its changed pixels where the
+        short lag saw no change, in cells the short lag has not changed recently (not a
+        swaying tree, not the ghost of a fast object), in small boxes (<= 4 x
+        ``hold_max_area_px``), at most ``long_lag_max_blobs`` of them, are measured; an
+        object found there must be small (<= ``hold_max_area_px``). With
+        ``warmup_backfill`` the first ``long_lag_frames`` frames are kept (not
+        ``lag_frames``) and differenced against the frames ``lag_frames`` and
+        ``long_lag_frames`` ahead (memory: that many decoded frames, ~2.3 MB each at
+        960x960).
+    long_lag_max_blobs : at most this many long-lag boxes are measured per frame (the
+        largest first): bounds the cost on a cloudy sky.
     warmup_backfill : "lag" and "diff": the first ``lag_frames`` frames of a video (no
         reference that far back yet) are differenced against the frame ``lag_frames`` ahead
         instead, when it arrives (their rows come out a second late; constant memory).
@@ -95,6 +109,8 @@ class DetectConfig:
 
     mode: str = "lag"
     lag_frames: int = 30
+    long_lag_frames: int = 90
+    long_lag_max_blobs: int = 8
     warmup_backfill: bool = True
     background_alpha: float = 0.05
     diff_scale: int = 2
@@ -141,6 +157,12 @@ class DetectConfig:
         if self.mode not in MODES:
             raise ConfigError(file, "mode", f"one of {list(MODES)}", self.mode)
         num("lag_frames", 1, 300, integer=True)
+        num("long_lag_frames", 0, 600, integer=True)
+        if 0 < self.long_lag_frames <= self.lag_frames:
+            raise ConfigError(file, "long_lag_frames",
+                              f"0 (off) or more than lag_frames ({self.lag_frames})",
+                              self.long_lag_frames)
+        num("long_lag_max_blobs", 1, 10**4, integer=True)
         if not isinstance(self.warmup_backfill, bool):
             raise ConfigError(file, "warmup_backfill", "true or false", self.warmup_backfill)
         num("background_alpha", 0.0, 1.0, lo_open=True)

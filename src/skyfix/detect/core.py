@@ -41,6 +41,11 @@ __all__ = ["ReferenceModel", "PreviousFrame", "LagFrame", "RunningAverage", "mak
 
 
 MIN_GROW_PX = 6
+LONG_THRESHOLD_FRACTION = 0.6  # long-lag binarization: this fraction of min_threshold
+LONG_RECENT = 2.0  # clutter count (frames, decayed) above which a cell "changed recently"
+LONG_TRIES = 4  # long-lag boxes checked per box measured
+LONG_SHARP = 0.3  # long-lag objects: sharpness / contrast at least this (see _long_present)
+LONG_GROW_PX = 8  # full-resolution px a long-lag box is grown by before it is measured
 MAX_GROW_PX = 24
 WIDE_GROW_PX = 64
 _K3 = np.ones((3, 3), np.uint8)
@@ -91,6 +96,13 @@ class LagFrame(ReferenceModel):
 
     def newest(self):
         return self._buf[-1] if self._buf else None
+
+    def __len__(self) -> int:
+        return len(self._buf)
+
+    def at(self, i: int) -> np.ndarray:
+        """The ``i``-th oldest frame kept (0: the oldest, the reference)."""
+        return self._buf[i]
 
     def update(self, gray):
         if len(self._buf) == self._lag:
@@ -351,6 +363,15 @@ class FrameDetector:
         self._early: list[tuple[np.ndarray, object]] = []  # warm-up frames (process_delayed)
         self._n_seen = 0
         self._small_early = np.empty((h, w), np.uint8) if s > 1 else None
+        # second, longer lag (mode "lag"; see _long_lag): a ring of work-scale frames
+        self._long = config.long_lag_frames if config.mode == "lag" else 0
+        self._long_ring = LagFrame(self._long) if self._long else None
+        self._ref_long: np.ndarray | None = None  # set just before _detect
+        self._d2 = np.empty((h, w), np.uint8) if self._long else None
+        self._b2 = np.empty((h, w), np.uint8) if self._long else None
+        self.long_lag_found = 0  # objects found by the long lag only
+        self._sigma2: float | None = None  # noise sigma of the long difference
+        self._since_noise2 = 0
 
     def _update_threshold(self, d: np.ndarray) -> None:
         st = self._step
@@ -406,10 +427,25 @@ class FrameDetector:
         ref = self.ref.reference()
         if ref is None:
             self.ref.update(small)
+            self._long_update(small)
             return []
+        self._ref_long = self._long_reference()
         out = self._detect(gray, small, ref)
         self.ref.update(small)
+        self._long_update(small)
         return out
+
+    def _long_update(self, small: np.ndarray) -> None:
+        if self._long_ring is not None:
+            self._long_ring.update(small)
+
+    def _long_reference(self) -> np.ndarray | None:
+        """The long lag's reference for the current frame: the frame ``long_lag_frames``
+        back (the oldest there is, once that is further back than ``lag_frames``)."""
+        ring = self._long_ring
+        if ring is None or len(ring) <= self.config.lag_frames:
+            return None
+        return ring.at(0)
 
     def process_delayed(self, gray: np.ndarray, payload=None) -> list[tuple[object, list[Blob]]]:
         """:meth:`process` with a full lag from the first frame: ``[(payload, blobs), ...]``
@@ -430,20 +466,30 @@ class FrameDetector:
         L = cfg.lag_frames if cfg.mode == "lag" else 1
         if not cfg.warmup_backfill or cfg.mode == "background":
             return [(payload, self.process(gray))]
+        # with the long lag on, the first long_lag_frames frames wait for the frame that far
+        # ahead (and are differenced against the frame L ahead too, kept in the long ring)
+        Wn = self._long or L
         small = self._work(gray)
-        if self._n_seen < L:  # a warm-up frame: kept until the frame L ahead arrives
+        if self._n_seen < Wn:  # a warm-up frame: kept until the frame Wn ahead arrives
             self._n_seen += 1
             self._early.append((gray.copy(), payload))
             self.ref.update(small)
+            self._long_update(small)
             return []
         self._n_seen += 1
         done = []
         if self._early:
             g0, p0 = self._early.pop(0)
-            done.append((p0, self._detect_early(g0, small)))
+            if self._long:  # frame k: the ring holds frames k ... k + Wn - 1
+                self._ref_long = small
+                done.append((p0, self._detect_early(g0, self._long_ring.at(L))))
+            else:
+                done.append((p0, self._detect_early(g0, small)))
         ref = self.ref.reference()
+        self._ref_long = self._long_reference()
         done.append((payload, self._detect(gray, small, ref)))
         self.ref.update(small)
+        self._long_update(small)
         return done
 
     @property
@@ -459,13 +505,21 @@ class FrameDetector:
         frames, self._early = self._early, []
         newest = self.ref.newest().copy()
         kept_newest = self._n_seen <= len(frames)  # the video had no frame after them
+        n, L = self._n_seen, self.config.lag_frames
+        k0 = min(n, self._long or L) - len(frames)  # frame index of frames[0]
         done = []
         for k, (g, p) in enumerate(frames):
+            self._ref_long = None  # (left set by a skipped frame's early return)
             if kept_newest and k == len(frames) - 1:
                 if k == 0:  # a one-frame video: nothing to difference against
                     done.append((p, []))
                     continue
                 ref_small = self._work_copy(frames[0][0])
+            elif self._long and k0 + k + L < n - 1:
+                # long lag on: the frame L ahead (in the ring) and the newest as the long lag
+                ring = self._long_ring
+                ref_small = ring.at(k0 + k + L - (n - len(ring)))
+                self._ref_long = newest
             else:
                 ref_small = newest
             done.append((p, self._detect_early(g, ref_small)))
@@ -527,7 +581,122 @@ class FrameDetector:
                 blob = self._measure(gray, d, int(x0), int(y0), int(x1), int(y1), T, s)
                 if blob is not None and not any(_same(blob, o) for o in out):
                     out.append(blob)
+        if self._ref_long is not None:
+            self._long_lag(gray, small, T, out)
         return self._hold(gray, d, T, out)
+
+    def _long_lag(self, gray: np.ndarray, small: np.ndarray, T: float, out: list[Blob]) -> None:
+        """Add to ``out`` the small objects that only the long lag sees (``long_lag_frames``).
+
+        A distant aircraft flying head-on moves ~0.02-0.03 px per frame: less than a pixel in
+        ``lag_frames`` (its difference stays under the threshold), a few pixels in the long
+        lag. The long difference costs one more absdiff and threshold of the work frame; only
+        its changed pixels where the short lag's are not (``_b``) and in grid cells the short
+        lag has not changed recently (clutter count < ``LONG_RECENT``: not a swaying tree,
+        not the long lag's ghost of a fast object, whose path the short lag changed) are
+        grouped; boxes up to 4 x ``hold_max_area_px`` (full-resolution px), at most
+        ``long_lag_max_blobs`` of them (the most changed pixels first), are measured in the
+        current frame as the short lag's are; objects up to ``hold_max_area_px`` are kept.
+        Their hits count for the hold as the short lag's do.
+        """
+        cfg = self.config
+        ref, self._ref_long = self._ref_long, None
+        gain, nexp = self.gain, self.exposure_frames  # the exposure counters: short lag's
+        ref = self._exposure_match(small, ref)
+        self.gain, self.exposure_frames = gain, nexp
+        d2, b2 = self._d2, self._b2
+        cv2.absdiff(small, ref, dst=d2)
+        cv2.bitwise_and(d2, self._mask_w, dst=d2)
+        if self._sigma2 is None or self._since_noise2 >= cfg.noise_update_frames:
+            st = self._step
+            self._sigma2 = robust_sigma_u8(np.ascontiguousarray(d2[::st, ::st]), self._mask_sub)
+            self._since_noise2 = 0
+        self._since_noise2 += 1
+        # a lower threshold than the short lag's: a head-on jet that grows by a pixel in 3 s
+        # changes 1-2 work pixels by 15-18 grey levels; what passes is then checked in the
+        # current frame against T itself (_long_present)
+        T2 = max(cfg.k_sigma * self._sigma2, LONG_THRESHOLD_FRACTION * cfg.min_threshold)
+        cv2.threshold(d2, np.ceil(T2) - 1, 255, cv2.THRESH_BINARY, dst=b2)
+        cv2.subtract(b2, self._b, dst=b2)  # what the short lag changed is its own
+        pts = cv2.findNonZero(b2)
+        if pts is None:
+            return
+        pts = pts.reshape(-1, 2)
+        g = self._cell
+        cy, cx = pts[:, 1] // g, pts[:, 0] // g
+        if self._clutter_on:
+            keep = self.clutter[cy, cx] < LONG_RECENT
+            if not keep.all():
+                pts, cy, cx = pts[keep], cy[keep], cx[keep]
+                if not len(pts):
+                    return
+        grid = self._grid
+        grid[cy, cx] = 255
+        _, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
+        lab = labels[cy, cx]
+        grid[cy, cx] = 0
+        order = np.argsort(lab, kind="stable")
+        lab_s = lab[order]
+        starts = np.flatnonzero(np.r_[True, lab_s[1:] != lab_s[:-1]])
+        counts = np.diff(np.r_[starts, len(lab_s)])
+        xs, ys = pts[order, 0], pts[order, 1]
+        x0 = np.minimum.reduceat(xs, starts)
+        x1 = np.maximum.reduceat(xs, starts) + 1
+        y0 = np.minimum.reduceat(ys, starts)
+        y1 = np.maximum.reduceat(ys, starts) + 1
+        peak = np.maximum.reduceat(d2[ys, xs], starts)
+        s = self.s
+        ok = ((counts >= cfg.min_diff_px) & (peak >= np.ceil(T))  # hysteresis: one >= T
+              & ((x1 - x0) * (y1 - y0) * (s * s) <= 4 * cfg.hold_max_area_px))
+        idx = np.flatnonzero(ok)
+        if not len(idx):
+            return
+        # the most changed boxes first; at most LONG_TRIES per long_lag_max_blobs are
+        # checked (_long_present, ~20 us), at most long_lag_max_blobs measured (~0.3 ms)
+        idx = idx[np.argsort(-counts[idx], kind="stable")][:LONG_TRIES * cfg.long_lag_max_blobs]
+        n_measured = 0
+        S = cfg.static_frames if cfg.static_frames > 0 else np.inf
+        live = [e for e in self._held if e[2] >= cfg.hold_min_hits
+                and e[1] < cfg.hold_frames and e[0].area_px <= cfg.hold_max_area_px]
+        held = out + [e[0] for e in live if e[5] < S]  # the hold measures these
+        static = [e for e in live if e[5] >= S]         # static clutter (see _hold)
+        r2 = cfg.static_px ** 2
+        for i in idx:
+            bx0, by0, bx1, by1 = int(x0[i]), int(y0[i]), int(x1[i]), int(y1[i])
+            # what the short lag found, and what the hold measures (or knows as static
+            # clutter) in this frame, are not measured again
+            if any(o.x - 2 < bx1 * s and bx0 * s < o.x + o.w + 2 and o.y - 2 < by1 * s
+                   and by0 * s < o.y + o.h + 2 for o in held):
+                continue
+            if not self._long_present(small, ref, bx0, by0, bx1, by1, T):
+                continue
+            if n_measured >= cfg.long_lag_max_blobs:
+                break
+            n_measured += 1
+            blob = self._measure(gray, d2, bx0, by0, bx1, by1, T2, s)
+            if blob is not None:
+                # the long lag may change only a part of a slow object (a wing tip of the
+                # head-on jet): measured again around the box grown by LONG_GROW_PX, the
+                # whole object is taken if it contains that part (not cloud texture nearby)
+                hw, ww = self.work_shape
+                gp = max(1, LONG_GROW_PX // s)
+                big = self._measure(gray, d2, max(0, bx0 - gp), max(0, by0 - gp),
+                                    min(ww, bx1 + gp), min(hw, by1 + gp), T2, s)
+                if (big is not None and blob.area_px < big.area_px <= cfg.hold_max_area_px
+                        and big.x <= blob.u_px <= big.x + big.w
+                        and big.y <= blob.v_px <= big.y + big.h):
+                    blob = big
+                # at a static place, only an object that left its anchor (a slow aircraft
+                # drifts; a flickering skyline corner does not)
+                if blob is not None and any(
+                        _overlap(e[0], blob)
+                        and (blob.u_px - e[3]) ** 2 + (blob.v_px - e[4]) ** 2 <= r2
+                        for e in static):
+                    continue
+            if (blob is not None and blob.area_px <= cfg.hold_max_area_px
+                    and not any(_overlap(blob, o) for o in out)):
+                out.append(blob)
+                self.long_lag_found += 1
 
     def _hold(self, gray, d, T, found: list[Blob]) -> list[Blob]:
         """Keep measuring, for up to ``hold_frames`` frames, objects that stopped changing.
@@ -588,6 +757,35 @@ class FrameDetector:
                     state.append((b, age + 1, nhit, b.u_px, b.v_px, 0))
         self._held = state
         return found
+
+    @staticmethod
+    def _long_present(small, ref, x0, y0, x1, y1, T) -> bool:
+        """Whether a long-lag change at work box [x0, x1) x [y0, y1) is a small, sharp
+        object in the current frame as much as in the reference.
+
+        A slow object is in both frames, nearly at the same place; the long lag's ghost of
+        something that has gone (a bird, an aircraft seen ``long_lag_frames`` ago) is in the
+        reference only, and cloud texture there would pass the sky fit as an object; cloud
+        texture drifting with the wind is in both, but smooth. So: in the box grown by 2 px,
+        the current frame's peak |level - border median| is at least ``T`` and at least half
+        the reference's, and its peak |level - Gaussian blur (sigma 1 px)| (a point's
+        sharpness: about half its contrast for an object of a few pixels, a fifth or less
+        for a cloud's edge) at least ``LONG_SHARP`` of that peak.
+        """
+        h, w = small.shape
+        X0, Y0, X1, Y1 = max(0, x0 - 2), max(0, y0 - 2), min(w, x1 + 2), min(h, y1 + 2)
+        peaks = []
+        for img in (small, ref):
+            roi = img[Y0:Y1, X0:X1].astype(np.float64)
+            border = np.concatenate([roi[0], roi[-1], roi[1:-1, 0], roi[1:-1, -1]])
+            peaks.append(float(np.abs(roi - _median(border)).max()))
+        if not (peaks[0] >= T and peaks[0] >= 0.5 * peaks[1]):
+            return False
+        # sharpness on the box grown by 2 more px (the blur's support), edges replicated
+        Xa, Ya, Xb, Yb = max(0, X0 - 2), max(0, Y0 - 2), min(w, X1 + 2), min(h, Y1 + 2)
+        roi = small[Ya:Yb, Xa:Xb].astype(np.float32)
+        hp = cv2.absdiff(roi, cv2.GaussianBlur(roi, (5, 5), 1.0))
+        return float(hp[Y0 - Ya:Y1 - Ya, X0 - Xa:X1 - Xa].max()) >= LONG_SHARP * peaks[0]
 
     def _clutter_update(self, cells) -> None:
         """Count this frame's changed grid cells ``(cy, cx)`` (None: none) in the clutter map.
