@@ -130,3 +130,27 @@ def test_extent_settings_are_checked():
     with pytest.raises(ConfigError, match="extent_reject_ratio"):
         FuseConfig.from_dict({"extent_reject_ratio": 1.2})
     assert FuseConfig.from_dict({"extent_reject_ratio": 0}).extent_reject_ratio == 0
+
+
+def test_pixel_noise_sees_centroid_error_that_sticks_for_frames():
+    """Second differences miss an error that holds for 3 frames; the low-frequency estimate
+    (deviations from a local quadratic) finds it, and stays unbiased on white noise."""
+    from skyfix.fuse.tracks import pixel_noise_px
+
+    rng = np.random.default_rng(7)
+    n, sigma = 900, 0.3
+    t = np.arange(n) / 30.0
+    u0, v0 = 200 + 4 * t - 0.05 * t ** 2, 300 - 2 * t
+    held = lambda: np.repeat(rng.normal(0, sigma, n // 3), 3)  # noqa: E731
+    hu, hv = u0 + held(), v0 + held()
+    wu, wv = u0 + rng.normal(0, sigma, n), v0 + rng.normal(0, sigma, n)
+    only_2nd = np.median(pixel_noise_px(t, hu, hv, 31, 0.01, 1.0, 0))
+    both = np.median(pixel_noise_px(t, hu, hv, 31, 0.01, 1.0, 15))
+    assert only_2nd < 0.6 * sigma           # the old estimate: far too small
+    # five independent errors in 15 samples: still somewhat low, but much nearer
+    assert both > 1.3 * only_2nd and 0.68 * sigma < both < 1.2 * sigma
+    white = np.median(pixel_noise_px(t, wu, wv, 31, 0.01, 1.0, 15))
+    assert 0.85 * sigma < white < 1.2 * sigma
+    with pytest.raises(ConfigError, match="noise_lowfreq_window"):
+        FuseConfig.from_dict({"noise_lowfreq_window": 4})
+    assert FuseConfig.from_dict({"noise_lowfreq_window": 0}).noise_lowfreq_window == 0

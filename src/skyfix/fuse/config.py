@@ -45,6 +45,9 @@ class FuseConfig:
     # the aspect-difference part in the rays), instead of an independent error of each ray
     wander_common: bool = True
     noise_window: int = 31
+    # also the deviations from a local quadratic over this many samples (0: off): catches
+    # centroid error that sticks for a few frames, which second differences miss
+    noise_lowfreq_window: int = 15
     # interpolation of ray tracks onto common epochs
     max_gap_s: float = 0.35
     epoch_step_s: float | None = None
@@ -140,6 +143,10 @@ class FuseConfig:
             elif isinstance(ref, bool):
                 if not isinstance(value, bool):
                     raise ConfigError(file, full, "true or false", value)
+            elif key == "noise_lowfreq_window":
+                if (isinstance(value, bool) or not isinstance(value, int)
+                        or not (value == 0 or (value >= 5 and value % 2 == 1))):
+                    raise ConfigError(file, full, "0 (off) or an odd integer >= 5", value)
             elif isinstance(ref, int):
                 if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                     raise ConfigError(file, full, "a positive integer", value)

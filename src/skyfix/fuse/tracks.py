@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 from scipy.interpolate import Akima1DInterpolator, make_smoothing_spline
+from scipy.signal import savgol_filter
 
 from skyfix.camera import Camera
 from skyfix.errors import DataError
@@ -190,13 +191,20 @@ class RayTrack:
 
 
 def pixel_noise_px(t_s: np.ndarray, u_px: np.ndarray, v_px: np.ndarray, window: int,
-                   floor_px: float, default_px: float) -> np.ndarray:
+                   floor_px: float, default_px: float, lowfreq_window: int = 0) -> np.ndarray:
     """Per-sample 1-sigma pixel noise (isotropic, px) measured from the track itself.
 
     Each interior sample's deviation from the straight line through its neighbours has
     variance ``sigma^2 (1 + a^2 + (1 - a)^2)`` (``a`` its time fraction between them, 1/2
     for a uniform track); the robust (MAD) scale over a sliding window of ``window`` samples
     gives a local sigma. Tracks shorter than 5 samples get ``default_px``.
+
+    Second differences see only the part of the noise that changes from frame to frame. A
+    centroid that sticks for a few frames and then jumps (a compressed video's skipped
+    blocks, a sub-pixel blob on a slow approach) has most of its error at lower frequency:
+    with ``lowfreq_window`` (odd, >= 5 samples) the deviations from a local quadratic
+    (Savitzky-Golay, that many samples; scaled to be unbiased for white noise) give a second
+    estimate, which a sample takes where it is clearly (1.5x) the larger.
     """
     t = np.asarray(t_s, float)
     n = len(t)
@@ -216,6 +224,29 @@ def pixel_noise_px(t_s: np.ndarray, u_px: np.ndarray, v_px: np.ndarray, window: 
     local = med / 1.4863
     local = np.where(np.isfinite(local), local, med_global)
     out = np.concatenate([[local[0]], local, [local[-1]]])
+    W = int(lowfreq_window)
+    if W >= 5 and n >= W + 2:
+        W |= 1
+        h0 = savgol_filter(np.eye(W)[W // 2], W, 2)[W // 2]  # the fit's own weight
+        k = 1.0 / np.sqrt(1.0 - h0)
+        uu, vv = np.asarray(u_px, float), np.asarray(v_px, float)
+        # twice: the second time with wild samples (a blob on clutter) replaced by their
+        # neighbours, so that one does not raise the estimate of the samples around it
+        for _ in range(2):
+            ru = (uu - savgol_filter(uu, W, 2, mode="interp")) * k
+            rv = (vv - savgol_filter(vv, W, 2, mode="interp")) * k
+            bad = np.abs(ru) + np.abs(rv) > 8.0 * np.maximum(out, floor_px) * 1.4863
+            if not bad.any() or bad.all():
+                break
+            idx = np.arange(n)
+            uu = np.where(bad, np.interp(idx, idx[~bad], uu[~bad]), uu)
+            vv = np.where(bad, np.interp(idx, idx[~bad], vv[~bad]), vv)
+        wl = max(5, min(window, n))
+        lf = (pd.Series(np.abs(ru) + np.abs(rv)).rolling(wl, center=True, min_periods=3)
+              .median().bfill().ffill().to_numpy() / 1.4863)
+        # only where clearly larger: on white noise the two estimates agree within their
+        # scatter, and the larger of two noisy estimates would bias sigma up
+        out = np.where(np.isfinite(lf) & (lf > 1.5 * out), lf, out)
     return np.maximum(out, floor_px)
 
 
@@ -258,7 +289,7 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
         if not (np.isfinite(rays).all() and np.isfinite(t).all()):
             raise DataError(file, f"track {tid} has non-finite rays or times")
         spx = pixel_noise_px(t, u, v, config.noise_window, config.sigma_px_floor,
-                             config.sigma_px_default)
+                             config.sigma_px_default, config.noise_lowfreq_window)
         size = _blob_size_px(g)
         corr_px = np.zeros_like(spx)
         if size is not None and config.sigma_size_fraction > 0:
