@@ -74,3 +74,22 @@ def test_interpolated_inside_span():
     tid = np.array([5, 5, -1, 7])
     owner = gated_path(t, rays, size, tid, [5], DecisionConfig())
     assert owner.tolist() == [-1, -1, 5, -1]
+
+
+def test_size_ratio_keeps_tiny_blobs_off_a_huge_aircrafts_path():
+    # a close aircraft (40 deg blob) missed in one frame; a 0.3 deg bird and a 5 deg
+    # fragment lie on its interpolated direction in that frame
+    t = np.array([0.0, 0.4, 0.2, 0.2])
+    rays = np.vstack([_ray(0, 30), _ray(8, 30), _ray(4, 31), _ray(4, 29)])
+    size = np.radians([40.0, 40.0, 0.3, 5.0])
+    tid = np.array([5, 5, -1, -1])
+    off = DecisionConfig(extend_max_size_ratio=0)
+    assert gated_path(t, rays, size, tid, [5], off).tolist() == [-1, -1, 5, 5]
+    on = DecisionConfig()
+    assert on.extend_max_size_ratio == 30
+    assert gated_path(t, rays, size, tid, [5], on).tolist() == [-1, -1, -1, 5]
+    # beyond the track's end too
+    t2 = np.r_[t[:2], 0.5, 0.5]
+    rays2 = np.vstack([rays[:2], _ray(10, 30.5), _ray(10, 29.5)])
+    assert gated_path(t2, rays2, size, tid, [5], on).tolist() == [-1, -1, -1, 5]
+    assert gated_path(t2, rays2, size, tid, [5], off).tolist() == [-1, -1, 5, 5]

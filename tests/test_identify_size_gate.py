@@ -35,7 +35,8 @@ def test_a_large_aircraft_blob_does_not_join_a_small_birds_track():
     df, nb = _bird_then_big_aircraft()
     # without the size gate the position gate, wide for a large blob, lets the bird's
     # track take the aircraft (the failure seen on the demo survey, BENCHMARKS.md)
-    off = track_detections(df, TrackerConfig(max_size_ratio=0, split_depth=0))
+    # (stop cut off too: the bird's slow piece is still enough for it to cut the head off)
+    off = track_detections(df, TrackerConfig(max_size_ratio=0, split_depth=0, stop_min_s=0))
     assert off.track_id.iloc[nb + 1] == off.track_id.iloc[0] >= 0
     on = track_detections(df, TrackerConfig(split_depth=0))
     bird, air = on.track_id.iloc[:nb], on.track_id.iloc[nb:]

@@ -105,6 +105,14 @@ class DecisionConfig:
     (the growth at most ``extend_max_deg``; beyond it the extrapolation stops) plus half the
     track's blob size; the extrapolation stops after ``extend_coast_s`` without such a
     detection, and where another of the aircraft tracks is present. ``extend_s = 0`` turns it off.
+    With ``extend_max_size_ratio > 0`` a blob is claimed only when its angular size and the
+    track's (interpolated, or its smallest over the fit window beyond the ends) differ by at
+    most that factor, sizes below ``extend_size_floor_deg`` counting as that (the tracker's
+    size gate: a 2 px bird is no part of a 250 px aircraft).
+
+    A still piece cut off a moving track (``[tracker] stop_min_s``; ``still_piece`` in the
+    track features) scores ``w_still`` less (0 = off): it is the static clutter the
+    aircraft merged into, whose crops may still show part of the aircraft.
     """
 
     prior_logit: float = 0.0
@@ -152,6 +160,9 @@ class DecisionConfig:
     extend_accel_deg_s2: float = 2.0
     extend_sigma_deg: float = 0.75
     extend_max_deg: float = 3.0
+    extend_max_size_ratio: float = 30.0
+    extend_size_floor_deg: float = 1.0
+    w_still: float = 8.0
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where="decision") -> "DecisionConfig":

@@ -19,7 +19,8 @@ from skyfix.errors import ConfigError, DataError
 from skyfix.identify.classify import Classifier
 from skyfix.identify.config import IdentifyConfig, load_identify_config
 from skyfix.identify.screen import hue_histograms, hue_screen
-from skyfix.identify.track import blob_size_rad, rays_of, track_detections, track_features
+from skyfix.identify.track import (blob_size_rad, rays_of, track_features,
+                                   track_with_still_pieces)
 
 log = logging.getLogger(__name__)
 
@@ -128,6 +129,8 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
             allowed = (c.speed_tolerance_per_s * np.sin(np.clip(hi, 0, np.pi / 2))
                        + c.climb_tolerance_per_s * np.cos(np.clip(lo, 0, np.pi / 2)))
             z -= c.w_climb * min(c.climb_cap, max(0.0, elr - allowed) / c.climb_tolerance_per_s)
+        if c.w_still > 0 and bool(row.get("still_piece", False)):
+            z -= c.w_still  # a dead stop after moving: static clutter, not an aircraft
         elev_lps.append(elr)
         n_votes.append(n)
         mean_p.append(float(np.mean(p)) if n else np.nan)
@@ -183,6 +186,14 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
         return owner
     sig = np.radians(c.extend_sigma_deg)
     acc = np.radians(c.extend_accel_deg_s2)
+    floor = np.radians(c.extend_size_floor_deg)
+
+    def size_ok(a, b):
+        if c.extend_max_size_ratio <= 0:
+            return np.ones(np.broadcast(a, b).shape, bool)
+        a, b = np.maximum(a, floor), np.maximum(b, floor)
+        return np.maximum(a, b) <= c.extend_max_size_ratio * np.minimum(a, b)
+
     order = np.argsort(t, kind="stable")
     ts = t[order]
     tracks = [int(k) for k in tracks]
@@ -209,7 +220,8 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                               np.radians(c.extend_max_deg))
             r = sig + grow + 0.5 * ps
             # across a longer gap the interpolation is no better than an extrapolation
-            ok = (_angle(rays[cand], pred) <= r) & (step <= c.extend_coast_s)
+            ok = (_angle(rays[cand], pred) <= r) & (step <= c.extend_coast_s) \
+                & size_ok(size_rad[cand], ps)
             owner[cand[ok]] = k
         # beyond the ends: extrapolate at the fitted rate
         for forward in (True, False):
@@ -256,7 +268,7 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                 if grow > np.radians(c.extend_max_deg):
                     break  # the prediction no longer says where the object is
                 r = sig + grow + 0.5 * s_end
-                ok = _angle(rays[rr], pred[None, :]) <= r
+                ok = (_angle(rays[rr], pred[None, :]) <= r) & size_ok(size_rad[rr], s_end)
                 if ok.any():
                     owner[rr[ok]] = k
                     last = dt
@@ -293,7 +305,8 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
         raise ConfigError(None, "cnn_scope", f"a band for site {site!r}")
     if classifier is None:
         classifier = Classifier(config.model, threads=config.threads)
-    tr = track_detections(df.drop(columns=["crop_png"], errors="ignore"), config.tracker)
+    tr, still = track_with_still_pieces(df.drop(columns=["crop_png"], errors="ignore"),
+                                        config.tracker)
     rays = rays_of(tr)
     t = tr["t_unix_s"].to_numpy(float)
     tid = tr["track_id"].to_numpy()
@@ -306,6 +319,9 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                         "every track will be 'other'", file or site)
     in_band = band.contains(rays) if band is not None else np.ones(len(df), bool)
     feats = track_features(tr)
+    # still pieces cut off moving tracks (cut_where_it_stops): static clutter
+    still_ids = set(np.unique(tid[still & (tid >= 0)]).tolist())
+    feats["still_piece"] = feats["track_id"].isin(still_ids).to_numpy(bool)
     feats["crosses_band"] = [bool(band.crossed_by(rays[np.sort(np.nonzero(tid == k)[0])]))
                              if band is not None else True for k in feats["track_id"]]
     cls = np.full(len(df), "other", object)
@@ -386,6 +402,7 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
         owner = gated_path(t, rays, blob_size_rad(tr), tid, air_k, config.decision)
         take = (owner >= 0) & (tid >= 0) & np.isin(tid, air_k, invert=True)
         take |= (owner >= 0) & (tid < 0) & ((part < 0) | np.isin(part, air_k, invert=True))
+        take &= ~still  # the clutter an aircraft track stopped on is not the aircraft
         if take.any():
             tid = tid.copy()
             part = part.copy()

@@ -18,6 +18,9 @@ track's detection, the others its parts (``part_of_track``). Tracks shorter than
 ``min_track_detections`` get ``track_id = -1``.
 With ``split_depth > 0`` (6 by default; 0 = off) tracks are then cut where their motion changes
 (:func:`split_where_motion_changes`: a bird that took over an aircraft's track at a crossing).
+With ``stop_min_s > 0`` (1 s by default) a moving track whose end (or start) stands still on
+one place is cut there (:func:`cut_where_it_stops`: an aircraft's track left on the treeline
+blob the aircraft descended into).
 
 :func:`nearest_neighbour_tracks` is the simple baseline (greedy nearest neighbour on angular
 distance, no motion model), kept for comparison in tests and benchmarks.
@@ -36,10 +39,13 @@ from skyfix.errors import ConfigError, DataError
 
 __all__ = ["TrackerConfig", "Tracker", "track_detections", "nearest_neighbour_tracks",
            "track_features", "rays_of", "rad_per_px", "blob_size_rad",
-           "split_where_motion_changes"]
+           "split_where_motion_changes", "cut_where_it_stops"]
 
 _BIG = 1e9
-_ZERO_OK = {"split_depth", "max_size_ratio"}  # TrackerConfig fields where 0 (off) is allowed
+_EYE3 = np.eye(3)[None]
+_EPS6 = 1e-14 * np.eye(6)[None]
+# TrackerConfig fields where 0 (off) is allowed
+_ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s"}
 
 
 def _expected(name: str) -> str:
@@ -85,6 +91,17 @@ class TrackerConfig:
         (0 = off). A position gate that widens with blob size otherwise lets a 15 000 px
         aircraft passing overhead join a 4 px bird's track 18 deg away (docs/identify.md)
     size_ratio_floor_deg : see ``max_size_ratio``
+    stop_min_s : a moving track whose last (or first) ``stop_min_s`` or more stand still is
+        cut there (0 = off; :func:`cut_where_it_stops`): an aircraft that descends behind
+        trees leaves its track on the treeline blob it merged with. The still piece
+        (at least ``stop_min_detections``) has an RMS spread about its mean direction of
+        at most ``stop_spread_px`` pixels; over ``stop_window_s`` before the stop the
+        track moved at least ``stop_min_rate_px_s`` and over ``stop_window_s`` after it
+        at most ``stop_rate_ratio`` of that rate (a step, not the smooth deceleration of a
+        helicopter coming to a hover). The still piece becomes its own track and is never
+        an aircraft's (docs/identify.md)
+    stop_min_detections, stop_spread_px, stop_window_s, stop_min_rate_px_s,
+    stop_rate_ratio : see ``stop_min_s``
     """
 
     sigma_meas_deg: float = 0.25
@@ -109,6 +126,12 @@ class TrackerConfig:
     split_min_detections: int = 15
     max_size_ratio: float = 30.0
     size_ratio_floor_deg: float = 1.0
+    stop_min_s: float = 1.0
+    stop_min_detections: int = 20
+    stop_spread_px: float = 1.5
+    stop_window_s: float = 0.5
+    stop_min_rate_px_s: float = 10.0
+    stop_rate_ratio: float = 0.2
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -151,10 +174,17 @@ def _tangent_basis(u: np.ndarray) -> np.ndarray:
     """Orthonormal tangent basis (N, 3, 2) at unit vectors u (N, 3); smooth, no pole issue
     in use because a fresh basis is built at every prediction."""
     a = np.where(np.abs(u[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
-    e1 = np.cross(a, u)
+    e1 = _cross(a, u)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(u, e1)
+    e2 = _cross(u, e1)
     return np.stack([e1, e2], axis=-1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (..., 3) arrays: np.cross's formula without its per-call overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 class Tracker:
@@ -187,11 +217,21 @@ class Tracker:
         if len(self.x) == 0:
             return
         dt1 = t - self.t_last
-        dt = dt1[:, None, None]
-        I3 = np.eye(3)[None]
-        one, zero = np.ones_like(dt), np.zeros_like(dt)
-        F = np.block([[one * I3, dt * I3], [zero * I3, one * I3]])
-        Q = self._q * np.block([[dt ** 3 / 3 * I3, dt ** 2 / 2 * I3], [dt ** 2 / 2 * I3, dt * I3]])
+        n = len(dt1)
+        # F = [[I, dt I], [0, I]], Q = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]], filled in
+        # place (np.block per call cost more than the filter itself)
+        d3 = np.arange(3)
+        F = np.zeros((n, 6, 6))
+        F[:, d3, d3] = 1.0
+        F[:, d3 + 3, d3 + 3] = 1.0
+        F[:, d3, d3 + 3] = dt1[:, None]
+        Q = np.zeros((n, 6, 6))
+        q3, q2, q1 = (self._q * (dt1 ** 3 / 3))[:, None], (self._q * (dt1 ** 2 / 2))[:, None], \
+            (self._q * dt1)[:, None]
+        Q[:, d3, d3] = q3
+        Q[:, d3, d3 + 3] = q2
+        Q[:, d3 + 3, d3] = q2
+        Q[:, d3 + 3, d3 + 3] = q1
         # the mean moves along the great circle at constant angular rate (exact on the sphere)
         p, v = self.x[:, :3], self.x[:, 3:]
         w = np.linalg.norm(v, axis=1)
@@ -209,12 +249,12 @@ class Tracker:
     def _tangent_only(P: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Project covariances (n, 6, 6) onto the tangent plane at unit u (n, 3): the
         radial direction is neither observed nor part of the state's freedom."""
-        Pi = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
+        Pi = _EYE3 - u[:, :, None] * u[:, None, :]
         T = np.zeros((len(u), 6, 6))
         T[:, :3, :3] = Pi
         T[:, 3:, 3:] = Pi
         P = T @ P @ T.transpose(0, 2, 1)
-        return 0.5 * (P + P.transpose(0, 2, 1)) + 1e-14 * np.eye(6)[None]
+        return 0.5 * (P + P.transpose(0, 2, 1)) + _EPS6
 
     def _innovation(self, idx: np.ndarray, z: np.ndarray, r2: np.ndarray | None = None):
         """Tangent-plane residuals (n, m, 2), S (n, m, 2, 2), Sinv, H (n, 2, 6), cos (n, m)."""
@@ -536,13 +576,20 @@ def track_detections(df: pd.DataFrame, config: TrackerConfig | dict | None = Non
     large aircraft split by frame differencing) the track it belongs to, with ``track_id``
     -1 (so that a track has one direction per frame); -1 otherwise.
     """
+    return track_with_still_pieces(df, config)[0]
+
+
+def track_with_still_pieces(df: pd.DataFrame, config: TrackerConfig | dict | None = None
+                            ) -> tuple[pd.DataFrame, np.ndarray]:
+    """:func:`track_detections`, plus a bool array (row order of ``df``) of the detections
+    in still pieces cut off moving tracks (:func:`cut_where_it_stops`)."""
     if isinstance(config, dict):
         config = TrackerConfig.from_dict(config)
     out = df.copy()
     if len(df) == 0:
         out["track_id"] = np.zeros(0, np.int64)
         out["part_of_track"] = np.zeros(0, np.int64)
-        return out
+        return out, np.zeros(0, bool)
     config = config or TrackerConfig()
     rays = rays_of(df)
     order, starts = _frames(df)
@@ -558,8 +605,11 @@ def track_detections(df: pd.DataFrame, config: TrackerConfig | dict | None = Non
     tid, part = primary_and_parts(labels, t, size_rad)
     if config.split_depth > 0:
         tid, part = split_where_motion_changes(tid, part, t, rays, config)
+    still = np.zeros(len(df), bool)
+    if config.stop_min_s > 0:
+        tid, part, still = cut_where_it_stops(tid, part, t, rays, rad_per_px(df), config)
     out["track_id"], out["part_of_track"] = tid, part
-    return out
+    return out, still
 
 
 def _split_time(t: np.ndarray, rays: np.ndarray, c: TrackerConfig) -> float | None:
@@ -632,6 +682,107 @@ def split_where_motion_changes(track_id: np.ndarray, part_of_track: np.ndarray,
             remap.setdefault(int(own[i]), len(remap))
     lut = lambda a: np.array([remap[int(v)] if v >= 0 else -1 for v in a], np.int64)  # noqa: E731
     return lut(tid), lut(part)
+
+
+def _window_rates(t: np.ndarray, r: np.ndarray, a: np.ndarray, b: np.ndarray,
+                  min_n: int) -> np.ndarray:
+    """Tangential angular rate (rad/s) of a least-squares line through rays[a:b] against
+    time, for every window (a, b) at once; NaN where a window has fewer than ``min_n``."""
+    tc = t - t[0]
+    c0 = np.arange(len(t) + 1, dtype=float)
+    c1 = np.concatenate([[0.0], np.cumsum(tc)])
+    c2 = np.concatenate([[0.0], np.cumsum(tc * tc)])
+    cr = np.concatenate([np.zeros((1, 3)), np.cumsum(r, axis=0)])
+    ctr = np.concatenate([np.zeros((1, 3)), np.cumsum(tc[:, None] * r, axis=0)])
+    n = c0[b] - c0[a]
+    st, stt = c1[b] - c1[a], c2[b] - c2[a]
+    sr, str_ = cr[b] - cr[a], ctr[b] - ctr[a]
+    den = n * stt - st * st
+    ok = (n >= min_n) & (den > 1e-12 * np.maximum(n * n, 1))
+    den = np.where(ok, den, 1.0)
+    v = (n[:, None] * str_ - st[:, None] * sr) / den[:, None]
+    m = sr / np.maximum(np.linalg.norm(sr, axis=1, keepdims=True), 1e-300)
+    tang = v - np.sum(v * m, axis=1, keepdims=True) * m
+    return np.where(ok, np.linalg.norm(tang, axis=1), np.nan)
+
+
+def _still_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig) -> int | None:
+    """Index where a track's still tail starts (primaries sorted by time), or None.
+
+    The earliest k such that rays[k:] last >= stop_min_s with >= stop_min_detections and an
+    RMS spread about their mean <= stop_spread_px, the rate fitted over stop_window_s before
+    k >= stop_min_rate_px_s and the rate over stop_window_s from k <= stop_rate_ratio of it.
+    """
+    n = len(t)
+    if n < c.stop_min_detections + 5 or t[-1] - t[0] < c.stop_min_s:
+        return None
+    k = np.arange(5, n - c.stop_min_detections + 1)
+    k = k[t[-1] - t[k] >= c.stop_min_s]
+    if len(k) == 0:
+        return None
+    # RMS chord distance of the tail's unit rays to their mean vector M: sqrt(1 - |M|^2)
+    cr = np.concatenate([np.zeros((1, 3)), np.cumsum(r, axis=0)])
+    mean = (cr[-1] - cr[k]) / (n - k)[:, None]
+    spread = np.sqrt(np.clip(1.0 - np.sum(mean * mean, axis=1), 0.0, None))
+    k = k[spread <= c.stop_spread_px * rad_px]
+    if len(k) == 0:
+        return None
+    w = c.stop_window_s
+    a_in = np.searchsorted(t, t[k] - w, "left")
+    b_out = np.searchsorted(t, t[k] + w, "right")
+    v_in = _window_rates(t, r, a_in, k, 5)
+    v_out = _window_rates(t, r, k, b_out, 5)
+    ok = (v_in >= c.stop_min_rate_px_s * rad_px) & (v_out <= c.stop_rate_ratio * v_in)
+    if not ok.any():
+        return None
+    return int(k[np.argmax(ok)])
+
+
+def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.ndarray,
+                       rays: np.ndarray, rad_px: float, config: TrackerConfig
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut moving tracks where they come to a dead stop (see ``TrackerConfig.stop_min_s``).
+
+    A track whose last (or first) stretch stands still on one place, right after (before)
+    moving, is cut there: the still piece becomes its own track. ``rad_px`` is the angular
+    size of a pixel (:func:`rad_per_px`). Returns new ``track_id``, ``part_of_track``
+    (consecutive from 0 in order of first detection; parts follow their track's cut) and a
+    bool mask of the detections in still pieces.
+    """
+    tid, part = np.asarray(track_id).copy(), np.asarray(part_of_track).copy()
+    still = np.zeros(len(tid), bool)
+    if config.stop_min_s <= 0 or not (tid >= 0).any():
+        return tid, part, still
+    nxt = int(max(tid.max(), part.max())) + 1
+    for k in [int(v) for v in np.unique(tid[tid >= 0])]:
+        for tail in (True, False):
+            r = np.nonzero(tid == k)[0]
+            r = r[np.argsort(t[r], kind="stable")]
+            if tail:
+                j = _still_tail(t[r], rays[r], rad_px, config)
+                if j is None:
+                    continue
+                tc = 0.5 * (t[r[j - 1]] + t[r[j]])
+                side = t > tc
+            else:
+                rr = r[::-1]
+                j = _still_tail(-t[rr], rays[rr], rad_px, config)
+                if j is None:
+                    continue
+                tc = 0.5 * (t[rr[j - 1]] + t[rr[j]])
+                side = t < tc
+            m_tid, m_part = (tid == k) & side, (part == k) & side
+            tid[m_tid] = nxt
+            part[m_part] = nxt
+            still |= m_tid | m_part
+            nxt += 1
+    own = np.where(tid >= 0, tid, part)
+    remap: dict[int, int] = {}
+    for i in np.argsort(t, kind="stable"):
+        if own[i] >= 0:
+            remap.setdefault(int(own[i]), len(remap))
+    lut = lambda a: np.array([remap[int(v)] if v >= 0 else -1 for v in a], np.int64)  # noqa: E731
+    return lut(tid), lut(part), still
 
 
 def merge_overlapping(track_id: np.ndarray, rays: np.ndarray, t: np.ndarray,
@@ -774,7 +925,7 @@ def nearest_neighbour_tracks(df: pd.DataFrame, *, gate_deg: float = 3.0, max_gap
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle (rad) between unit vectors, accurate at small angles."""
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+    return np.arctan2(np.linalg.norm(_cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
 def _size_jitter(t: np.ndarray, area: np.ndarray, window_s: float = 0.5) -> float:
@@ -885,13 +1036,13 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
                 keep_c.append(i)
         rc = r[keep_c]
         if len(rc) >= 3:
-            m1 = np.cross(np.cross(rc[:-2], rc[1:-1]), rc[1:-1])  # incoming direction at mid
-            m2 = np.cross(np.cross(rc[1:-1], rc[2:]), rc[1:-1])   # outgoing direction at mid
+            m1 = _cross(_cross(rc[:-2], rc[1:-1]), rc[1:-1])  # incoming direction at mid
+            m2 = _cross(_cross(rc[1:-1], rc[2:]), rc[1:-1])   # outgoing direction at mid
             n1 = np.linalg.norm(m1, axis=1)
             n2 = np.linalg.norm(m2, axis=1)
             ok = (n1 > 1e-12) & (n2 > 1e-12)
             if ok.any():
-                turn = np.arctan2(np.einsum("ij,ij->i", np.cross(m1[ok], m2[ok]), rc[1:-1][ok]),
+                turn = np.arctan2(np.einsum("ij,ij->i", _cross(m1[ok], m2[ok]), rc[1:-1][ok]),
                                   np.einsum("ij,ij->i", m1[ok], m2[ok]))
                 travelled = np.degrees(_angle(rc[:-1], rc[1:])).sum()
                 curv = float(np.degrees(np.abs(turn)).sum() / max(travelled, 1e-9))
