@@ -560,3 +560,39 @@ def test_centroid_wander_scales_with_the_blob_extent_not_sqrt_area():
     want = cam.angular_sigma_rad(df.u_px.to_numpy(), df.v_px.to_numpy(), 8.0)
     np.testing.assert_allclose(tr.sigma_corr_rad, want, rtol=1e-9)
     assert np.all(tr.sigma_rad >= tr.sigma_corr_rad)
+
+
+def test_summary_names_site_tracks_whose_rays_miss(tmp_path):
+    # site B's camera 5 deg off in tilt (not in camera.toml): the pair is rejected, and
+    # summary.txt says which site tracks were not located and what to check, not only
+    # "located tracks: 0"
+    spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=20, false_tracks_per_site=0)
+    survey, _ = _write_run(tmp_path, spec, runway=190.0)
+    fuse_run(tmp_path, survey)
+    good = (tmp_path / "summary.txt").read_text()
+    assert "located tracks: 1" in good and "not located" not in good
+    p = tmp_path / "identify" / "B.parquet"
+    df = pd.read_parquet(p)
+    a = np.radians(5.0)  # rotate the rays about the east axis
+    n, u = df.ray_n.to_numpy(), df.ray_u.to_numpy()
+    df["ray_n"], df["ray_u"] = np.cos(a) * n - np.sin(a) * u, np.sin(a) * n + np.cos(a) * u
+    df.to_parquet(p)
+    fuse_run(tmp_path, survey)
+    bad = (tmp_path / "summary.txt").read_text()
+    assert "located tracks: 0" in bad
+    assert "site tracks not located (2)" in bad and "heading/tilt" in bad
+    assert "site A track 0: best match site B track 0" in bad
+    assert "site A track" in bad and "site B track" in bad
+
+
+def test_summary_names_matched_tracks_that_do_not_triangulate(tmp_path):
+    # the pair is matched, but no epoch reaches min_convergence_deg (as for an aircraft
+    # 5 km away seen from sites 50 m apart): the summary says so instead of nothing
+    far = Aircraft(p0_enu=(-3000.0, 2500.0, 3000.0), v_enu=(200.0, 0.0, 0.0), t_end_s=10.0)
+    spec = SceneSpec(ATSUGI_SITES, [far], duration_s=10, false_tracks_per_site=0,
+                     max_range_m=8000.0)
+    survey, _ = _write_run(tmp_path, spec, runway=190.0)
+    fuse_run(tmp_path, survey)
+    text = (tmp_path / "summary.txt").read_text()
+    assert "located tracks: 0" in text
+    assert "matched across sites but not located (2)" in text and "A 0, B 0" in text

@@ -154,3 +154,39 @@ def test_demo_on_tiny_reports_both_methods(tmp_path, capsys):
     rc = main(["evaluate", "identify", str(tmp_path / "demo" / "run"), str(tmp_path)])
     err = capsys.readouterr().err
     assert rc == 2 and "sites.toml" in err and "Traceback" not in err
+
+
+def _shift_frames(site_dir, dt_s):
+    (site_dir / "seg-0001.frames.csv").write_text(
+        f"frame_index,t_unix_s\n0,{100.0 + dt_s}\n1,{100.033 + dt_s}\n")
+
+
+def test_locate_sites_that_never_overlap_in_time_is_a_clear_error(tmp_path, capsys):
+    """A site's frames.csv in local time (9 h off UTC): exit 2 before any detection, not an
+    empty 'no aircraft located' run."""
+    p = _mini_survey(tmp_path)
+    _shift_frames(tmp_path / "B", 9 * 3600)
+    rc = main(["locate", str(p), "-o", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert "no two sites recorded at the same time" in err and "time zone" in err
+    assert not (tmp_path / "out" / "detect").exists()
+
+
+def test_time_overlap_warns_for_one_site_alone(tmp_path):
+    from skyfix.pipeline import check_time_overlap
+    from skyfix.survey import load_survey
+
+    p = _mini_survey(tmp_path)
+    assert check_time_overlap(load_survey(p)) == []
+    c = tmp_path / "C"
+    c.mkdir()
+    for f in ("camera.toml", "seg-0001.mp4"):
+        (c / f).write_bytes((tmp_path / "A" / f).read_bytes())
+    _shift_frames(c, 3600)
+    p.write_text(p.read_text() + '[[sites]]\nname = "C"\nlat_deg = 35.002\nlon_deg = 139.0\n'
+                 'alt_m = 50.0\ncamera = "C/camera.toml"\nvideos = ["C/*.mp4"]\n')
+    warnings = check_time_overlap(load_survey(p))
+    assert len(warnings) == 1 and warnings[0].startswith("site C's frames overlap no other")
+    _shift_frames(c, 30)  # 30 s: within a clock error's reach, still fused
+    assert check_time_overlap(load_survey(p)) == []

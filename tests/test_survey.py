@@ -88,6 +88,8 @@ def test_unknown_camera_model_names_camera_file(tmp_path):
     ("frame_index,t_unix_s\n0,1.0\n2,1.1\n", 3, "expected 1"),
     ("frame_index,t_unix_s\n0,nan\n", 2, "finite"),
     ("frame_index,t_unix_s\n0,abc\n", 2, "expected an integer"),
+    # a frames.csv in milliseconds (a common logger default) is not silently accepted
+    ("frame_index,t_unix_s\n0,1653030000042.1\n1,1653030000075.4\n", 2, "milliseconds"),
 ])
 def test_frames_csv_errors(tmp_path, text, line, what):
     p = tmp_path / "x.frames.csv"
@@ -101,3 +103,17 @@ def test_frames_csv_round_trip(tmp_path):
     t = 1.7e9 + np.cumsum(np.full(100, 1 / 30))
     p = write_frames_csv(tmp_path / "a.frames.csv", t)
     np.testing.assert_allclose(read_frames_csv(p), t, atol=1e-6)
+
+
+def test_sites_selection_skips_a_broken_site(tmp_path):
+    """A site with no videos stops the whole survey, unless the user leaves it out."""
+    path = make_survey(tmp_path, sites=("A", "B", "C"))
+    for f in (tmp_path / "C").glob("seg-*"):
+        f.unlink()
+    with pytest.raises(ConfigError, match=r"sites\[2\]\.videos.*--sites"):
+        load_survey(path)
+    s = load_survey(path, sites=["A", "B"])
+    assert [x.name for x in s.sites] == ["A", "B"]
+    assert len(s.sites[1].videos) == 1
+    with pytest.raises(ConfigError, match=r"a site named 'D' \(have \['A', 'B', 'C'\]\)"):
+        load_survey(path, sites=["A", "D"])

@@ -64,6 +64,51 @@ def _subset(survey: Survey, sites) -> Survey:
     return replace(survey, sites=tuple(s for s in survey.sites if s.name in keep))
 
 
+#: clock offsets larger than this (s) between sites' frames.csv spans are not a clock error
+TIME_OVERLAP_MARGIN_S = 60.0
+
+
+def _utc(t: float) -> str:
+    import datetime as _dt
+
+    d = _dt.datetime.fromtimestamp(t, _dt.timezone.utc)
+    return d.strftime("%Y-%m-%d %H:%M:%S.%f")[:-4] + "Z"
+
+
+def check_time_overlap(survey: Survey) -> list[str]:
+    """Check that the sites' frames.csv times overlap; warnings for sites that overlap none.
+
+    A site whose frames span no other site's (within ``TIME_OVERLAP_MARGIN_S``) cannot be
+    fused: usually a time zone or clock mistake in its frames.csv. Returns one warning per
+    such site; raises DataError naming the survey when no two sites overlap at all.
+    """
+    from skyfix.errors import DataError
+
+    span = {}
+    for site in survey.sites:
+        t = [seg.timestamps() for seg in site.videos]
+        span[site.name] = (min(float(x[0]) for x in t), max(float(x[-1]) for x in t))
+    m = TIME_OVERLAP_MARGIN_S
+    alone = [a for a, (a0, a1) in span.items()
+             if not any(b != a and a0 - m <= b1 and b0 - m <= a1 for b, (b0, b1) in span.items())]
+    if len(span) < 2 or not alone:
+        return []
+    spans = "; ".join(f"{n}: {_utc(a)} to {_utc(b)}" for n, (a, b) in span.items())
+    hint = ("frames.csv t_unix_s must be UTC POSIX seconds from the site's clock: check each "
+            "site's clock and time zone")
+    if len(alone) == len(span):
+        raise DataError(survey.path, f"no two sites recorded at the same time ({spans}); {hint}")
+    return [f"site {n}'s frames overlap no other site's in time (its detections cannot be "
+            f"fused; {spans}); {hint}" for n in alone]
+
+
+def _prepend_summary(summary: Path, lines: list[str]) -> None:
+    from skyfix.fsutil import atomic_write_bytes
+
+    old = summary.read_text() if summary.is_file() else ""
+    atomic_write_bytes(summary, ("\n".join(lines) + "\n\n" + old).encode())
+
+
 def _identify_is_fresh(out: Path, survey: Survey) -> bool:
     for site in survey.sites:
         ident = out / "identify" / f"{site.name}.parquet"
@@ -90,10 +135,14 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     progress : stage messages and progress bars on stderr
     fuse_config : FuseConfig or dict (default: survey.toml's ``[fuse]`` table)
     """
-    survey = _subset(load_survey(survey_path), sites)
+    # only the chosen sites are read: a survey with a broken site runs without it
+    survey = _subset(load_survey(survey_path, sites=sites or None), sites)
     if len(survey.sites) < 2:
         raise SkyfixError(f"{survey.path}: locating needs at least two sites, got "
                           f"{[s.name for s in survey.sites]}")
+    time_warnings = check_time_overlap(survey)
+    for w in time_warnings:
+        print(f"skyfix locate: warning: {w}", file=sys.stderr, flush=True)
     detect_survey = _stage("skyfix.detect", "detect_survey")
     identify_run = _stage("skyfix.identify", "identify_run")
     from skyfix.fuse import fuse_run
@@ -127,6 +176,8 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     traj = fuse_run(out, survey, config=fuse_config)
     timings["fuse"] = time.perf_counter() - t0
     n_tracks = traj["track_id"].nunique() if len(traj) else 0
+    if time_warnings:
+        _prepend_summary(out / "summary.txt", [f"WARNING: {w}" for w in time_warnings])
     if failed:
         _mark_incomplete(out / "summary.txt", failed)
     _say(progress, f"done: {n_tracks} located track(s), {len(traj)} epochs -> "
@@ -260,7 +311,11 @@ def evaluate_locate(run_dir: str | Path, truth_dir: str | Path, *,
         if not survey_path.is_file():
             raise DataError(survey_path, "no survey.toml beside the simulator truth; "
                                          "give the survey explicitly")
-    survey = load_survey(survey_path)
+    offs_path = run / "fuse" / "clock_offsets.csv"
+    # the sites the run used (``locate --sites``): the others need not be readable
+    run_sites = ([str(x) for x in pd.read_csv(offs_path).site] if offs_path.is_file()
+                 else None)
+    survey = load_survey(survey_path, sites=run_sites)
     if trajectory is None:
         tp = run / "trajectory.csv"
         if not tp.is_file():
@@ -283,7 +338,6 @@ def evaluate_locate(run_dir: str | Path, truth_dir: str | Path, *,
                   "the truth.\n")
         empty = pd.DataFrame()
         return DemoResult(run, traj, empty, empty, empty, report, timings)
-    offs_path = run / "fuse" / "clock_offsets.csv"
     if not offs_path.is_file():
         raise DataError(offs_path, "missing: the fuse stage did not finish in this run folder")
     offs = pd.read_csv(offs_path)

@@ -37,6 +37,7 @@ __all__ = ["Survey", "Site", "VideoSegment", "load_survey", "read_frames_csv",
 log = logging.getLogger(__name__)
 _SITE_KEYS = {"name", "lat_deg", "lon_deg", "alt_m", "camera", "videos"}
 SITE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+MAX_T_UNIX_S = 4.1e9  # 2099-12-08: a larger frames.csv time is not POSIX seconds
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".h264", ".webm", ".ts")
 
 
@@ -157,6 +158,9 @@ def read_frames_csv(path: str | Path) -> np.ndarray:
                             line=lineno) from None
         if not math.isfinite(t[n]):
             raise DataError(path, f"t_unix_s must be finite, got {parts[1]!r}", line=lineno)
+        if t[n] > MAX_T_UNIX_S:
+            raise DataError(path, f"t_unix_s {parts[1].strip()} is after the year 2099: expected "
+                                  "UTC POSIX seconds (milliseconds or microseconds?)", line=lineno)
         if idx[n] != n:
             what = "duplicate" if n and idx[n] == idx[n - 1] else "out of order or missing"
             raise DataError(path, f"frame_index {idx[n]} is {what}: expected {n}", line=lineno)
@@ -196,13 +200,16 @@ def video_frame_count(path: str | Path) -> int:
         raise DataError(path, f"not a readable video: {exc}") from None
 
 
-def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
+def load_survey(path: str | Path, *, check_videos: bool = False, sites=None) -> Survey:
     """Load and validate a survey.toml and every site's camera.toml and frames.csv.
 
     Parameters
     ----------
     path : survey.toml
     check_videos : also count each video's frames and compare with its frames.csv (slower)
+    sites : names of the sites to load (default all); the other sites' cameras and videos
+        are not read, so a survey with one broken or empty site can still run without it.
+        A name not in the survey raises ConfigError listing the survey's sites.
     """
     path = Path(path).resolve()
     doc = load_toml(path)
@@ -219,6 +226,7 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
     raw_sites = doc.get("sites")
     if not isinstance(raw_sites, list) or not raw_sites:
         raise ConfigError(path, "sites", "at least one [[sites]] table")
+    only = None if sites is None else list(dict.fromkeys(sites))
     sites = []
     seen = set()
     for i, s in enumerate(raw_sites):
@@ -236,6 +244,8 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
         if sname in seen:
             raise ConfigError(path, f"{where}.name", "a unique site name", sname)
         seen.add(sname)
+        if only is not None and sname not in only:
+            continue
         lat = _num(s, "lat_deg", path, where, lo=-90, hi=90)
         lon = _num(s, "lon_deg", path, where, lo=-180, hi=360)
         alt = _num(s, "alt_m", path, where)
@@ -259,7 +269,8 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
             matches = sorted(Path(m) for m in glob.glob(str(root / pat))
                              if Path(m).suffix.lower() in VIDEO_SUFFIXES)
             if not matches:
-                raise ConfigError(path, f"{where}.videos", "a glob matching at least one video", pat)
+                raise ConfigError(path, f"{where}.videos", "a glob matching at least one video "
+                                  "(to run without this site: --sites)", pat)
             for v in matches:
                 fc = frames_csv_for(v)
                 if not fc.is_file():
@@ -273,6 +284,11 @@ def load_survey(path: str | Path, *, check_videos: bool = False) -> Survey:
                 videos.append(seg)
         sites.append(Site(sname, lat, lon, alt, geodetic_to_enu(lat, lon, alt, origin),
                           cam_path, cam_dict, camera, tuple(videos)))
+    if only is not None:
+        unknown = [n for n in only if n not in seen]
+        if unknown:
+            raise ConfigError(path, "sites", f"a site named {unknown[0]!r} "
+                              f"(have {[str(s.get('name')) for s in raw_sites]})")
     runway = None
     if "runway" in doc:
         r = doc["runway"]

@@ -503,6 +503,8 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                                                                 offsets_df, n_groups)
         ep = _epoch_triangulation(m, site_names, o, offsets, cfg)
         if ep is None:
+            log.warning("a matched group of tracks (sites %s) has no common epochs: not "
+                        "located", "+".join(sorted(m)))
             continue
         t, step, rays, sig, valid, diff, tri, vout, total, ok, F = ep
         n_out_rays = int((valid & ~vout).sum())
@@ -510,6 +512,14 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         n_out_epochs = int((~ok).sum())
         keep = ok
         if keep.sum() < cfg.min_fused_epochs:
+            with np.errstate(invalid="ignore"):
+                conv = float(np.nanmedian(np.where(np.isfinite(tri.convergence_deg),
+                                                   tri.convergence_deg, np.nan)))
+            log.warning("a matched group of tracks (sites %s) triangulates at %d of %d epochs "
+                        "(fewer than min_fused_epochs %d; median ray convergence %.2f deg, "
+                        "min_convergence_deg %.2f: too far for the sites' baselines?): not "
+                        "located", "+".join(sorted(m)), int(keep.sum()), len(t),
+                        cfg.min_fused_epochs, conv, cfg.min_convergence_deg)
             continue
         tk = t[keep]
         X = tri.point_enu[keep]

@@ -106,6 +106,49 @@ def trajectory_table(result: FuseResult, survey: Survey) -> pd.DataFrame:
                            survey.runway, **extra)
 
 
+def _unlocated_lines(result: FuseResult) -> list[str]:
+    """Site tracks scored against another site but in no located track: the rays missed each
+    other (a camera's orientation, lens centre or clock is off), said in the summary rather
+    than only in pairs.csv."""
+    pairs, a = result.pairs, result.association
+    if pairs is None or not len(pairs) or "accepted" not in pairs:
+        return []
+    used = set(zip(a.site.astype(str), a.site_track_id)) if len(a) else set()
+    matched = set()
+    for r in pairs[pairs.accepted.astype(bool)].itertuples():
+        matched |= {(str(r.site_a), r.track_a), (str(r.site_b), r.track_b)}
+    out, dropped = [], sorted(matched - used)
+    used |= matched
+    for side in ("a", "b"):
+        for r in pairs.itertuples():
+            key = (str(getattr(r, f"site_{side}")), getattr(r, f"track_{side}"))
+            if key in used or r.accepted:
+                continue
+            used.add(key)
+            rej = pairs[((pairs.site_a.astype(str) == key[0]) & (pairs.track_a == key[1]))
+                        | ((pairs.site_b.astype(str) == key[0]) & (pairs.track_b == key[1]))]
+            best = rej.sort_values(["n_common", "fraction_consistent"], ascending=False).iloc[0]
+            o = ("b", "a")[int(str(best.site_b) == key[0] and best.track_b == key[1])]
+            out.append(f"  site {key[0]} track {key[1]}: best match site {best[f'site_{o}']} "
+                       f"track {best[f'track_{o}']} over {int(best.n_common)} epochs, "
+                       f"{100 * best.fraction_consistent:.0f}% consistent (median chi2 "
+                       f"{best.median_chi2:.1f})")
+    lines = []
+    if dropped:
+        lines += ["", f"site tracks matched across sites but not located ({len(dropped)}): too "
+                  "few epochs triangulate (rays nearly parallel: the object is far for the "
+                  "sites' baselines), or a ground object: "
+                  + ", ".join(f"{s} {t}" for s, t in dropped)]
+    if out:
+        n, max_lines = len(out), 12
+        if n > max_lines:
+            out = out[:max_lines] + [f"  ... and {n - max_lines} more (fuse/pairs.csv)"]
+        lines += ["", f"site tracks not located ({n}): no other site's track matched their "
+                  "rays (birds or other non-aircraft; if aircraft, check the cameras' "
+                  "heading/tilt, lens centre and clocks; fuse/pairs.csv):"] + out
+    return lines
+
+
 def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: float) -> str:
     lines = [f"skyfix locate: survey {survey.name!r} ({survey.path})",
              f"sites: {', '.join(result.site_names)}",
@@ -136,6 +179,7 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
             f"(max {g.sigma_m.max():.2f}), ray residual RMS {np.sqrt(np.mean(g.residual_deg ** 2)):.3f} deg, "
             f"variance factor {ft.variance_factor:.2f}, outliers {ft.n_outlier_rays} rays / "
             f"{ft.n_outlier_epochs} epochs")
+    lines += _unlocated_lines(result)
     lines.append(f"\nfuse time: {elapsed_s:.1f} s")
     return "\n".join(lines) + "\n"
 
