@@ -136,7 +136,10 @@ def test_agent_disk_full_policies(tmp_path, caplog, policy):
                    f'[disk]\nbudget_bytes = {estimate + 12_000}\nmin_free_bytes = 0\n'
                    f'full_policy = "{policy}"\n')
     agent = NodeAgent(load_node_config(cfg))
-    stats = agent.run(max_runtime_s=2.5)
+    # "stop" pauses recording until the time limit; "overwrite_oldest" keeps recording, so
+    # it is bounded by a segment count (a 2.5 s limit recorded only one on a loaded machine)
+    stats = (agent.run(max_runtime_s=2.5) if policy == "stop"
+             else agent.run(max_segments=12, max_runtime_s=120))
     kept = agent.spool.segments()
     assert agent.spool.usage_bytes() <= estimate + 12_000
     if policy == "stop":
