@@ -364,14 +364,16 @@ def evaluate_locate(run_dir: str | Path, truth_dir: str | Path, *,
 
 
 def _fmt_table(df: pd.DataFrame, sigma: bool = True) -> list[str]:
-    lines = ["  within   epochs   vertical  horizontal        3D" + ("    sigma_m(rms)" if sigma else "")]
+    lines = ["  within   epochs   vertical  horizontal        3D   median 3D"
+             + ("    sigma_m(rms)" if sigma else "")]
     for r in df.itertuples():
         w = "all" if not np.isfinite(r.within_m) else f"{r.within_m:.0f} m"
         if r.n == 0:
-            lines.append(f"  {w:>7s} {0:8d}          -           -         -")
+            lines.append(f"  {w:>7s} {0:8d}          -           -         -           -")
             continue
         lines.append(f"  {w:>7s} {r.n:8d} {r.rms_vertical_m:8.2f} m {r.rms_horizontal_m:9.2f} m "
-                     f"{r.rms_3d_m:7.2f} m" + (f" {r.rms_sigma_m:9.2f} m" if sigma else ""))
+                     f"{r.rms_3d_m:7.2f} m {r.median_3d_m:9.2f} m"
+                     + (f" {r.rms_sigma_m:9.2f} m" if sigma else ""))
     return lines
 
 
@@ -387,6 +389,13 @@ def _demo_report(name, traj, errors, paper_errors, clock, ref, timings, n_paper_
     lines += _fmt_table(paper_errors, sigma=False)
     if n_paper_fail:
         lines.append(f"  (the formula gave no finite point at {n_paper_fail} of {n} epochs)")
+    if len(paper_errors) and paper_errors["n"].iloc[-1]:
+        worst = paper_errors["max_3d_m"].iloc[-1]
+        if worst > 10 * paper_errors["median_3d_m"].iloc[-1]:
+            lines.append(f"  (its largest error, {worst:.0f} m, comes where it is singular: "
+                         "the two azimuths equal or opposite, i.e. the aircraft on the line "
+                         "through the sites, or both near 90/270 deg; such epochs dominate its "
+                         "RMS, not its median)")
     lines += ["", f"clock offsets relative to site {ref} (stamp = reference time + offset):",
               "      site  estimated         true    error   status"]
     for r in clock.itertuples():

@@ -90,7 +90,8 @@ def trajectory_errors(trajectory: pd.DataFrame, truth, *, sites_enu=None,
 
 
 def summarize_errors(err: pd.DataFrame, bins_m=DEFAULT_BINS_M) -> pd.DataFrame:
-    """RMS errors (vertical, horizontal, 3D) and RMS sigma of rows within each range bin."""
+    """RMS errors (vertical, horizontal, 3D), RMS sigma, median and largest 3D error of the rows
+    within each range bin."""
     rows = []
     for b in bins_m:
         g = err[err["range_max_m"] <= b]
@@ -102,6 +103,7 @@ def summarize_errors(err: pd.DataFrame, bins_m=DEFAULT_BINS_M) -> pd.DataFrame:
         rows.append({"within_m": b, "n": n, "rms_vertical_m": rms(g["err_up_m"]),
                      "rms_horizontal_m": rms(g["err_h_m"]), "rms_3d_m": rms(g["err_3d_m"]),
                      "rms_sigma_m": rms(g["sigma_m"].astype(float)),
+                     "median_3d_m": float(g["err_3d_m"].median()) if n else np.nan,
                      "max_3d_m": float(g["err_3d_m"].max()) if n else np.nan})
     return pd.DataFrame(rows)
 
@@ -111,7 +113,8 @@ def evaluate_trajectory(trajectory_df: pd.DataFrame, truth, *, sites_enu=None,
     """Errors of a trajectory against truth, binned by the largest range to the sites.
 
     See :func:`trajectory_errors` for the arguments. Returns one row per cumulative bin:
-    within_m, n, rms_vertical_m, rms_horizontal_m, rms_3d_m, rms_sigma_m, max_3d_m.
+    within_m, n, rms_vertical_m, rms_horizontal_m, rms_3d_m, rms_sigma_m, median_3d_m,
+    max_3d_m.
     """
     err = trajectory_errors(trajectory_df, truth, sites_enu=sites_enu,
                             time_offset_s=time_offset_s)
