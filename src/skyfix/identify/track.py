@@ -7,8 +7,9 @@ extended Kalman filter with ``h(x) = p / |p|``. No azimuth anywhere, so nothing 
 north and nothing is singular at the zenith.
 
 Each frame (time ``t_unix_s``): predict every live track to ``t``; gate detections with the
-Mahalanobis distance (chi-square, 2 dof); assign with ``scipy.optimize.linear_sum_assignment``
-on ``d^2 + ln det S`` (confirmed tracks first, then tentative ones); start tentative tracks
+Mahalanobis distance (chi-square, 2 dof) and a blob-size ratio gate; assign with
+``scipy.optimize.linear_sum_assignment`` on ``d^2 + ln det S + (ln size ratio / sigma)^2``
+(confirmed tracks first, then tentative ones); start tentative tracks
 on what is left. A confirmed track coasts ``coast_s``; a tentative one dies after
 ``max_tentative_gap_s``; pieces are joined across gaps of up to ``max_gap_s`` (cloud, missed
 detections) afterwards (:meth:`Tracker.stitch`). Measurement noise grows with the blob size;
@@ -45,7 +46,7 @@ _BIG = 1e9
 _EYE3 = np.eye(3)[None]
 _EPS6 = 1e-14 * np.eye(6)[None]
 # TrackerConfig fields where 0 (off) is allowed
-_ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s"}
+_ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s", "size_cost_sigma_ln"}
 
 
 def _expected(name: str) -> str:
@@ -91,12 +92,18 @@ class TrackerConfig:
         (0 = off). A position gate that widens with blob size otherwise lets a 15 000 px
         aircraft passing overhead join a 4 px bird's track 18 deg away (docs/identify.md)
     size_ratio_floor_deg : see ``max_size_ratio``
+    size_cost_sigma_ln : the assignment cost (``d^2 + ln det S``) adds ``(ln(size ratio) /
+        size_cost_sigma_ln)^2`` (sizes floored as for ``max_size_ratio``; 0 = off): among the
+        detections and tracks the position gate lets pair, the blob of the track's size wins.
+        A coasting 2 px bird's track next to a 140 px aircraft otherwise takes the
+        aircraft's blob when it lies a hair closer to the bird's prediction (docs/identify.md)
     stop_min_s : a moving track whose last (or first) ``stop_min_s`` or more stand still is
         cut there (0 = off; :func:`cut_where_it_stops`): an aircraft that descends behind
         trees leaves its track on the treeline blob it merged with. The still piece
         (at least ``stop_min_detections``) has an RMS spread about its mean direction of
         at most ``stop_spread_px`` pixels; over ``stop_window_s`` before the stop the
-        track moved at least ``stop_min_rate_px_s`` and over ``stop_window_s`` after it
+        track moved at least ``stop_min_rate_px_s`` (the window holds at least 5
+        detections, reaching back up to 2 ``stop_window_s``) and over ``stop_window_s`` after it
         at most ``stop_rate_ratio`` of that rate (a step, not the smooth deceleration of a
         helicopter coming to a hover). The still piece becomes its own track and is never
         an aircraft's (docs/identify.md)
@@ -126,6 +133,7 @@ class TrackerConfig:
     split_min_detections: int = 15
     max_size_ratio: float = 30.0
     size_ratio_floor_deg: float = 1.0
+    size_cost_sigma_ln: float = 0.0
     stop_min_s: float = 1.0
     stop_min_detections: int = 20
     stop_spread_px: float = 1.5
@@ -325,6 +333,11 @@ class Tracker:
             gated &= np.maximum(a, b) <= self.config.max_size_ratio * np.minimum(a, b)
         if not gated.any():
             return []
+        if size is not None and self.config.size_cost_sigma_ln > 0:
+            lo = math.radians(self.config.size_ratio_floor_deg)
+            a = np.maximum(self.size[idx], lo)[:, None]
+            b = np.maximum(size[free], lo)[None, :]
+            cost = cost + (np.log(a / b) / self.config.size_cost_sigma_ln) ** 2
         c = np.where(gated, cost, _BIG)
         rows, cols = linear_sum_assignment(c)
         out = []
@@ -711,7 +724,8 @@ def _still_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig) -
 
     The earliest k such that rays[k:] last >= stop_min_s with >= stop_min_detections and an
     RMS spread about their mean <= stop_spread_px, the rate fitted over stop_window_s before
-    k >= stop_min_rate_px_s and the rate over stop_window_s from k <= stop_rate_ratio of it.
+    k (at least 5 detections, reaching back up to 2 stop_window_s) >= stop_min_rate_px_s and
+    the rate over stop_window_s from k <= stop_rate_ratio of it.
     """
     n = len(t)
     if n < c.stop_min_detections + 5 or t[-1] - t[0] < c.stop_min_s:
@@ -728,9 +742,11 @@ def _still_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig) -
     if len(k) == 0:
         return None
     w = c.stop_window_s
-    a_in = np.searchsorted(t, t[k] - w, "left")
+    # the window before k holds at least 5 detections (reaching back up to 2 w): a track
+    # that catches up with its blob after a few missed frames still has a rate before k
+    a_in = np.minimum(np.searchsorted(t, t[k] - w, "left"), k - 5)
     b_out = np.searchsorted(t, t[k] + w, "right")
-    v_in = _window_rates(t, r, a_in, k, 5)
+    v_in = np.where(t[k] - t[a_in] <= 2 * w, _window_rates(t, r, a_in, k, 5), np.nan)
     v_out = _window_rates(t, r, k, b_out, 5)
     ok = (v_in >= c.stop_min_rate_px_s * rad_px) & (v_out <= c.stop_rate_ratio * v_in)
     if not ok.any():
