@@ -1,7 +1,7 @@
 """Detection benchmarks (issue 4): speed, memory, accuracy. Prints figures for BENCHMARKS.md.
 
-    python bench/bench_detect.py speed  [--video V.mp4] [--frames N]
-    python bench/bench_detect.py profile --video V.mp4 [--config detect.toml]
+    python bench/bench_detect.py speed  [--video V.mp4] [--frames N] [--rounds R] [--modes lag]
+    python bench/bench_detect.py profile --video V.mp4 [--config detect.toml] [--lines _detect]
     python bench/bench_detect.py memory [--seconds S]
     python bench/bench_detect.py accuracy --sim DIR [--out OUT] [--mode diff]
 
@@ -87,8 +87,23 @@ def _camera_for(video: Path):
     return Camera(Equidistant(0.47 * W / 95.0, (W - 1) / 2, (H - 1) / 2), W, H)
 
 
+def _median_range(x) -> str:
+    x = np.asarray(x, float)
+    return f"median {np.median(x):.1f}, range {x.min():.1f} .. {x.max():.1f}"
+
+
 def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "background"),
-                reps: int = 3, mog2_ref: bool = True, config: Path | None = None) -> None:
+                reps: int = 3, mog2_ref: bool = True, config: Path | None = None,
+                rounds: int = 5) -> dict:
+    """Decode only vs decode + detect (full per-video path), interleaved in this process.
+
+    Each of ``rounds`` rounds times decode-only and decode + detect of every mode back to
+    back, ``reps`` times interleaved (decode, detect, decode, detect, ...; the order
+    reversed every other round), keeping each one's best CPU time of the round, so that
+    both sides of a round's overhead ratio ``(t_full - t_decode) / t_decode`` see the same
+    load of the shared machine. Printed per round, then the median and range of the ratio
+    and of the frames/s over the rounds. Returns the per-round figures.
+    """
     import cv2
 
     from skyfix.detect import DetectConfig
@@ -106,7 +121,8 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
     seg = VideoSegment(video, frames_csv_for(video))
     cam = _camera_for(video)
     print(f"video {video} ({cam.width_px}x{cam.height_px}); {pin}; cv2 threads 1, "
-          f"decoder threads 1")
+          f"decoder threads 1; {rounds} rounds of {reps} interleaved passes each (best CPU "
+          "time of a round's passes; order alternated between rounds)")
 
     def decode_only():
         n = 0
@@ -115,38 +131,53 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
                 n += 1
         return n
 
-    def best_of(fn, reps=reps):
+    def cpu_time(fn):
         # CPU time of this (single-threaded) process: the machine is shared, so wall time
         # measures the other users' load; CPU time is what one core spends on this work
-        best, wall, n = 1e9, 1e9, 0
-        for _ in range(reps):
-            t, w = time.process_time(), time.perf_counter()
-            n = fn()
-            best = min(best, time.process_time() - t)
-            wall = min(wall, time.perf_counter() - w)
-        best_of.wall = wall
-        return n, best
+        t, w = time.process_time(), time.perf_counter()
+        fn()
+        return time.process_time() - t, time.perf_counter() - w
 
-    n, td = best_of(decode_only)
-    print(f"decode only        : {n / td:7.1f} frames/s  ({1e3 * td / n:.2f} ms/frame CPU; "
-          f"wall {n / best_of.wall:.1f} frames/s)")
     from dataclasses import replace
 
+    n = decode_only()
     base_cfg = DetectConfig.from_toml(config) if config else DetectConfig()
+    fulls, rows_of = {}, {}
     for mode in modes:
-        cfg = replace(base_cfg, mode=mode)
-
-        def full():
+        def full(cfg=replace(base_cfg, mode=mode), mode=mode):
             rows = 0
             for t in iter_video_detections(seg, cam, "A", cfg):
                 rows += t.num_rows
-            full.rows = rows
-            return n
-
-        _, tt = best_of(full)
-        print(f"decode + {mode:10s}: {n / tt:7.1f} frames/s  (+{100 * (tt - td) / td:5.1f}% "
-              f"over decode; {full.rows / n:.2f} detections/frame; wall "
-              f"{n / best_of.wall:.1f} frames/s)")
+            rows_of[mode] = rows
+        fulls[mode] = full
+    names = ["decode"] + list(modes)
+    res: dict[str, list] = {k: [] for k in names}
+    wall: dict[str, list] = {k: [] for k in names}
+    for r in range(rounds):
+        order = names if r % 2 == 0 else names[::-1]
+        best = {k: (1e9, 1e9) for k in names}
+        for _ in range(reps):  # interleaved passes: decode, detect, decode, detect, ...
+            for k in order:
+                t, w = cpu_time(decode_only if k == "decode" else fulls[k])
+                best[k] = (min(best[k][0], t), min(best[k][1], w))
+        for k in names:
+            res[k].append(best[k][0])
+            wall[k].append(best[k][1])
+        td = res["decode"][-1]
+        line = "  ".join(f"{k} {n / res[k][-1]:6.1f}/s (+{100 * (res[k][-1] - td) / td:5.1f} %)"
+                         for k in modes)
+        print(f"round {r + 1}: decode {n / td:6.1f}/s ({1e3 * td / n:.2f} ms/frame)  {line}")
+    td = np.array(res["decode"])
+    print(f"decode only        : frames/s {_median_range(n / td)}; wall "
+          f"{_median_range(n / np.array(wall['decode']))}")
+    out = {"frames": n, "decode_s": td.tolist()}
+    for k in modes:
+        tt = np.array(res[k])
+        ratio = 100 * (tt - td) / td
+        out[k] = tt.tolist()
+        print(f"decode + {k:10s}: frames/s {_median_range(n / tt)}; added over decode (per "
+              f"round) {_median_range(ratio)} %; detection {_median_range(1e3 * (tt - td) / n)}"
+              f" ms/frame; {rows_of[k] / n:.2f} detections/frame")
 
     def mog2():
         m = cv2.createBackgroundSubtractorMOG2()
@@ -157,18 +188,25 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
                 k += 1
         return k
 
-    if not mog2_ref:
-        return
-    _, tm = best_of(mog2, reps=1)
-    print(f"decode + MOG2 (ref): {n / tm:7.1f} frames/s  (+{100 * (tm - td) / td:5.1f}% over "
-          "decode; background subtraction alone, no blobs)")
+    if mog2_ref:
+        t0 = time.process_time()
+        decode_only()
+        t1 = time.process_time()
+        mog2()
+        tm, tdm = time.process_time() - t1, t1 - t0
+        print(f"decode + MOG2 (ref): {n / tm:7.1f} frames/s  (+{100 * (tm - tdm) / tdm:5.1f}% "
+              "over decode; background subtraction alone, no blobs)")
     if tmp:
         tmp.cleanup()
+    return out
 
 
-def bench_profile(video: Path, config: Path | None = None, top: int = 25) -> None:
+def bench_profile(video: Path, config: Path | None = None, top: int = 25,
+                  lines: str | None = None) -> None:
     """cProfile (CPU time) of the full per-video path on one core: the share of decode,
-    detection, crops and table rows, then the top functions by own time."""
+    detection, crops and table rows, then the top functions by own time. ``lines``: comma-
+    separated FrameDetector methods (e.g. ``_detect,_long_lag,_object``) timed line by line
+    instead (``line_profiler``, if installed; its per-line overhead inflates short lines)."""
     import cProfile
     import pstats
 
@@ -183,6 +221,22 @@ def bench_profile(video: Path, config: Path | None = None, top: int = 25) -> Non
     seg = VideoSegment(video, frames_csv_for(video))
     cam = _camera_for(video)
     cfg = DetectConfig.from_toml(config) if config else DetectConfig()
+    if lines:
+        try:
+            from line_profiler import LineProfiler
+        except ImportError:
+            sys.exit("profile --lines needs line_profiler (pip install line_profiler)")
+        from skyfix.detect.core import FrameDetector
+
+        lp = LineProfiler()
+        for name in lines.split(","):
+            lp.add_function(getattr(FrameDetector, name))
+        run = lp(lambda: sum(t.num_rows for t in iter_video_detections(
+            seg, cam, video.parent.name, cfg)))
+        rows = run()
+        print(f"{video}: {pin}; {rows} rows; line timings (us):")
+        lp.print_stats(output_unit=1e-6, stripzeros=True)
+        return
     pr = cProfile.Profile(time.process_time)
     rows = 0
     t = time.process_time()
@@ -273,12 +327,15 @@ def main() -> int:
     s.add_argument("--video", type=Path)
     s.add_argument("--frames", type=int, default=300)
     s.add_argument("--modes", default="diff,lag,background")
-    s.add_argument("--reps", type=int, default=3)
+    s.add_argument("--reps", type=int, default=3, help="interleaved passes of each per round")
+    s.add_argument("--rounds", type=int, default=5)
     s.add_argument("--no-mog2", action="store_true")
     s.add_argument("--config", type=Path, help="detect.toml (e.g. with the site's tree masks)")
     pr = sub.add_parser("profile")
     pr.add_argument("--video", type=Path, required=True)
     pr.add_argument("--config", type=Path)
+    pr.add_argument("--lines", help="FrameDetector methods to time line by line, e.g. "
+                    "_detect,_long_lag")
     m = sub.add_parser("memory")
     m.add_argument("--seconds", type=float, default=60.0)
     a = sub.add_parser("accuracy")
@@ -290,9 +347,9 @@ def main() -> int:
           f"{os.cpu_count()} CPUs; python {sys.version.split()[0]}")
     if args.what == "speed":
         bench_speed(args.video, args.frames, tuple(args.modes.split(",")), args.reps,
-                    not args.no_mog2, args.config)
+                    not args.no_mog2, args.config, args.rounds)
     elif args.what == "profile":
-        bench_profile(args.video, args.config)
+        bench_profile(args.video, args.config, lines=args.lines)
     elif args.what == "memory":
         bench_memory(args.seconds)
     else:

@@ -369,3 +369,47 @@ def test_wide_retry_skipped_at_a_swaying_tree_not_for_an_aircraft():
     assert res[100][0]["tree"] < res[0][0]["tree"] / 4, res[100][0]
     # the aircraft is measured the same with and without the rule
     assert len(res[0][1]) >= 25 and res[0][1] == res[100][1]
+
+
+
+def _wing_over_building():
+    """A 60 x 6 px bar (a wing, -30 grey) moving down 2 px/frame behind a static darker
+    block (a building above the skyline, inside the sky mask, -45 grey), mode "lag" (8
+    frames). Returns per frame 17-23 (the bar touching the block) the centroid error (px)
+    of the largest blob near the bar against the bar's visible pixels."""
+    rng = np.random.default_rng(11)
+    sky = np.full((H, W), 150.0)
+    sky[170:186, 150:186] -= 45.0          # the building: static, in every frame
+    det = FrameDetector(circle_mask(), DetectConfig(mode="lag", lag_frames=8))
+    errs = []
+    for i in range(24):
+        img = sky.copy()
+        bar = np.zeros((H, W), bool)
+        bar[130 + 2 * i:136 + 2 * i, 110:170] = True
+        bar[170:186, 150:186] = False      # hidden behind the building
+        img[bar] = 120.0
+        frame = np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+        blobs = det.process(frame)
+        if i >= 17:
+            ys, xs = np.nonzero(bar)
+            near = [b for b in blobs if abs(b.v_px - ys.mean()) < 30]
+            assert near, i
+            b = max(near, key=lambda b: b.area_px)
+            errs.append(math.hypot(b.u_px - xs.mean(), b.v_px - ys.mean()))
+    return np.array(errs)
+
+
+def test_extended_object_touching_static_structure_keeps_its_own_centroid(monkeypatch):
+    # the building differs from the sky plane more than the wing does and joins it in the
+    # object test; with STATIC_GAP_PX > 0 only the part near the frame's changed pixels is
+    # the object (the atsugi roll-out at site B: centroid 18-40 px off without it)
+    from skyfix.detect import core
+
+    monkeypatch.setattr(core, "STATIC_GAP_PX", 2)
+    errs = _wing_over_building()
+    assert errs.max() < 5.0 and errs.mean() < 3.0, errs
+    # the same frames without the rule (the default for now): the building drags the
+    # centroid ~20 px
+    monkeypatch.setattr(core, "STATIC_GAP_PX", 0)
+    old = _wing_over_building()
+    assert old.mean() > 10.0, old

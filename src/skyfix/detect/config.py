@@ -50,8 +50,8 @@ class DetectConfig:
         object found there must be small (<= ``hold_max_area_px``). With
         ``warmup_backfill`` the first ``long_lag_frames`` frames are kept (not
         ``lag_frames``) and differenced against the frames ``lag_frames`` and
-        ``long_lag_frames`` ahead (memory: that many decoded frames, ~2.3 MB each at
-        960x960).
+        ``long_lag_frames`` ahead (memory: that many decoded frames, ~1.4 MB each at
+        960x960; their luma planes are not copied).
     long_lag_max_blobs : at most this many long-lag boxes are measured per frame (the
         largest first): bounds the cost on a cloudy sky.
     warmup_backfill : "lag" and "diff": the first ``lag_frames`` frames of a video (no

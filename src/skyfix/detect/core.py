@@ -38,8 +38,8 @@ import numpy as np
 
 from skyfix.detect.config import DetectConfig
 
-__all__ = ["ReferenceModel", "PreviousFrame", "LagFrame", "RunningAverage", "make_reference",
-           "FrameDetector", "Blob", "robust_sigma_u8"]
+__all__ = ["ReferenceModel", "PreviousFrame", "LagFrame", "LagView", "RunningAverage",
+           "make_reference", "FrameDetector", "Blob", "robust_sigma_u8", "label_boxes"]
 
 
 MIN_GROW_PX = 6
@@ -55,6 +55,12 @@ _K3 = np.ones((3, 3), np.uint8)
 # tree, measured on its own) where its cell changed in less than a fifth of the frames that
 # make a cell clutter (< 10 % of the frames with clutter_fraction 0.5)
 CLEAN_FRACTION = 0.2
+# full-resolution px: an extended object's pixels farther than this from any changed pixel
+# are static structure it touches (see FrameDetector._moving_part); 0 = off. Off for now:
+# it puts the atsugi roll-out's centroids right (1280 px: 3D 14.8 -> 2.6 m) but the track
+# that then continues going away from the sites is biased along-track by fusion, and the
+# demo's 3D within 500 m goes 0.85 -> 1.71 m (BENCHMARKS.md, locate, "wing over a building")
+STATIC_GAP_PX = 0
 
 
 class ReferenceModel:
@@ -110,6 +116,13 @@ class LagFrame(ReferenceModel):
         """The ``i``-th oldest frame kept (0: the oldest, the reference)."""
         return self._buf[i]
 
+    def push(self, buf: np.ndarray) -> np.ndarray | None:
+        """Append ``buf`` itself, not a copy (the caller gives it up); returns the buffer
+        that left the ring (the oldest, free for reuse), None while the ring fills."""
+        old = self._buf.popleft() if len(self._buf) == self._lag else None
+        self._buf.append(buf)
+        return old
+
     def update(self, gray):
         if len(self._buf) == self._lag:
             old = self._buf.popleft()  # reuse the oldest buffer
@@ -117,6 +130,28 @@ class LagFrame(ReferenceModel):
             self._buf.append(old)
         else:
             self._buf.append(gray.copy())
+
+
+class LagView(ReferenceModel):
+    """The frame ``lag`` back, read from a longer :class:`LagFrame` ring that its owner
+    updates (no ring, no copy of its own: with ``long_lag_frames`` on, the short lag's frames
+    are the newest ``lag_frames`` of the long ring). The same arrays as ``LagFrame(lag)``
+    fed the same frames would return; ``update`` does nothing."""
+
+    def __init__(self, ring: LagFrame, lag: int) -> None:
+        self._ring = ring
+        self._lag = lag
+
+    def reference(self):
+        n = len(self._ring)
+        return self._ring.at(max(0, n - self._lag)) if n else None
+
+    def newest(self):
+        n = len(self._ring)
+        return self._ring.at(n - 1) if n else None
+
+    def update(self, gray):
+        pass
 
 
 class RunningAverage(ReferenceModel):
@@ -306,6 +341,41 @@ def _label_areas(lab: np.ndarray, n: int, u16: bool) -> np.ndarray:
     return np.bincount(lab.ravel(), minlength=n)
 
 
+def _grid_ok(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(``r >= 16``, those values as float64 or None when fewer than 20): the exposure
+    ratio's usable reference samples (see FrameDetector._exposure_match)."""
+    ok = r >= 16
+    if np.count_nonzero(ok) < 20:
+        return ok, None
+    return ok, r[ok].astype(np.float64)
+
+
+def label_boxes(pts: np.ndarray, lab: np.ndarray):
+    """Group pixels ``pts`` (N >= 1, 2) [x, y] by their label ``lab`` (N,).
+
+    Returns ``order`` (the stable argsort of ``lab``), ``starts`` and ``counts`` of each
+    label's run in that order (labels ascending), the sorted ``xs``, ``ys``, and per label
+    the box ``x0, y0, x1, y1`` (x1, y1 exclusive). Plain array arithmetic instead of
+    ``np.r_`` / ``np.diff`` (~20 us of call overhead a frame, twice).
+    """
+    order = np.argsort(lab, kind="stable")
+    lab_s = lab[order]
+    n = lab_s.size
+    brk = np.empty(n, bool)
+    brk[0] = True
+    np.not_equal(lab_s[1:], lab_s[:-1], out=brk[1:])
+    starts = np.flatnonzero(brk)
+    counts = np.empty_like(starts)
+    np.subtract(starts[1:], starts[:-1], out=counts[:-1])
+    counts[-1] = n - starts[-1]
+    xs, ys = pts[order, 0], pts[order, 1]
+    x0 = np.minimum.reduceat(xs, starts)
+    x1 = np.maximum.reduceat(xs, starts) + 1
+    y0 = np.minimum.reduceat(ys, starts)
+    y1 = np.maximum.reduceat(ys, starts) + 1
+    return order, starts, counts, xs, ys, x0, y0, x1, y1
+
+
 def _grow_px(x0: int, y0: int, x1: int, y1: int) -> int:
     """Margin (px) by which a changed box (full-resolution px) grows into its ROI: its own
     half size, within [MIN_GROW_PX, MAX_GROW_PX]."""
@@ -371,6 +441,14 @@ class FrameDetector:
         self.gain = 1.0
         gy, gx = np.nonzero(self._mask_w[8::16, 8::16])  # ~700 points on a 960 px frame
         self._gain_grid = (gy * 16 + 8, gx * 16 + 8)
+        self._gain_flat = (gy * 16 + 8) * w + (gx * 16 + 8)  # the same, in a raveled frame
+        self._gain_cur: tuple | None = None  # (frame array, its grid samples), see _grid_at
+        # id(reference buffer) -> (buffer, its grid samples, _grid_ok of them): noted when
+        # the buffer is filled
+        self._grid_samples: dict[int, tuple] = {}
+        # masked full-resolution pixels, summed (cv2.integral): an ROI without any is tested
+        # in O(1) and its mask look-ups skipped (see _unmasked)
+        self._masked_ii = cv2.integral((self.mask == 0).view(np.uint8))
         self.exposure_frames = 0
         self.sigma = None
         self.threshold = float(config.min_threshold)
@@ -388,6 +466,8 @@ class FrameDetector:
         # second, longer lag (mode "lag"; see _long_lag): a ring of work-scale frames
         self._long = config.long_lag_frames if config.mode == "lag" else 0
         self._long_ring = LagFrame(self._long) if self._long else None
+        if self._long_ring is not None:  # the short lag reads the long ring: no second copy
+            self.ref = LagView(self._long_ring, config.lag_frames)
         self._ref_long: np.ndarray | None = None  # set just before _detect
         self._d2 = np.empty((h, w), np.uint8) if self._long else None
         self._b2 = np.empty((h, w), np.uint8) if self._long else None
@@ -416,18 +496,46 @@ class FrameDetector:
         tol = self.config.exposure_tolerance
         if tol <= 0:
             return ref
-        g = self._gain_grid
-        r = ref[g]
-        ok = r >= 16  # ratios of dark pixels (ground, lens surround) are too coarse
-        if np.count_nonzero(ok) < 20:
+        ok, r_ok = self._ref_grid(ref)
+        if r_ok is None:
             return ref
-        gain = _median(small[g][ok] / r[ok].astype(np.float64))
+        cur = self._gain_cur
+        if cur is None or cur[0] is not small:  # the short and the long lag share these
+            # (reset by _detect for every frame)
+            cur = self._gain_cur = (small, self._grid_at(small).astype(np.float64))
+        gain = _median(cur[1][ok] / r_ok)
         self.gain = gain
         if abs(gain - 1.0) <= tol:
             return ref
         self.exposure_frames += 1
         cv2.convertScaleAbs(ref, dst=self._ref_scaled, alpha=gain)
         return self._ref_scaled
+
+    def _ref_grid(self, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """A reference's exposure-grid samples that are bright enough for a ratio (``ok``,
+        >= 16: the ratios of dark pixels, ground and lens surround, are too coarse) and
+        their values as float64 (None when fewer than 20): noted with the buffer
+        (:meth:`_update_refs`) or computed now."""
+        hit = self._grid_samples.get(id(ref))
+        if hit is not None and hit[0] is ref:
+            return hit[2]
+        return _grid_ok(self._grid_at(ref))
+
+    def _grid_at(self, img: np.ndarray) -> np.ndarray:
+        """``img[self._gain_grid]`` (a work-scale frame's values on the exposure grid): noted
+        when ``img`` is a reference buffer (:meth:`_update_refs`), else one ``take`` on the
+        raveled frame when it is contiguous (3x cheaper than the fancy index)."""
+        hit = self._grid_samples.get(id(img))
+        if hit is not None and hit[0] is img:
+            return hit[1]
+        if img.flags.c_contiguous:
+            return img.ravel().take(self._gain_flat)
+        return img[self._gain_grid]
+
+    def _unmasked(self, X0: int, Y0: int, X1: int, Y1: int) -> bool:
+        """Whether the full-resolution box [X0, X1) x [Y0, Y1) has no masked pixel."""
+        ii = self._masked_ii
+        return int(ii[Y1, X1]) - int(ii[Y0, X1]) - int(ii[Y1, X0]) + int(ii[Y0, X0]) == 0
 
     def _work(self, gray: np.ndarray) -> np.ndarray:
         if self.s == 1:
@@ -448,18 +556,43 @@ class FrameDetector:
         small = self._work(gray)
         ref = self.ref.reference()
         if ref is None:
-            self.ref.update(small)
-            self._long_update(small)
+            self._update_refs(small)
             return []
         self._ref_long = self._long_reference()
         out = self._detect(gray, small, ref)
-        self.ref.update(small)
-        self._long_update(small)
+        self._update_refs(small)
         return out
 
-    def _long_update(self, small: np.ndarray) -> None:
-        if self._long_ring is not None:
-            self._long_ring.update(small)
+    def _update_refs(self, small: np.ndarray) -> None:
+        """Give the current work frame to the reference model and the long-lag ring.
+
+        With the long lag on, the work buffer ``small`` itself goes into the long ring (see
+        :meth:`LagFrame.push`; the buffer that leaves it is the next work buffer). The
+        exposure-grid samples of the newest ring buffers are noted now, from the frame just
+        made (in cache), for :meth:`_grid_at`: taken from the buffer itself 30 or 90 frames
+        later they cost ~700 cache misses (a third of the exposure check).
+        """
+        self.ref.update(small)
+        ring = self._long_ring
+        if ring is not None and small is self._small:
+            # our own work buffer: the ring takes it as it is (no copy of 0.23 MB a frame)
+            # and the buffer that left the ring is the next frame's work buffer
+            old = ring.push(small)
+            if old is not None:
+                self._grid_samples.pop(id(old), None)  # its samples are stale from now on
+            self._small = old if old is not None else np.empty_like(small)
+        elif ring is not None:
+            ring.update(small)
+        if self.config.exposure_tolerance <= 0:
+            return
+        noted = None
+        for model in (self.ref, ring):
+            if isinstance(model, (LagFrame, PreviousFrame)):  # newest() holds small's copy
+                buf = model.newest()
+                if noted is None:
+                    samples = self._grid_at(small)
+                    noted = (samples, _grid_ok(samples))
+                self._grid_samples[id(buf)] = (buf, *noted)
 
     def _long_reference(self) -> np.ndarray | None:
         """The long lag's reference for the current frame: the frame ``long_lag_frames``
@@ -469,7 +602,8 @@ class FrameDetector:
             return None
         return ring.at(0)
 
-    def process_delayed(self, gray: np.ndarray, payload=None) -> list[tuple[object, list[Blob]]]:
+    def process_delayed(self, gray: np.ndarray, payload=None, *,
+                        copy: bool = True) -> list[tuple[object, list[Blob]]]:
         """:meth:`process` with a full lag from the first frame: ``[(payload, blobs), ...]``
         of the frames finished now (in frame order), possibly none.
 
@@ -481,6 +615,11 @@ class FrameDetector:
         current frame's measure), each with its own hold state. Memory stays constant (at
         most ``lag_frames`` frames). :meth:`flush_delayed` finishes the kept frames of a
         video shorter than ``lag_frames`` frames.
+
+        ``copy=False``: a warm-up frame's ``gray`` is kept as it is, not copied; the caller
+        guarantees that it is not changed while its payload waits (``iter_video_detections``
+        passes the decoded frame's own luma plane, which the decoded frame in the payload
+        keeps alive: ~0.9 MB less per kept frame at 960x960).
         """
         if gray.shape != self.shape:
             raise ValueError(f"frame shape {gray.shape} differs from the mask's {self.shape}")
@@ -494,9 +633,8 @@ class FrameDetector:
         small = self._work(gray)
         if self._n_seen < Wn:  # a warm-up frame: kept until the frame Wn ahead arrives
             self._n_seen += 1
-            self._early.append((gray.copy(), payload))
-            self.ref.update(small)
-            self._long_update(small)
+            self._early.append((gray.copy() if copy else gray, payload))
+            self._update_refs(small)
             return []
         self._n_seen += 1
         done = []
@@ -504,14 +642,15 @@ class FrameDetector:
             g0, p0 = self._early.pop(0)
             if self._long:  # frame k: the ring holds frames k ... k + Wn - 1
                 self._ref_long = small
-                done.append((p0, self._detect_early(g0, self._long_ring.at(L))))
+                # frame k's work image is the ring's oldest (the same resize, kept)
+                ring = self._long_ring
+                done.append((p0, self._detect_early(g0, ring.at(L), ring.at(0))))
             else:
                 done.append((p0, self._detect_early(g0, small)))
         ref = self.ref.reference()
         self._ref_long = self._long_reference()
         done.append((payload, self._detect(gray, small, ref)))
-        self.ref.update(small)
-        self._long_update(small)
+        self._update_refs(small)
         return done
 
     @property
@@ -550,12 +689,13 @@ class FrameDetector:
     def _work_copy(self, gray: np.ndarray) -> np.ndarray:
         return self._work(gray).copy()
 
-    def _detect_early(self, gray: np.ndarray, ref_small: np.ndarray) -> list[Blob]:
+    def _detect_early(self, gray: np.ndarray, ref_small: np.ndarray,
+                      small: np.ndarray | None = None) -> list[Blob]:
         """Detect in a kept warm-up frame against ``ref_small`` (a later frame, work scale),
-        with the warm-up frames' own hold state."""
-        if self.s == 1:
+        with the warm-up frames' own hold state; ``small``: its work image when kept."""
+        if small is None and self.s == 1:
             small = gray
-        else:
+        elif small is None:
             h, w = self._hw
             small = cv2.resize(gray[:h, :w], self.work_shape[::-1], dst=self._small_early,
                                interpolation=cv2.INTER_AREA)
@@ -570,6 +710,9 @@ class FrameDetector:
     def _detect(self, gray: np.ndarray, small: np.ndarray, ref: np.ndarray) -> list[Blob]:
         cfg = self.config
         d = self._d
+        # the current frame's exposure-grid samples: taken once for both lags of this frame
+        # (``small`` is a reused buffer: never kept beyond this call)
+        self._gain_cur = None
         ref = self._exposure_match(small, ref)
         cv2.absdiff(small, ref, dst=d)
         cv2.bitwise_and(d, self._mask_w, dst=d)
@@ -600,7 +743,7 @@ class FrameDetector:
             # smaller clutter regions inside it as a measured object's box does
             suppress = cfg.clutter_suppress and self._regions is not None
             cl_boxes = []
-            todo = [tuple(int(c) for c in boxes[k]) + (int(k),) for k in order]
+            todo = [(*b, k) for b, k in zip(boxes[order].tolist(), order.tolist())]
             todo.reverse()
             while todo:
                 x0, y0, x1, y1, k = todo.pop()
@@ -673,21 +816,18 @@ class FrameDetector:
                 pts, cy, cx = pts[keep], cy[keep], cx[keep]
                 if not len(pts):
                     return
+        # hysteresis (below): a box passes only with a pixel >= T; none at all (40 % of the
+        # frames of a clean sky) - nothing to group
+        level = d2[pts[:, 1], pts[:, 0]]
+        if not np.any(level >= np.ceil(T)):
+            return
         grid = self._grid
         grid[cy, cx] = 255
         _, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
         lab = labels[cy, cx]
         grid[cy, cx] = 0
-        order = np.argsort(lab, kind="stable")
-        lab_s = lab[order]
-        starts = np.flatnonzero(np.r_[True, lab_s[1:] != lab_s[:-1]])
-        counts = np.diff(np.r_[starts, len(lab_s)])
-        xs, ys = pts[order, 0], pts[order, 1]
-        x0 = np.minimum.reduceat(xs, starts)
-        x1 = np.maximum.reduceat(xs, starts) + 1
-        y0 = np.minimum.reduceat(ys, starts)
-        y1 = np.maximum.reduceat(ys, starts) + 1
-        peak = np.maximum.reduceat(d2[ys, xs], starts)
+        order, starts, counts, xs, ys, x0, y0, x1, y1 = label_boxes(pts, lab)
+        peak = np.maximum.reduceat(level[order], starts)
         s = self.s
         ok = ((counts >= cfg.min_diff_px) & (peak >= np.ceil(T))  # hysteresis: one >= T
               & ((x1 - x0) * (y1 - y0) * (s * s) <= 4 * cfg.hold_max_area_px))
@@ -941,15 +1081,7 @@ class FrameDetector:
         n, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
         lab = labels[cy, cx]
         grid[cy, cx] = 0  # reset the (sparse) grid for the next frame
-        order = np.argsort(lab, kind="stable")
-        lab_s = lab[order]
-        starts = np.flatnonzero(np.r_[True, lab_s[1:] != lab_s[:-1]])
-        counts = np.diff(np.r_[starts, len(lab_s)])
-        xs, ys = pts[order, 0], pts[order, 1]
-        x0 = np.minimum.reduceat(xs, starts)
-        x1 = np.maximum.reduceat(xs, starts) + 1
-        y0 = np.minimum.reduceat(ys, starts)
-        y1 = np.maximum.reduceat(ys, starts) + 1
+        order, starts, counts, xs, ys, x0, y0, x1, y1 = label_boxes(pts, lab)
         keep = counts >= self.config.min_diff_px
         # per kept region: changed pixels, those in static-clutter cells (this frame counted),
         # first pixel in the label-sorted xs, ys; per pixel: not clean (CLEAN_FRACTION); for
@@ -963,7 +1095,7 @@ class FrameDetector:
                              cv >= CLEAN_FRACTION * self._clutter_limit)
         else:
             self._regions = None
-        return np.stack([x0, y0, x1, y1], 1)[keep]
+        return np.array([x0[keep], y0[keep], x1[keep], y1[keep]]).T
 
     def _measure(self, gray, d, wx0, wy0, wx1, wy1, T, s) -> Blob | None:
         """Barycentre of the object in the current frame around work box [wx0, wx1) x ...
@@ -997,6 +1129,12 @@ class FrameDetector:
                 break
             g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
         area = int(np.count_nonzero(obj))
+        if STATIC_GAP_PX > 0 and cfg.hold_max_area_px < area <= cfg.max_area_px:
+            # an extended object joined to static structure (a wing over a building's edge):
+            # only the part near this frame's changed pixels is the object (the size limit
+            # still applies to the whole: what exceeds it is clutter, not trimmed into range)
+            obj = self._moving_part(obj, d, X0, Y0, T, s, max(2, cfg.min_area_px))
+            area = int(np.count_nonzero(obj))
         if area < max(1, cfg.min_area_px) or area > cfg.max_area_px:
             return None
         # object pixels in row-major order, as np.nonzero gives them (~5x faster)
@@ -1021,11 +1159,12 @@ class FrameDetector:
         mv = self.mask[Y0:Y1, X0:X1]
         hh, ww = g8.shape
         bys, bxs, bA, bAtA = _band(hh, ww)
-        inside = mv[bys, bxs] > 0
-        n_ring = int(np.count_nonzero(inside))
-        if n_ring == len(bys):  # the usual case: the whole band is unmasked
+        # the usual case: no masked pixel in the ROI (then every mask test below is true)
+        full = self._unmasked(X0, Y0, X1, Y1)
+        inside = None if full else mv[bys, bxs] > 0
+        if full or np.count_nonzero(inside) == len(bys):  # the whole band is unmasked
             ys, xs, A, AtA = bys, bxs, bA, bAtA
-        elif n_ring >= 6:
+        elif np.count_nonzero(inside) >= 6:
             ys, xs, A = bys[inside], bxs[inside], bA[inside]
             AtA = None
         else:
@@ -1060,21 +1199,28 @@ class FrameDetector:
         sky_b = np.empty((by1 - by0, bx1 - bx0), np.float32)
         np.add(row[None, bx0:bx1], col[by0:by1, None], out=sky_b, casting="unsafe")
         a_b = cv2.absdiff(g8[by0:by1, bx0:bx1].astype(np.float32), sky_b)
-        allowed_b = (a_b > thr) & (mv[by0:by1, bx0:bx1] > 0)
         # at least one pixel at 1.5x the noise threshold (4.5 sigma)
-        peak = float(a_b[allowed_b].max()) if allowed_b.any() else 0.0
+        if full:  # the largest |frame - sky| is the peak (thr >= 0: the test is the same)
+            peak = float(a_b.max())
+        else:
+            allowed_b = (a_b > thr) & (mv[by0:by1, bx0:bx1] > 0)
+            peak = float(a_b[allowed_b].max()) if allowed_b.any() else 0.0
         if peak <= 1.5 * thr:
             return None
         cur = g8.astype(np.float32)
         sky = np.empty((hh, ww), np.float32)
         np.add(row[None, :], col[:, None], out=sky, casting="unsafe")
         a = cv2.absdiff(cur, sky)
-        m = mv > 0
         # seed: pixels above half the object's peak contrast (in the changed box), so that
         # cloud texture next to a contrasty aircraft does not join it; then grow the seed by
         # one pixel into the pixels above the noise threshold (the soft, partly covered edge)
-        allowed = (a > thr) & m
-        seed = ((a > max(thr, 0.5 * peak)) & m).view(np.uint8)
+        if full:
+            allowed = a > thr
+            seed = (a > max(thr, 0.5 * peak)).view(np.uint8)
+        else:
+            m = mv > 0
+            allowed = (a > thr) & m
+            seed = ((a > max(thr, 0.5 * peak)) & m).view(np.uint8)
         # 16-bit labels where they cannot overflow (an h x w image has at most
         # ceil(h/2) ceil(w/2) 8-connected pieces): cheaper look-ups and histograms
         small = ((hh + 1) // 2) * ((ww + 1) // 2) < 65535
@@ -1117,3 +1263,32 @@ class FrameDetector:
         inner = np.zeros((hh, ww), bool)
         inner[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = True
         return inner
+
+    @staticmethod
+    def _moving_part(obj, d, X0, Y0, T, s, min_px):
+        """The pixels of object ``obj`` (bool ROI at full-resolution X0, Y0) within
+        ``STATIC_GAP_PX`` of a changed pixel of the difference ``d`` (work resolution,
+        scale ``s``, ``d >= ceil(T)``); ``obj`` itself when fewer than ``min_px`` are.
+
+        A static dark structure inside the sky mask (a building or mast above the skyline)
+        joins the object whose wing passes over it: it differs from the sky plane as much as
+        the aircraft does, so the object test alone takes it in, and its pixels drag the
+        centroid (18-40 px on the atsugi roll-out at site B). It does not change between the
+        frame and its reference, while the moving object's pixels do (or lie within a few
+        pixels of its changing edges).
+        """
+        hh, ww = obj.shape
+        Hw, Ww = d.shape
+        wx0, wy0 = X0 // s, Y0 // s
+        wx1, wy1 = min(Ww, -(-(X0 + ww) // s)), min(Hw, -(-(Y0 + hh) // s))
+        ch = (d[wy0:wy1, wx0:wx1] >= np.ceil(T)).view(np.uint8)
+        r = max(1, -(-STATIC_GAP_PX // s))
+        ch = cv2.dilate(ch, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        if s > 1:
+            ch = np.repeat(np.repeat(ch, s, 0), s, 1)
+        oy, ox = Y0 - wy0 * s, X0 - wx0 * s
+        near = np.zeros((hh, ww), bool)
+        part = ch[oy:oy + hh, ox:ox + ww] > 0
+        near[:part.shape[0], :part.shape[1]] = part
+        keep = obj & near
+        return keep if np.count_nonzero(keep) >= min_px else obj

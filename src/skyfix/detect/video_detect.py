@@ -259,8 +259,11 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
                         f"frames (frame {index} has no timestamp)"))
                     break
                 # the luma plane may have a row stride (line_size > width): OpenCV takes it
-                # as it is, no copy
-                for (fi, fr), blobs in det.process_delayed(frame.gray, (index, frame)):
+                # as it is, no copy; a warm-up frame keeps it uncopied (copy=False): the
+                # decoded frame in the payload owns it and the decoder never reuses a
+                # buffer a frame still references
+                for (fi, fr), blobs in det.process_delayed(frame.gray, (index, frame),
+                                                           copy=False):
                     _add_rows(rows, fi, float(t_unix[fi]), fr, blobs, config)
                 status.frames_decoded = index + 1 - n_err
                 frames_in_chunk += 1
