@@ -372,7 +372,7 @@ def test_wide_retry_skipped_at_a_swaying_tree_not_for_an_aircraft():
 
 
 
-def _wing_over_building():
+def _wing_over_building(gap_px: float):
     """A 60 x 6 px bar (a wing, -30 grey) moving down 2 px/frame behind a static darker
     block (a building above the skyline, inside the sky mask, -45 grey), mode "lag" (8
     frames). Returns per frame 17-23 (the bar touching the block) the centroid error (px)
@@ -380,7 +380,8 @@ def _wing_over_building():
     rng = np.random.default_rng(11)
     sky = np.full((H, W), 150.0)
     sky[170:186, 150:186] -= 45.0          # the building: static, in every frame
-    det = FrameDetector(circle_mask(), DetectConfig(mode="lag", lag_frames=8))
+    det = FrameDetector(circle_mask(), DetectConfig(mode="lag", lag_frames=8,
+                                                    static_gap_px=gap_px))
     errs = []
     for i in range(24):
         img = sky.copy()
@@ -399,17 +400,13 @@ def _wing_over_building():
     return np.array(errs)
 
 
-def test_extended_object_touching_static_structure_keeps_its_own_centroid(monkeypatch):
+def test_extended_object_touching_static_structure_keeps_its_own_centroid():
     # the building differs from the sky plane more than the wing does and joins it in the
-    # object test; with STATIC_GAP_PX > 0 only the part near the frame's changed pixels is
+    # object test; with static_gap_px > 0 only the part near the frame's changed pixels is
     # the object (the atsugi roll-out at site B: centroid 18-40 px off without it)
-    from skyfix.detect import core
-
-    monkeypatch.setattr(core, "STATIC_GAP_PX", 2)
-    errs = _wing_over_building()
+    errs = _wing_over_building(2.0)
     assert errs.max() < 5.0 and errs.mean() < 3.0, errs
     # the same frames without the rule (the default for now): the building drags the
     # centroid ~20 px
-    monkeypatch.setattr(core, "STATIC_GAP_PX", 0)
-    old = _wing_over_building()
+    old = _wing_over_building(0.0)
     assert old.mean() > 10.0, old

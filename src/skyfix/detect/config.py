@@ -88,6 +88,14 @@ class DetectConfig:
         stays within 0.1 px for seconds; the simulator's head-on jet at 930-1000 m, the
         slowest aircraft there is, leaves 0.5 px within 10 frames) and is no longer held
         (0 frames: off). The difference's own detections there are still reported.
+    static_gap_px : an object larger than ``hold_max_area_px`` keeps only its pixels within
+        this distance (full-resolution px) of a changed pixel of the difference: a static
+        dark structure inside the sky mask (a building or mast above the skyline) that a wing
+        touches is not part of it (on a 10 s atsugi at 1280 px, site B's roll-out centroid
+        19.7 -> 3.5 px RMS, 3D 14.8 -> 2.6 m). 0 = off, the default for now: the departing
+        pass it then keeps is placed with an along-track bias by fusion (demo 3D within
+        500 m 0.85 -> 1.71 m; BENCHMARKS.md `## locate`, "Wing over a building"). 2 is the
+        measured value to use where buildings stand in the sky mask.
     clutter_frames : static-clutter map: per ``join_px`` cell of the image, a count of the
         frames in which the difference changed there, decaying with this time constant
         (frames; 0: off). A cell that changed in more than ``clutter_fraction`` of the
@@ -132,6 +140,7 @@ class DetectConfig:
     hold_min_hits: int = 2
     static_px: float = 0.5
     static_frames: int = 30
+    static_gap_px: float = 0.0
     clutter_frames: int = 300
     clutter_fraction: float = 0.5
     clutter_suppress: bool = True
@@ -189,6 +198,7 @@ class DetectConfig:
         num("hold_min_hits", 1, 10**6, integer=True)
         num("static_px", 0.0, 100.0)
         num("static_frames", 0, 10**6, integer=True)
+        num("static_gap_px", 0.0, 64.0)
         num("clutter_frames", 0, 10**6, integer=True)
         num("clutter_fraction", 0.0, 1.0, lo_open=True)
         num("min_area_px", 0.0)

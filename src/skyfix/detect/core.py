@@ -55,12 +55,6 @@ _K3 = np.ones((3, 3), np.uint8)
 # tree, measured on its own) where its cell changed in less than a fifth of the frames that
 # make a cell clutter (< 10 % of the frames with clutter_fraction 0.5)
 CLEAN_FRACTION = 0.2
-# full-resolution px: an extended object's pixels farther than this from any changed pixel
-# are static structure it touches (see FrameDetector._moving_part); 0 = off. Off for now:
-# it puts the atsugi roll-out's centroids right (1280 px: 3D 14.8 -> 2.6 m) but the track
-# that then continues going away from the sites is biased along-track by fusion, and the
-# demo's 3D within 500 m goes 0.85 -> 1.71 m (BENCHMARKS.md, locate, "wing over a building")
-STATIC_GAP_PX = 0
 
 
 class ReferenceModel:
@@ -1129,11 +1123,12 @@ class FrameDetector:
                 break
             g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
         area = int(np.count_nonzero(obj))
-        if STATIC_GAP_PX > 0 and cfg.hold_max_area_px < area <= cfg.max_area_px:
+        if cfg.static_gap_px > 0 and cfg.hold_max_area_px < area <= cfg.max_area_px:
             # an extended object joined to static structure (a wing over a building's edge):
             # only the part near this frame's changed pixels is the object (the size limit
             # still applies to the whole: what exceeds it is clutter, not trimmed into range)
-            obj = self._moving_part(obj, d, X0, Y0, T, s, max(2, cfg.min_area_px))
+            obj = self._moving_part(obj, d, X0, Y0, T, s, max(2, cfg.min_area_px),
+                                    cfg.static_gap_px)
             area = int(np.count_nonzero(obj))
         if area < max(1, cfg.min_area_px) or area > cfg.max_area_px:
             return None
@@ -1265,9 +1260,9 @@ class FrameDetector:
         return inner
 
     @staticmethod
-    def _moving_part(obj, d, X0, Y0, T, s, min_px):
+    def _moving_part(obj, d, X0, Y0, T, s, min_px, gap_px):
         """The pixels of object ``obj`` (bool ROI at full-resolution X0, Y0) within
-        ``STATIC_GAP_PX`` of a changed pixel of the difference ``d`` (work resolution,
+        ``gap_px`` (full resolution) of a changed pixel of the difference ``d`` (work resolution,
         scale ``s``, ``d >= ceil(T)``); ``obj`` itself when fewer than ``min_px`` are.
 
         A static dark structure inside the sky mask (a building or mast above the skyline)
@@ -1282,7 +1277,7 @@ class FrameDetector:
         wx0, wy0 = X0 // s, Y0 // s
         wx1, wy1 = min(Ww, -(-(X0 + ww) // s)), min(Hw, -(-(Y0 + hh) // s))
         ch = (d[wy0:wy1, wx0:wx1] >= np.ceil(T)).view(np.uint8)
-        r = max(1, -(-STATIC_GAP_PX // s))
+        r = max(1, int(-(-gap_px // s)))
         ch = cv2.dilate(ch, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         if s > 1:
             ch = np.repeat(np.repeat(ch, s, 0), s, 1)
