@@ -37,15 +37,16 @@ class DecodedFrame:
         H, W = self.gray.shape
         x0, y0 = max(0, x), max(0, y)
         x1, y1 = min(W, x + w), min(H, y + h)
-        if f.format.name in ("yuv420p", "yuvj420p"):
+        if self._chroma is None and f.format.name in ("yuv420p", "yuvj420p"):
+            # wrapped once per frame, not per crop (reading PyAV's format costs ~8 us)
+            self._chroma = (_plane(f, 1, H // 2, W // 2), _plane(f, 2, H // 2, W // 2))
+        if self._chroma is not None:
             # align to even pixels so the chroma planes line up
             x0e, y0e = x0 & ~1, y0 & ~1
             x1e, y1e = min(W, (x1 + 1) & ~1), min(H, (y1 + 1) & ~1)
             if x1e - x0e < 2 or y1e - y0e < 2:
                 return np.zeros((max(0, y1 - y0), max(0, x1 - x0), 3), np.uint8)
             Y = self.gray[y0e:y1e, x0e:x1e]
-            if self._chroma is None:  # wrapped once per frame, not per crop
-                self._chroma = (_plane(f, 1, H // 2, W // 2), _plane(f, 2, H // 2, W // 2))
             U = self._chroma[0][y0e // 2:y1e // 2, x0e // 2:x1e // 2]
             V = self._chroma[1][y0e // 2:y1e // 2, x0e // 2:x1e // 2]
             up = lambda p: cv2.resize(p, (x1e - x0e, y1e - y0e), interpolation=cv2.INTER_NEAREST)
