@@ -197,3 +197,17 @@ def test_train_cli_with_a_separate_validation_set(tmp_path, capsys):
                  "--val-dir", str(tmp_path / "nope")]) == 2
     assert main(["train", "--synthetic", "-o", str(tmp_path / "y.onnx"),
                  "--val-dir", str(tmp_path / "val")]) == 2
+
+
+def test_identify_run_in_two_processes_gives_the_same_tables(tmp_path, scene):
+    out = _write_out(tmp_path, scene, "A")
+    b = out / "detect" / "B"
+    b.mkdir()
+    (b / "seg-0001.parquet").write_bytes((out / "detect" / "A" / "seg-0001.parquet").read_bytes())
+    one = {s: pq.read_table(p).to_pandas() for s, p in identify_run(out, None, progress=False,
+                                                                     workers=1).items()}
+    two = {s: pq.read_table(p).to_pandas() for s, p in identify_run(out, None, progress=False,
+                                                                     workers=2).items()}
+    assert set(one) == set(two) == {"A", "B"}
+    for s in one:
+        pd.testing.assert_frame_equal(one[s], two[s])

@@ -168,7 +168,7 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     else:
         reused["identify"] = False
         _say(progress, "[2/3] identify: tracks and aircraft classification")
-        identify_run(out, survey, progress=progress)
+        identify_run(out, survey, progress=progress, workers=workers)
     timings["identify"] = time.perf_counter() - t0
 
     _say(progress, "[3/3] fuse: association, clock offsets, triangulation, smoothing")

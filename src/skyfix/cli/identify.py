@@ -20,6 +20,8 @@ def register(sub) -> None:
     p.add_argument("--method", choices=("track", "paper"), default=None,
                    help="override the config's method")
     p.add_argument("--model", default=None, help="ONNX classifier (default: shipped model)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="processes, one site each (default: one per site up to the CPU count)")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=run)
 
@@ -47,7 +49,11 @@ def run(args) -> int:
             config = dataclasses.replace(config, method=args.method)
         if args.model:
             config = dataclasses.replace(config, model=Path(args.model))
-    paths = identify_run(args.out, survey, config=config, progress=not args.quiet)
+    if args.workers is not None and args.workers < 1:
+        from skyfix.errors import ConfigError
+        raise ConfigError(None, "--workers", "a positive integer", args.workers)
+    paths = identify_run(args.out, survey, config=config, progress=not args.quiet,
+                         workers=args.workers)
     for site, p in paths.items():
         print(f"{site}: {p}  {p.with_name(site + '_tracks.csv')}")
     return 0

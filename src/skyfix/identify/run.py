@@ -10,6 +10,7 @@ track: features, CNN votes, class, confidence).
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -449,7 +450,8 @@ def _write_parquet(df: pd.DataFrame, path: Path, complete: bool) -> None:
 
 
 def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | dict | str | Path
-                 | None = None, progress: bool = True) -> dict[str, Path]:
+                 | None = None, progress: bool = True, workers: int | None = 1
+                 ) -> dict[str, Path]:
     """Run identify on every site of a run folder.
 
     Parameters
@@ -459,6 +461,8 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
     config : IdentifyConfig, a dict, a TOML path, or None (the survey's ``[identify]`` table
         if it has one, else defaults)
     progress : log one line per site
+    workers : processes, one site each (default 1; None: one per site up to the CPU count);
+        the results do not depend on it
 
     Returns
     -------
@@ -486,25 +490,44 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
         sites = sorted(p.name for p in ddir.iterdir() if p.is_dir())
         if not sites:
             raise DataError(ddir, "no site folders (run 'skyfix detect' first)")
-    clf = Classifier(config.model, threads=config.threads)
     idir = out_dir / "identify"
     idir.mkdir(parents=True, exist_ok=True)
+    n_workers = min(len(sites), os.cpu_count() or 1) if workers is None else min(workers,
+                                                                               len(sites))
     result = {}
-    for site in sites:
-        df = _read_site(out_dir, site)
-        incomplete = df.attrs.get("incomplete_videos", [])
-        dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site)
-        p = idir / f"{site}.parquet"
-        _write_parquet(dets, p, complete=not incomplete)
-        tp = idir / f"{site}_tracks.csv"
-        tmp = tp.with_name(tp.name + ".tmp")
-        tracks.to_csv(tmp, index=False, float_format="%.6g")
-        tmp.replace(tp)
+    if n_workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # one process per site: the tracker is Python per detection; spawn, as detect does
+        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
+            done = list(pool.map(_identify_one, [out_dir] * len(sites), sites,
+                                 [config] * len(sites)))
+    else:
+        clf = Classifier(config.model, threads=config.threads)
+        done = [_identify_one(out_dir, site, config, clf) for site in sites]
+    for site, p, line in done:
         result[site] = p
         if progress:
-            n_air = int((tracks["class"] == "aircraft").sum()) if len(tracks) else 0
-            log.warning("identify %s: %d detections, %d tracks, %d aircraft tracks, %d aircraft "
-                        "detections%s", site, len(dets), len(tracks), n_air,
-                        int((dets["class"] == "aircraft").sum()),
-                        " (INCOMPLETE videos: %s)" % incomplete if incomplete else "")
+            log.warning("%s", line)
     return result
+
+
+def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None):
+    """identify one site of ``out_dir``; returns (site, parquet path, summary line)."""
+    clf = clf or Classifier(config.model, threads=config.threads)
+    idir = out_dir / "identify"
+    df = _read_site(out_dir, site)
+    incomplete = df.attrs.get("incomplete_videos", [])
+    dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site)
+    p = idir / f"{site}.parquet"
+    _write_parquet(dets, p, complete=not incomplete)
+    tp = idir / f"{site}_tracks.csv"
+    tmp = tp.with_name(tp.name + ".tmp")
+    tracks.to_csv(tmp, index=False, float_format="%.6g")
+    tmp.replace(tp)
+    n_air = int((tracks["class"] == "aircraft").sum()) if len(tracks) else 0
+    line = ("identify %s: %d detections, %d tracks, %d aircraft tracks, %d aircraft detections%s"
+            % (site, len(dets), len(tracks), n_air, int((dets["class"] == "aircraft").sum()),
+               " (INCOMPLETE videos: %s)" % incomplete if incomplete else ""))
+    return site, p, line
