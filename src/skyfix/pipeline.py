@@ -190,11 +190,9 @@ def _mark_incomplete(summary: Path, failed: list) -> None:
     lines = [f"INCOMPLETE RUN: {len(failed)} video(s) or site(s) were not detected whole; "
              "the results below use only what could be read:"]
     from skyfix.detect.survey_run import describe_failure
-    from skyfix.fsutil import atomic_write_bytes
 
     lines += [f"  {describe_failure(f)}" for f in failed]
-    old = summary.read_text() if summary.is_file() else ""
-    atomic_write_bytes(summary, ("\n".join(lines) + "\n\n" + old).encode())
+    _prepend_summary(summary, lines)
 
 
 # --- demo -----------------------------------------------------------------------------

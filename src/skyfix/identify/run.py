@@ -515,7 +515,8 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
 
 def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None):
     """identify one site of ``out_dir``; returns (site, parquet path, summary line)."""
-    clf = clf or Classifier(config.model, threads=config.threads)
+    if clf is None:
+        clf = Classifier(config.model, threads=config.threads)
     idir = out_dir / "identify"
     df = _read_site(out_dir, site)
     incomplete = df.attrs.get("incomplete_videos", [])

@@ -688,6 +688,12 @@ def split_where_motion_changes(track_id: np.ndarray, part_of_track: np.ndarray,
         todo = new
         if not todo:
             break
+    return _renumber(t, tid, part)
+
+
+def _renumber(t: np.ndarray, tid: np.ndarray, part: np.ndarray) -> tuple:
+    """Track ids and part-of ids renumbered consecutively from 0 in order of first detection
+    (a detection's own track is ``tid``, or ``part`` for a part); -1 kept."""
     own = np.where(tid >= 0, tid, part)
     remap: dict[int, int] = {}
     for i in np.argsort(t, kind="stable"):
@@ -792,13 +798,7 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
             part[m_part] = nxt
             still |= m_tid | m_part
             nxt += 1
-    own = np.where(tid >= 0, tid, part)
-    remap: dict[int, int] = {}
-    for i in np.argsort(t, kind="stable"):
-        if own[i] >= 0:
-            remap.setdefault(int(own[i]), len(remap))
-    lut = lambda a: np.array([remap[int(v)] if v >= 0 else -1 for v in a], np.int64)  # noqa: E731
-    return lut(tid), lut(part), still
+    return (*_renumber(t, tid, part), still)
 
 
 def merge_overlapping(track_id: np.ndarray, rays: np.ndarray, t: np.ndarray,
