@@ -88,7 +88,13 @@ class DecisionConfig:
     v body lengths/s moves v sin(el) lengths/s in elevation, a climb or descent of w
     lengths/s adds w cos(el): a dot diving straight down the low sky is a bird)
     (the last three only for tracks of blobs up to ``small_blob_px``: on large blobs frame
-    differencing itself splits and merges the silhouette, which drives them);
+    differencing itself splits and merges the silhouette, which drives them)
+    - w_wobble * max(0, 1 - size_median_px / cnn_full_size_px) * min(wobble_cap, max(0,
+    wobble_px - tol) / tol), tol = wobble_tolerance_px + wobble_size_fraction *
+    size_median_px (wobble_px: RMS residual of the track's directions about a quadratic in
+    time over 4 s windows, pixels; a steady flight is smooth to centroid noise, a bird
+    changes heading and speed within a second; only for dots, whose centroid is their
+    direction: a dot has no appearance evidence, so its motion must carry the decision);
     confidence = sigmoid(confidence_slope * z) (slope fitted on simulator tracks).
     (lengths_per_s: body lengths per second, range-free: aircraft ~1-4, birds 5-30);
     aircraft when z >= 0.
@@ -109,6 +115,13 @@ class DecisionConfig:
     track's (interpolated, or its smallest over the fit window beyond the ends) differ by at
     most that factor, sizes below ``extend_size_floor_deg`` counting as that (the tracker's
     size gate: a 2 px bird is no part of a 250 px aircraft).
+
+    Merged blobs (``merged_*``): after the gated path, a detection of an aircraft track (or
+    a part) whose area exceeds ``merged_area_ratio`` times the lower quartile of the track's
+    own detection areas within ``merged_window_s`` (at least 5 of them) is the aircraft
+    merged with clutter: it leaves the track (track_id and part_of_track -1) as "other"
+    (an aircraft's image grows as 1 / range^2, a few times over 1.5 s even on a close pass;
+    a merge adds a tree's or a cloud edge's area at once). ``merged_area_ratio = 0``: off.
 
     A still piece cut off a moving track (``[tracker] stop_min_s``; ``still_piece`` in the
     track features) scores ``w_still`` less (0 = off): it is the static clutter the
@@ -163,6 +176,12 @@ class DecisionConfig:
     extend_max_size_ratio: float = 30.0
     extend_size_floor_deg: float = 1.0
     w_still: float = 8.0
+    wobble_tolerance_px: float = 0.3
+    wobble_size_fraction: float = 0.15
+    w_wobble: float = 2.0
+    wobble_cap: float = 4.0
+    merged_area_ratio: float = 16.0
+    merged_window_s: float = 1.5
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where="decision") -> "DecisionConfig":

@@ -25,7 +25,8 @@ from skyfix.identify.track import (blob_size_rad, rays_of, track_features,
 
 log = logging.getLogger(__name__)
 
-__all__ = ["identify_site", "identify_run", "decide_tracks", "gated_path", "REQUIRED_COLUMNS"]
+__all__ = ["identify_site", "identify_run", "decide_tracks", "gated_path", "merged_blobs",
+           "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("t_unix_s", "ray_e", "ray_n", "ray_u")
 
@@ -130,6 +131,15 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
             allowed = (c.speed_tolerance_per_s * np.sin(np.clip(hi, 0, np.pi / 2))
                        + c.climb_tolerance_per_s * np.cos(np.clip(lo, 0, np.pi / 2)))
             z -= c.w_climb * min(c.climb_cap, max(0.0, elr - allowed) / c.climb_tolerance_per_s)
+        wob = row.get("wobble_px", np.nan)
+        if (np.isfinite(wob) and np.isfinite(px) and c.w_wobble > 0 and c.cnn_full_size_px > 0
+                and px < c.cnn_full_size_px):
+            # a dot's centroid is its direction to a fraction of a pixel, so a steady flight
+            # is a quadratic in time over a few seconds; a larger blob's centroid wanders with
+            # its silhouette (merges, occlusion), so the term fades out towards a full crop
+            tol = max(c.wobble_tolerance_px + c.wobble_size_fraction * px, 1e-9)
+            z -= (c.w_wobble * (1.0 - px / c.cnn_full_size_px)
+                  * min(c.wobble_cap, max(0.0, wob - tol) / tol))
         if c.w_still > 0 and bool(row.get("still_piece", False)):
             z -= c.w_still  # a dead stop after moving: static clutter, not an aircraft
         elev_lps.append(elr)
@@ -276,6 +286,47 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
     return owner
 
 
+def merged_blobs(t_unix_s: np.ndarray, area_px: np.ndarray, track_id: np.ndarray,
+                 part_of_track: np.ndarray, tracks, ratio: float, window_s: float,
+                 min_detections: int = 5) -> np.ndarray:
+    """Detections of the given tracks (or their parts) whose blob is the object plus clutter.
+
+    A blob whose area exceeds ``ratio`` times the lower quartile of the areas of its track's
+    own detections within ``window_s`` of it (at least ``min_detections`` of them; the
+    quartile, not the median, because a merge can last longer than the other half of the
+    window: merges only ever add area) is no image of the object alone: an aircraft's
+    image grows with (range before / range now)^2, a few times over a second and a half
+    even on a close pass, while a tree, a cloud edge or a ground object it passes merges
+    into one blob tens of times its size in a frame. Such a blob's centroid is
+    not the object's direction.
+
+    Returns
+    -------
+    (N,) bool mask.
+    """
+    t = np.asarray(t_unix_s, float)
+    a = np.asarray(area_px, float)
+    out = np.zeros(len(t), bool)
+    if ratio <= 0 or window_s <= 0 or len(t) == 0:
+        return out
+    for k in [int(v) for v in tracks]:
+        own = np.nonzero(track_id == k)[0]
+        if len(own) < min_detections:
+            continue
+        own = own[np.argsort(t[own], kind="stable")]
+        to, ao = t[own], a[own]
+        rows = np.nonzero((track_id == k) | (part_of_track == k))[0]
+        lo = np.searchsorted(to, t[rows] - window_s, "left")
+        hi = np.searchsorted(to, t[rows] + window_s, "right")
+        for r, x, y in zip(rows, lo, hi):
+            if y - x < min_detections or not np.isfinite(a[r]):
+                continue
+            q = float(np.nanquantile(ao[x:y], 0.25))
+            if q > 0 and a[r] > ratio * q:
+                out[r] = True
+    return out
+
+
 def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                   classifier: Classifier | None = None, *, site: str | None = None,
                   file=None) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -293,7 +344,9 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     (detections, tracks): detections without ``crop_png`` plus track_id, part_of_track,
     class, confidence (same row order as ``df``); one row per track with features, votes,
     class, confidence. A second blob of a tracked object in the same frame has track_id -1,
-    part_of_track = the track, and the track's class.
+    part_of_track = the track, and the track's class. A blob of an aircraft track many times
+    its area (:func:`merged_blobs`: the aircraft merged with clutter) has track_id and
+    part_of_track -1 and class other.
     """
     config = config or IdentifyConfig()
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
@@ -414,6 +467,22 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
             tr = tr.copy()
             tr["track_id"] = tid
             tr["part_of_track"] = part
+        # the aircraft merged with clutter: out of the track (fuse would take its centroid
+        # for the aircraft's direction), and not an image of the aircraft
+        dc = config.decision
+        if "area_px" in tr and dc.merged_area_ratio > 0 and air_k:
+            merged = merged_blobs(t, tr["area_px"].to_numpy(float), tid, part, air_k,
+                                  dc.merged_area_ratio, dc.merged_window_s)
+            if merged.any():
+                tid = tid.copy()
+                part = part.copy()
+                tid[merged] = -1
+                part[merged] = -1
+                cls[merged] = "other"
+                conf[merged] = 0.5
+                tr = tr.copy()
+                tr["track_id"] = tid
+                tr["part_of_track"] = part
     out = tr.copy()
     out["class"] = pd.Series(cls, index=out.index, dtype="string")
     out["confidence"] = np.clip(conf, 0, 1)

@@ -968,8 +968,37 @@ def _size_jitter(t: np.ndarray, area: np.ndarray, window_s: float = 0.5) -> floa
     return float(1.2533 * np.mean(np.abs(la - smooth)))
 
 
+def _wobble(t: np.ndarray, r: np.ndarray, window_s: float = 4.0,
+            min_points: int = 8) -> float:
+    """Median RMS distance (rad) of rays from a quadratic in time fitted per window; NaN if none.
+
+    Windows of ``window_s``, half overlapping, with at least ``min_points`` detections (one
+    ray per time: ``t`` increasing). A constant-velocity aircraft moves across the sky with a
+    rate and a curvature that change on the time scale range / speed, so over a few seconds
+    its direction is a quadratic in time to well under a pixel (what is left is centroid
+    noise); a bird changes heading and speed within a second (flap-glide, wheeling), which a
+    quadratic cannot follow.
+    """
+    if len(t) < min_points or window_s <= 0 or t[-1] - t[0] < window_s:
+        return float("nan")
+    res = []
+    n_win = int(np.floor((t[-1] - t[0] - window_s) / (0.5 * window_s) + 1e-9)) + 1
+    starts = t[0] + 0.5 * window_s * np.arange(n_win)
+    lo = np.searchsorted(t, starts, "left")
+    hi = np.searchsorted(t, starts + window_s, "left")
+    for a, b in zip(lo, hi):
+        if b - a < min_points:
+            continue
+        tt = t[a:b] - 0.5 * (t[a] + t[b - 1])
+        A = np.column_stack([np.ones(b - a), tt, tt * tt])
+        coef = np.linalg.lstsq(A, r[a:b], rcond=None)[0]
+        e = r[a:b] - A @ coef
+        res.append(math.sqrt(float(np.mean(np.sum(e * e, axis=1)))))
+    return float(np.median(res)) if res else float("nan")
+
+
 def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
-                   min_arc_deg: float = 2.0) -> pd.DataFrame:
+                   min_arc_deg: float = 2.0, wobble_window_s: float = 4.0) -> pd.DataFrame:
     """One row per track (``track_id >= 0``) with motion and appearance features.
 
     Columns: track_id, n_detections, t_start_unix_s, t_end_unix_s, duration_s,
@@ -988,7 +1017,10 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
     smoothly), detection_fraction (frames with a detection / frames the track spans,
     the frame period being the table's most common time step: a rigid aircraft is seen in
     nearly every frame, a small bird flickers in and out of detection), size_median_px
-    (sqrt of the median blob area, pixels). Rates use steps of
+    (sqrt of the median blob area, pixels), wobble_px (median RMS residual, in pixels, of
+    the track's directions about a quadratic in time fitted over ``wobble_window_s``
+    windows: a steady flight is smooth to centroid noise, a bird's turns and speed changes
+    are not; NaN for tracks shorter than a window). Rates use steps of
     at least ``min_step_s``.
     """
     cols = ["track_id", "n_detections", "t_start_unix_s", "t_end_unix_s", "duration_s",
@@ -997,13 +1029,15 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
             "chord_deg", "straightness", "rate_median_deg_s", "rate_cv",
             "curvature_deg_per_deg", "gc_residual_deg", "area_median_px",
             "size_median_deg", "lengths_per_s", "net_ratio", "size_trend_per_s",
-            "contrast_median", "size_jitter", "detection_fraction", "size_median_px"]
+            "contrast_median", "size_jitter", "detection_fraction", "size_median_px",
+            "wobble_px"]
     d = df[df["track_id"] >= 0]
     if len(d) == 0:
         return pd.DataFrame({c: pd.Series(dtype="int64" if c in ("track_id", "n_detections")
                                           else "float64") for c in cols})
     rays_all = rays_of(d)
-    deg_px = math.degrees(rad_per_px(df))
+    rad_px = rad_per_px(df)
+    deg_px = math.degrees(rad_px)
     t_all = d["t_unix_s"].to_numpy(float)
     # the frame period: the most common step between the table's detection times
     ut_all = np.unique(df["t_unix_s"].to_numpy(float))
@@ -1093,6 +1127,7 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
                      trend,
                      float(np.nanmedian(con_all[ix])) if np.isfinite(con_all[ix]).any() else np.nan,
                      jitter, frac,
-                     float(np.sqrt(np.median(ar[okA]))) if okA.any() else np.nan])
+                     float(np.sqrt(np.median(ar[okA]))) if okA.any() else np.nan,
+                     _wobble(t, r, wobble_window_s) / rad_px])
     out = pd.DataFrame(rows, columns=cols)
     return out.astype({"track_id": "int64", "n_detections": "int64"})
