@@ -51,6 +51,9 @@ LONG_GROW_PX = 8  # full-resolution px a long-lag box is grown by before it is m
 MAX_GROW_PX = 24
 WIDE_GROW_PX = 64
 _K3 = np.ones((3, 3), np.uint8)
+OCC_RING_PX = 2  # outer ring of a blob tested for static structure (_occlusion)
+OCC_NEAR_PX = 2  # ... where no changed pixel of the difference lies within this (full-res px)
+_K5 = np.ones((2 * OCC_RING_PX + 1, 2 * OCC_RING_PX + 1), np.uint8)
 # a changed pixel of a static-clutter region is "clean" (an aircraft or a bird passing the
 # tree, measured on its own) where its cell changed in less than a fifth of the frames that
 # make a cell clutter (< 10 % of the frames with clutter_fraction 0.5)
@@ -210,6 +213,7 @@ class Blob:
     contrast: float
     sky_sigma: float = 0.0   # noise sigma of the local sky fit (grey levels)
     peak: float = 0.0        # peak |frame - sky| of the object (grey levels)
+    occluded_frac: float = 0.0  # fraction of its outer ring that is static structure (0-1)
 
 
 def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray | None:
@@ -1145,8 +1149,10 @@ class FrameDetector:
         dd = d[wy0:wy1, wx0:wx1]
         sel = dd >= np.ceil(T)
         contrast = float(dd[sel].mean()) if sel.any() else float(dd.max())
+        occ = self._occlusion(obj, a, max(cfg.object_k_sigma * sky_sigma, 0.5 * cfg.min_threshold),
+                              d, X0, Y0, T, s, bx0, by0, bx1, by1)
         return Blob(u, v, X0 + bx0, Y0 + by0, bx1 - bx0 + 1, by1 - by0 + 1, float(area), contrast,
-                    float(sky_sigma), float(a_obj.max()))
+                    float(sky_sigma), float(a_obj.max()), occ)
 
     def _object(self, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
         cfg = self.config
@@ -1252,6 +1258,68 @@ class FrameDetector:
                        or (X1 < self.shape[1] and sel[:, -1].any())
                        or (Y1 < self.shape[0] and sel[-1].any()))
         return sel, a, touches, sigma
+
+    def _occlusion(self, obj, a, thr, d, X0, Y0, T, s, bx0, by0, bx1, by1) -> float:
+        """Fraction of the ``OCC_RING_PX`` outer ring of object ``obj`` (bool ROI at
+        full-resolution X0, Y0; its bbox [bx0, bx1] x [by0, by1] in the ROI) that is static
+        structure: masked out, cut by the ROI border, or differing from the sky plane (``a``
+        > ``thr``) without a changed pixel of ``d`` within ``OCC_NEAR_PX``.
+
+        Seen from the ground, static structure (a tree, a building, the skyline, the mask's
+        edge) stands in front of an aircraft: a moving object that touches it is probably
+        partly hidden, and its centroid is not the aircraft's.
+        """
+        r = OCC_RING_PX
+        hh, ww = obj.shape
+        qx0, qy0 = max(0, bx0 - r), max(0, by0 - r)
+        qx1, qy1 = min(ww, bx1 + r + 1), min(hh, by1 + r + 1)
+        o = obj[qy0:qy1, qx0:qx1].view(np.uint8)
+        ring = cv2.dilate(o, _K5) > o
+        n = int(np.count_nonzero(ring))
+        if n == 0:
+            return 0.0
+        FX0, FY0 = X0 + qx0, Y0 + qy0
+        qh, qw = o.shape
+        k = 0
+        if not self._unmasked(FX0, FY0, FX0 + qw, FY0 + qh):
+            masked = ring & (self.mask[FY0:FY0 + qh, FX0:FX0 + qw] == 0)
+            k = int(np.count_nonzero(masked))
+            ring &= ~masked
+        # non-sky ring pixels (usually none: a free blob's ring is sky) ...
+        ys, xs = np.nonzero(ring & (a[qy0:qy1, qx0:qx1] > thr))
+        if len(ys):
+            # ... that are static: no changed pixel of the difference (work resolution)
+            # within OCC_NEAR_PX
+            rw = -(-OCC_NEAR_PX // s)
+            Hw, Ww = d.shape
+            wy = (FY0 + ys) // s
+            wx = (FX0 + xs) // s
+            wy0, wx0 = max(0, int(wy.min()) - rw), max(0, int(wx.min()) - rw)
+            wy1, wx1 = min(Hw, int(wy.max()) + rw + 1), min(Ww, int(wx.max()) + rw + 1)
+            ch = (d[wy0:wy1, wx0:wx1] >= np.ceil(T)).view(np.uint8)
+            if rw > 0:
+                ch = cv2.dilate(ch, np.ones((2 * rw + 1, 2 * rw + 1), np.uint8))
+            k += int(np.count_nonzero(ch[wy - wy0, wx - wx0] == 0))
+        # ring pixels beyond the ROI (not the image): the ROI border cut the object
+        H, W = self.shape
+        cut = 0
+        if bx0 - r < 0 < X0 or by0 - r < 0 < Y0 or (bx1 + r >= ww and X0 + ww < W) or (
+                by1 + r >= hh and Y0 + hh < H):
+            cut = self._cut_ring(obj, r, bx0, by0, bx1, by1, X0, Y0)
+        return min(1.0, (k + cut) / (n + cut))
+
+    def _cut_ring(self, obj, r, bx0, by0, bx1, by1, X0, Y0) -> int:
+        """Ring pixels of ``obj`` that fall outside its ROI but inside the image."""
+        H, W = self.shape
+        hh, ww = obj.shape
+        big = np.zeros((by1 - by0 + 1 + 2 * r, bx1 - bx0 + 1 + 2 * r), np.uint8)
+        big[r:-r, r:-r] = obj[by0:by1 + 1, bx0:bx1 + 1]
+        ring = cv2.dilate(big, _K5) > big
+        ys, xs = np.nonzero(ring)
+        ys, xs = ys + by0 - r, xs + bx0 - r  # ROI coordinates
+        out = (xs < 0) | (ys < 0) | (xs >= ww) | (ys >= hh)
+        inside = (X0 + xs >= 0) & (Y0 + ys >= 0) & (X0 + xs < W) & (Y0 + ys < H)
+        return int(np.count_nonzero(out & inside))
 
     @staticmethod
     def _inner(hh, ww, X0, Y0, x0, y0, x1, y1):

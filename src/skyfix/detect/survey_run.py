@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -370,6 +371,28 @@ def parquet_complete(pf: "pq.ParquetFile | str | Path") -> bool:
     return kv.get(b"skyfix:complete") == b"true"
 
 
+# columns added after the first tables were written: (name, value of an older table)
+OPTIONAL_COLUMNS = {"occluded_frac": 0.0}
+
+
+def _with_optional_columns(pf: pq.ParquetFile, columns: list[str] | None) -> pa.Table:
+    """Read ``columns`` (all: None) of ``pf``; a column of ``OPTIONAL_COLUMNS`` that an older
+    table lacks is added with its default value, at its place in the schema."""
+    have = set(pf.schema_arrow.names)
+    want = [f.name for f in DETECTION_SCHEMA] if columns is None else list(columns)
+    missing = [c for c in want if c not in have and c in OPTIONAL_COLUMNS]
+    if not missing:
+        return pf.read(columns=columns).replace_schema_metadata(None)
+    t = pf.read(columns=[c for c in want if c not in missing]).replace_schema_metadata(None)
+    for c in missing:
+        field = DETECTION_SCHEMA.field(c)
+        col = pa.array(np.full(t.num_rows, OPTIONAL_COLUMNS[c]), field.type)
+        t = t.add_column(min(want.index(c), t.num_columns), field, col)
+    if columns is None and t.schema.names == DETECTION_SCHEMA.names:
+        t = t.cast(DETECTION_SCHEMA)
+    return t
+
+
 def read_detections(out_dir: str | Path, site: str, columns: list[str] | None = None,
                     *, require_complete: bool = False) -> pd.DataFrame:
     """All detections of a site (every ``OUT/detect/<site>/*.parquet``), det_id unique.
@@ -398,7 +421,7 @@ def read_detections(out_dir: str | Path, site: str, columns: list[str] | None = 
                                 "truncated or failed; see its .done.json")
             incomplete.append(f.name)
             log.warning("%s: incomplete detections (see its .done.json)", f)
-        tables.append(pf.read(columns=columns).replace_schema_metadata(None))
+        tables.append(_with_optional_columns(pf, columns))
     if tables:
         df = pa.concat_tables(tables).to_pandas()
     else:

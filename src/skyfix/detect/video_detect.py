@@ -35,6 +35,7 @@ DETECTION_SCHEMA = pa.schema([
     ("bbox_x_px", pa.int32()), ("bbox_y_px", pa.int32()),
     ("bbox_w_px", pa.int32()), ("bbox_h_px", pa.int32()),
     ("area_px", pa.float64()), ("contrast", pa.float64()),
+    ("occluded_frac", pa.float32()),
     ("azimuth_deg", pa.float64()), ("elevation_deg", pa.float64()),
     ("ray_e", pa.float64()), ("ray_n", pa.float64()), ("ray_u", pa.float64()),
     ("crop_png", pa.binary()),
@@ -147,6 +148,7 @@ class _Rows:
         self.frame_index, self.t, self.u, self.v = [], [], [], []
         self.bx, self.by, self.bw, self.bh = [], [], [], []
         self.area, self.contrast, self.png = [], [], []
+        self.occ = []
 
     def __len__(self) -> int:
         return len(self.u)
@@ -164,6 +166,7 @@ def _add_rows(rows: _Rows, index: int, t_unix_s: float, frame, blobs, config) ->
         rows.bh.append(b.h)
         rows.area.append(b.area_px)
         rows.contrast.append(b.contrast)
+        rows.occ.append(b.occluded_frac)
         rows.png.append(_crop_png(frame, b.x, b.y, b.w, b.h, config))
 
 
@@ -173,7 +176,7 @@ def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) ->
     if n and np.any(fi[1:] < fi[:-1]):  # warm-up frames finished late: back in frame order
         order = np.argsort(fi, kind="stable")
         for name in ("frame_index", "t", "u", "v", "bx", "by", "bw", "bh", "area", "contrast",
-                     "png"):
+                     "occ", "png"):
             col = getattr(rows, name)
             setattr(rows, name, [col[i] for i in order])
     u = np.asarray(rows.u, float)
@@ -196,6 +199,7 @@ def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) ->
         "bbox_w_px": pa.array(rows.bw, pa.int32()), "bbox_h_px": pa.array(rows.bh, pa.int32()),
         "area_px": pa.array(rows.area, pa.float64()),
         "contrast": pa.array(rows.contrast, pa.float64()),
+        "occluded_frac": pa.array(rows.occ, pa.float32()),
         "azimuth_deg": pa.array(az_deg), "elevation_deg": pa.array(el_deg),
         "ray_e": pa.array(rays[:, 0]), "ray_n": pa.array(rays[:, 1]), "ray_u": pa.array(rays[:, 2]),
         "crop_png": pa.array(rows.png, pa.binary()),

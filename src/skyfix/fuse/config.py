@@ -97,6 +97,19 @@ class FuseConfig:
     # ... and a ray whose blob exceeds this x the expected extent (+ the pixel tolerance)
     # is dropped (0 = never)
     extent_reject_ratio: float = 2.5
+    # partly hidden blobs (skyfix.fuse.tracks._occluded): a ray whose detection has
+    # ``occluded_frac`` (the fraction of its blob's outer ring on static structure or the
+    # mask edge, skyfix.detect) above this, in a run (at least a quarter of its track's
+    # rays within ``occluded_hold_s`` over the limit), gets ``occluded_sigma_fraction`` x its
+    # blob's extent (px) added to its sigma (0: dropped). Seen from the ground, the tree,
+    # building or skyline it touches stands in front of the aircraft: the blob is the
+    # visible part, its centroid off along the hidden side, and the rays still meet.
+    # 1 = off; tables without the column count as 0. Measured 2026-12-12 (BENCHMARKS.md
+    # `## locate`, "Partly hidden blobs"): demo within 1000 m 1.60 -> 1.11 m, atsugi 10 s
+    # at 1280 px 14.8 -> 2.1 m, seed 1 0.34 -> 0.37 m (within 500 m)
+    occluded_frac_max: float = 0.1
+    occluded_hold_s: float = 0.2
+    occluded_sigma_fraction: float = 1.0
     # triangulation and outliers
     outlier_p: float = 1e-3
     min_convergence_deg: float = 1.0
@@ -171,6 +184,9 @@ class FuseConfig:
         if not 0 < cfg.clock_refit_max_fraction <= 1:
             raise ConfigError(file, f"{where}.clock_refit_max_fraction", "a fraction in (0, 1]",
                               cfg.clock_refit_max_fraction)
+        if not 0 <= cfg.occluded_frac_max <= 1:
+            raise ConfigError(file, f"{where}.occluded_frac_max", "a fraction in [0, 1]",
+                              cfg.occluded_frac_max)
         if not 0 < cfg.assoc_min_fraction <= 1:
             raise ConfigError(file, f"{where}.assoc_min_fraction", "a fraction in (0, 1]",
                               cfg.assoc_min_fraction)

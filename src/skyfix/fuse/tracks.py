@@ -271,6 +271,12 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
     if "confidence" in df.columns:
         sel &= df["confidence"].fillna(0) >= config.min_confidence
     d = df.loc[sel]
+    if config.occluded_frac_max < 1 and "occluded_frac" in d.columns:
+        occ = _occluded(d, config.occluded_frac_max, config.occluded_hold_s)
+        if config.occluded_sigma_fraction > 0:
+            d = d.assign(_occluded=occ.astype(float))
+        else:
+            d = d.loc[~occ]
     out = []
     for tid, g in d.groupby("track_id", sort=True):
         g = g.sort_values("t_unix_s")
@@ -297,9 +303,45 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
             # moves over the body as the aspect changes and differs between sites
             corr_px = config.sigma_size_fraction * size
         px_rad = camera.angular_sigma_rad(u, v, 1.0) if camera is not None else 1 / 275.0
-        out.append(RayTrack(site, int(tid), t, rays, px_rad * np.hypot(spx, corr_px),
+        occ_px = 0.0
+        if "_occluded" in g.columns and size is not None:
+            # a partly hidden blob: its centroid is off by a fraction of its extent, in
+            # runs (kept as the slowly varying extent term, as extent_consistency does)
+            occ_px = np.where(g["_occluded"].to_numpy(float) > 0,
+                              config.occluded_sigma_fraction * size, 0.0)
+        out.append(RayTrack(site, int(tid), t, rays, px_rad * np.hypot(np.hypot(spx, corr_px),
+                                                                        occ_px),
                             px_rad * corr_px, px_rad * (size if size is not None else 0.0),
-                            px_rad))
+                            px_rad, px_rad * occ_px))
+    return out
+
+
+OCCLUDED_RUN_FRACTION = 0.25  # see _occluded
+
+
+def _occluded(d: pd.DataFrame, frac_max: float, hold_s: float) -> np.ndarray:
+    """Rows of ``d`` (track_id, t_unix_s, occluded_frac) whose blob is partly hidden.
+
+    With ``hold_s`` = 0: ``occluded_frac`` above ``frac_max``. Else a row is flagged when at
+    least ``OCCLUDED_RUN_FRACTION`` of its track's rows within ``hold_s`` of it are above
+    ``frac_max``: an aircraft going behind a tree stays partly hidden for a while and some
+    of its blobs escape the test, while a single blob over the limit in a free pass is a
+    faint edge of a far aircraft, not static structure.
+    """
+    occ = d["occluded_frac"].fillna(0).to_numpy(float) > frac_max
+    if hold_s <= 0 or not occ.any():
+        return occ
+    out = np.zeros(len(d), bool)
+    tid = d["track_id"].to_numpy()
+    t = d["t_unix_s"].to_numpy(float)
+    for k in np.unique(tid[occ]):
+        rows = np.nonzero(tid == k)[0]
+        rows = rows[np.argsort(t[rows], kind="stable")]
+        tk = t[rows]
+        c = np.concatenate([[0], np.cumsum(occ[rows])])
+        lo = np.searchsorted(tk, tk - hold_s, side="left")
+        hi = np.searchsorted(tk, tk + hold_s, side="right")
+        out[rows] = (c[hi] - c[lo]) >= OCCLUDED_RUN_FRACTION * (hi - lo)
     return out
 
 
