@@ -1,6 +1,8 @@
 """Detection benchmarks (issue 4): speed, memory, accuracy. Prints figures for BENCHMARKS.md.
 
     python bench/bench_detect.py speed  [--video V.mp4] [--frames N] [--rounds R] [--modes lag]
+                                        [--baseline OTHER/src]
+    python bench/bench_detect.py perframe --video V.mp4 --baseline OTHER/src [--frames N]
     python bench/bench_detect.py profile --video V.mp4 [--config detect.toml] [--lines _detect]
     python bench/bench_detect.py memory [--seconds S]
     python bench/bench_detect.py accuracy --sim DIR [--out OUT] [--mode diff]
@@ -10,6 +12,15 @@ the process's CPU time, the machine being shared; wall time printed beside) for
 decode only, decode + detect (the full per-video path: detection, crops, angles, Arrow rows)
 for each mode, and decode + OpenCV MOG2 for reference. Without --video a 960x960 H.264
 synthetic sky video is written (x264 "medium" preset, CABAC like a camera's encoder).
+``--baseline OTHER/src`` also times another version's detection (its ``skyfix/video.py``,
+``detect/core.py`` and ``detect/video_detect.py``, e.g. a ``git archive`` of HEAD) in the
+same process, interleaved with this one's: before/after under the same load. A control run
+with the same code on both sides (2026-12-12, shared machine, 300 frames, 10 rounds) gave the
+baseline's slot 10 points of overhead less (63.2 vs 53.0 %): run it twice with the roles
+swapped (``PYTHONPATH`` and ``--baseline`` exchanged) and compare the pairs. perframe: the
+detector alone (``FrameDetector.process_delayed``) on decoded frames kept in memory, this
+version against ``--baseline``'s, alternated run by run in one process; prints the median of
+the paired time ratios (a control with the same code on both sides gave 0.95-1.05).
 memory: peak RSS sampled while detecting a long synthetic video, every 300 frames (flat =
 constant memory). accuracy: ``skyfix detect`` + ``skyfix evaluate detect`` on a simulator
 survey (run ``skyfix simulate atsugi -o DIR`` first).
@@ -92,9 +103,34 @@ def _median_range(x) -> str:
     return f"median {np.median(x):.1f}, range {x.min():.1f} .. {x.max():.1f}"
 
 
+_BASELINE_MODULES = ("skyfix.video", "skyfix.detect.core", "skyfix.detect.video_detect")
+
+
+def _load_baseline(src: Path) -> dict:
+    """The per-video detection modules of another version (``src``: its ``src/`` folder),
+    loaded beside this one's: {module name: module}. The rest of skyfix is shared."""
+    import importlib.util
+
+    saved = {k: sys.modules[k] for k in _BASELINE_MODULES if k in sys.modules}
+    mods = {}
+    try:
+        for name in _BASELINE_MODULES:
+            path = Path(src, *name.split(".")).with_suffix(".py")
+            spec = importlib.util.spec_from_file_location(name, path)
+            m = importlib.util.module_from_spec(spec)
+            sys.modules[name] = m  # the next baseline module imports this one
+            spec.loader.exec_module(m)
+            mods[name] = m
+    finally:
+        for k in _BASELINE_MODULES:
+            sys.modules.pop(k, None)
+        sys.modules.update(saved)
+    return mods
+
+
 def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "background"),
                 reps: int = 3, mog2_ref: bool = True, config: Path | None = None,
-                rounds: int = 5) -> dict:
+                rounds: int = 5, baseline: Path | None = None) -> dict:
     """Decode only vs decode + detect (full per-video path), interleaved in this process.
 
     Each of ``rounds`` rounds times decode-only and decode + detect of every mode back to
@@ -102,7 +138,9 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
     reversed every other round), keeping each one's best CPU time of the round, so that
     both sides of a round's overhead ratio ``(t_full - t_decode) / t_decode`` see the same
     load of the shared machine. Printed per round, then the median and range of the ratio
-    and of the frames/s over the rounds. Returns the per-round figures.
+    and of the frames/s over the rounds. Returns the per-round figures. ``baseline``: the
+    ``src/`` of another version, whose detection is timed as mode ``<mode>@base`` in the same
+    rounds (see :func:`_load_baseline`).
     """
     import cv2
 
@@ -150,6 +188,23 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
                 rows += t.num_rows
             rows_of[mode] = rows
         fulls[mode] = full
+    if baseline is not None:
+        old = _load_baseline(baseline)
+        print(f"baseline: {', '.join(m.__file__ for m in old.values())}")
+        for mode in list(modes):
+            def full_base(cfg=replace(base_cfg, mode=mode), mode=f"{mode}@base"):
+                rows = 0
+                saved = sys.modules["skyfix.video"]
+                sys.modules["skyfix.video"] = old["skyfix.video"]  # its VideoReader
+                try:
+                    for t in old["skyfix.detect.video_detect"].iter_video_detections(
+                            seg, cam, "A", cfg):
+                        rows += t.num_rows
+                finally:
+                    sys.modules["skyfix.video"] = saved
+                rows_of[mode] = rows
+            fulls[f"{mode}@base"] = full_base
+        modes = tuple(m for mode in modes for m in (mode, f"{mode}@base"))
     names = ["decode"] + list(modes)
     res: dict[str, list] = {k: [] for k in names}
     wall: dict[str, list] = {k: [] for k in names}
@@ -166,7 +221,8 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
         td = res["decode"][-1]
         line = "  ".join(f"{k} {n / res[k][-1]:6.1f}/s (+{100 * (res[k][-1] - td) / td:5.1f} %)"
                          for k in modes)
-        print(f"round {r + 1}: decode {n / td:6.1f}/s ({1e3 * td / n:.2f} ms/frame)  {line}")
+        print(f"round {r + 1}: decode {n / td:6.1f}/s ({1e3 * td / n:.2f} ms/frame)  {line}",
+              flush=True)
     td = np.array(res["decode"])
     print(f"decode only        : frames/s {_median_range(n / td)}; wall "
           f"{_median_range(n / np.array(wall['decode']))}")
@@ -199,6 +255,45 @@ def bench_speed(video: Path | None, n_frames: int, modes=("diff", "lag", "backgr
     if tmp:
         tmp.cleanup()
     return out
+
+
+def bench_perframe(video: Path, baseline: Path, n_frames: int = 300, reps: int = 16,
+                   config: Path | None = None) -> None:
+    """CPU ms/frame of ``FrameDetector.process_delayed`` (+ ``flush_delayed``) over the first
+    ``n_frames`` decoded frames (kept in memory), this version and ``baseline``'s
+    alternated run by run (order swapped every other run), one process on one core."""
+    import cv2
+
+    from skyfix.detect import DetectConfig
+    from skyfix.detect.core import FrameDetector
+    from skyfix.detect.video_detect import build_mask
+    from skyfix.video import VideoReader
+
+    cv2.setNumThreads(1)
+    pin = _pin_one_core()
+    Base = _load_baseline(baseline)["skyfix.detect.core"].FrameDetector
+    cam = _camera_for(video)
+    cfg = DetectConfig.from_toml(config) if config else DetectConfig()
+    mask = build_mask(cam, cfg, video.parent.name)
+    grays = []
+    with VideoReader(video) as r:
+        for f in r:
+            grays.append(f.gray)  # the decoder's planes (row stride as in the pipeline)
+            if len(grays) >= n_frames:
+                break
+    res: dict[str, list] = {"this": [], "base": []}
+    for k in range(reps):
+        for name in (("base", "this") if k % 2 == 0 else ("this", "base")):
+            det = (Base if name == "base" else FrameDetector)(mask, cfg)
+            t = time.process_time()
+            for g in grays:
+                det.process_delayed(g, None, copy=False)
+            det.flush_delayed()
+            res[name].append(1e3 * (time.process_time() - t) / len(grays))
+    b, n = np.array(res["base"]), np.array(res["this"])
+    print(f"{video}: {pin}; {len(grays)} frames, {reps} runs each; detector CPU ms/frame: "
+          f"baseline {_median_range(b)}; this {_median_range(n)}; paired this/baseline "
+          f"median {np.median(n / b):.3f}")
 
 
 def bench_profile(video: Path, config: Path | None = None, top: int = 25,
@@ -331,6 +426,13 @@ def main() -> int:
     s.add_argument("--rounds", type=int, default=5)
     s.add_argument("--no-mog2", action="store_true")
     s.add_argument("--config", type=Path, help="detect.toml (e.g. with the site's tree masks)")
+    s.add_argument("--baseline", type=Path, help="src/ of another version, timed alongside")
+    pf = sub.add_parser("perframe")
+    pf.add_argument("--video", type=Path, required=True)
+    pf.add_argument("--baseline", type=Path, required=True, help="src/ of another version")
+    pf.add_argument("--frames", type=int, default=300)
+    pf.add_argument("--reps", type=int, default=16)
+    pf.add_argument("--config", type=Path)
     pr = sub.add_parser("profile")
     pr.add_argument("--video", type=Path, required=True)
     pr.add_argument("--config", type=Path)
@@ -347,7 +449,9 @@ def main() -> int:
           f"{os.cpu_count()} CPUs; python {sys.version.split()[0]}")
     if args.what == "speed":
         bench_speed(args.video, args.frames, tuple(args.modes.split(",")), args.reps,
-                    not args.no_mog2, args.config, args.rounds)
+                    not args.no_mog2, args.config, args.rounds, args.baseline)
+    elif args.what == "perframe":
+        bench_perframe(args.video, args.baseline, args.frames, args.reps, args.config)
     elif args.what == "profile":
         bench_profile(args.video, args.config, lines=args.lines)
     elif args.what == "memory":

@@ -1,6 +1,7 @@
 """Per-frame work of the detector made cheaper with the same outputs: the short lag read from
 the long ring, work buffers handed to the ring, warm-up frames kept uncopied, exposure-grid
-samples noted when a frame enters the ring, the box grouping, the mask-free ROI test."""
+samples noted when a frame enters the ring, the box grouping, the mask-free ROI test, the
+grid labelled on its occupied window, the long lag's one pass less."""
 
 import cv2
 import numpy as np
@@ -135,6 +136,89 @@ def test_label_boxes_equals_a_per_label_loop():
             assert (x0[j], y0[j], x1[j], y1[j]) == (p[:, 0].min(), p[:, 1].min(),
                                                     p[:, 0].max() + 1, p[:, 1].max() + 1)
             assert np.array_equal(xs[starts[j]:starts[j] + counts[j]], p[:, 0])
+
+
+def _sparse_cells(rng, gh, gw):
+    """Clustered random grid cells (cx, cy) in a (gh, gw) grid, like a frame's changes."""
+    n, k = int(rng.integers(1, 200)), int(rng.integers(1, 8))
+    cent = rng.integers(0, [gh, gw], (k, 2))
+    spread = int(rng.integers(1, 15))
+    c = cent[rng.integers(0, k, n)] + rng.integers(-spread, spread + 1, (n, 2))
+    c = np.clip(c, 0, [gh - 1, gw - 1]).astype(np.int32)
+    return c[:, 1], c[:, 0]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_cell_labels_number_components_as_the_whole_grid_does(threads):
+    """The window labelling gives every cell the label connectedComponents of the whole grid
+    gives it (the numbering sets the order blobs are measured and reported in); a window at
+    an odd offset would not (the 2 x 2 block scan meets components in another order)."""
+    rng = np.random.default_rng(11)
+    gh = gw = 160
+    n_odd_differs = 0
+    old = cv2.getNumThreads()
+    cv2.setNumThreads(threads)
+    try:
+        for _ in range(400):
+            cx, cy = _sparse_cells(rng, gh, gw)
+            grid = np.zeros((gh, gw), np.uint8)
+            grid[cy, cx] = 255
+            _, whole = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
+            assert np.array_equal(FrameDetector._cell_labels(cx, cy), whole[cy, cx])
+            x0, y0 = int(cx.min()), int(cy.min())
+            win = grid[y0:, x0:]
+            _, lab = cv2.connectedComponents(np.ascontiguousarray(win), connectivity=8,
+                                             ltype=cv2.CV_32S)
+            n_odd_differs += not np.array_equal(lab[cy - y0, cx - x0], whole[cy, cx])
+    finally:
+        cv2.setNumThreads(old)
+    assert n_odd_differs > 0  # the alignment is what makes the numbering the same
+
+
+def test_long_lag_lookup_of_the_short_changes_equals_its_binary_image():
+    """The long lag drops the pixels the short lag changed by a look-up ``d < ceil(T)`` of the
+    short difference instead of subtracting the short lag's binary image (one pass less):
+    the two are the same set, on every frame of a scene with a fast and a slow spot (the
+    long lag finds pixels the short lag did not change, and shares some with it)."""
+    cfg = DetectConfig(lag_frames=5, long_lag_frames=15)
+    det = FrameDetector(_mask(), cfg)
+    orig = det._long_lag
+    n_calls, n_shared = 0, 0
+
+    def checked(gray, small, T, out):
+        nonlocal n_calls, n_shared
+        short = det._d >= np.ceil(T)
+        assert np.array_equal(det._b > 0, short)  # what the look-up relies on
+        d2 = cv2.bitwise_and(cv2.absdiff(small, det._ref_long), det._mask_w)
+        n_shared += bool(np.any(short & (d2 >= 6)))
+        n_calls += 1
+        return orig(gray, small, T, out)
+
+    det._long_lag = checked
+    for f in _frames(40):
+        det.process(f)
+    assert n_calls > 20  # every frame once the long ring holds more than lag_frames
+    assert n_shared > 0
+
+
+def test_passes_on_the_mask_bounding_box_find_what_whole_image_passes_find():
+    """The differences, thresholds and pixel lists run on the bounding box of the allowed
+    pixels (an off-centre lens circle here: the box starts at x = 31, y = 26 work px); the
+    same detections as with the box forced to the whole image; an empty mask finds none."""
+    m = np.zeros((H, W), np.uint8)
+    cv2.circle(m, (170, 160), 110, 255, -1)
+    cfg = DetectConfig(lag_frames=5, long_lag_frames=15)
+    boxed, whole = FrameDetector(m, cfg), FrameDetector(m, cfg)
+    assert boxed._roi_xy is not None and tuple(boxed._roi_xy) == (31, 26)
+    h, w = whole.work_shape
+    whole._roi, whole._roi_xy = (slice(0, h), slice(0, w)), None
+    whole._mask_roi = whole._mask_w
+    frames = list(_frames(45))
+    got = _blobs(boxed, frames)
+    assert got == _blobs(whole, frames)
+    assert sum(len(b) for _, b in got) > 20  # the fast spot inside the circle, found
+    empty = FrameDetector(np.zeros((H, W), np.uint8), cfg)
+    assert all(not b for _, b in _blobs(empty, frames))
 
 
 def test_unmasked_box_test_equals_the_mask_itself():

@@ -50,7 +50,7 @@ class DecodedFrame:
             U = self._chroma[0][y0e // 2:y1e // 2, x0e // 2:x1e // 2]
             V = self._chroma[1][y0e // 2:y1e // 2, x0e // 2:x1e // 2]
             up = lambda p: cv2.resize(p, (x1e - x0e, y1e - y0e), interpolation=cv2.INTER_NEAREST)
-            yuv = cv2.merge([np.ascontiguousarray(Y), up(U), up(V)])
+            yuv = cv2.merge([Y, up(U), up(V)])  # (OpenCV takes Y's row stride as it is)
             bgr = cv2.cvtColor(yuv, cv2.COLOR_YUV2BGR)
             return bgr[y0 - y0e:y1 - y0e, x0 - x0e:x1 - x0e]
         img = f.to_ndarray(format="bgr24")

@@ -30,6 +30,7 @@ All image-sized work is OpenCV; Python runs once per blob.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -254,9 +255,11 @@ def _median(x: np.ndarray) -> float:
     """
     n = x.size
     k = n >> 1
+    p = x.copy()  # np.partition is this copy and its in-place partition (no wrapper)
     if n & 1:
-        return float(np.partition(x, k)[k])
-    p = np.partition(x, (k - 1, k))
+        p.partition(k)
+        return float(p[k])
+    p.partition((k - 1, k))
     return float((p[k - 1] + p[k]) / 2.0)
 
 
@@ -432,15 +435,25 @@ class FrameDetector:
         self._clutter_n = 0  # frames counted so far
         self._clutter_limit = np.inf  # no cell is clutter until clutter_frames / 5 frames
         self._in_early = False
-        self._d = np.empty((h, w), np.uint8)
-        self._b = np.empty((h, w), np.uint8)
+        # the image-sized passes (differences, mask, thresholds, pixel lists) run on the
+        # bounding box of the allowed work pixels only: outside it the mask is 0, so the
+        # masked differences and the binary image are 0 there for good (zero-filled here)
+        bx, by, bw, bh = cv2.boundingRect(self._mask_w)
+        if bw == 0 or bh == 0:  # nothing allowed: the whole image (all passes find nothing)
+            bx, by, bw, bh = 0, 0, w, h
+        self._roi = (slice(by, by + bh), slice(bx, bx + bw))
+        self._roi_xy = np.array([bx, by], np.int32) if (bx, by) != (0, 0) else None
+        self._d = np.zeros((h, w), np.uint8)
+        self._b = np.zeros((h, w), np.uint8)
+        self._mask_roi = self._mask_w[self._roi]
         self._small = np.empty((h, w), np.uint8) if s > 1 else None
         self._ref_scaled = np.empty((h, w), np.uint8)
         self.gain = 1.0
         gy, gx = np.nonzero(self._mask_w[8::16, 8::16])  # ~700 points on a 960 px frame
         self._gain_grid = (gy * 16 + 8, gx * 16 + 8)
         self._gain_flat = (gy * 16 + 8) * w + (gx * 16 + 8)  # the same, in a raveled frame
-        self._gain_cur: tuple | None = None  # (frame array, its grid samples), see _grid_at
+        # (frame, its grid samples as float64, as read): see _exposure_match, _update_refs
+        self._gain_cur: tuple | None = None
         # id(reference buffer) -> (buffer, its grid samples, _grid_ok of them): noted when
         # the buffer is filled
         self._grid_samples: dict[int, tuple] = {}
@@ -467,8 +480,7 @@ class FrameDetector:
         if self._long_ring is not None:  # the short lag reads the long ring: no second copy
             self.ref = LagView(self._long_ring, config.lag_frames)
         self._ref_long: np.ndarray | None = None  # set just before _detect
-        self._d2 = np.empty((h, w), np.uint8) if self._long else None
-        self._b2 = np.empty((h, w), np.uint8) if self._long else None
+        self._d2 = np.zeros((h, w), np.uint8) if self._long else None
         self.long_lag_found = 0  # objects found by the long lag only
         self._sigma2: float | None = None  # noise sigma of the long difference
         self._since_noise2 = 0
@@ -500,7 +512,8 @@ class FrameDetector:
         cur = self._gain_cur
         if cur is None or cur[0] is not small:  # the short and the long lag share these
             # (reset by _detect for every frame)
-            cur = self._gain_cur = (small, self._grid_at(small).astype(np.float64))
+            u8 = self._grid_at(small)
+            cur = self._gain_cur = (small, u8.astype(np.float64), u8)
         gain = _median(cur[1][ok] / r_ok)
         self.gain = gain
         if abs(gain - 1.0) <= tol:
@@ -529,6 +542,15 @@ class FrameDetector:
         if img.flags.c_contiguous:
             return img.ravel().take(self._gain_flat)
         return img[self._gain_grid]
+
+    def _nonzero(self, roi_img: np.ndarray) -> np.ndarray | None:
+        """The non-zero pixels (N, 2) [x, y] (row-major, work-image coordinates) of a binary
+        image restricted to ``self._roi``; None when there is none."""
+        pts = cv2.findNonZero(roi_img)
+        if pts is None:
+            return None
+        pts = pts.reshape(-1, 2)
+        return pts if self._roi_xy is None else pts + self._roi_xy
 
     def _unmasked(self, X0: int, Y0: int, X1: int, Y1: int) -> bool:
         """Whether the full-resolution box [X0, X1) x [Y0, Y1) has no masked pixel."""
@@ -584,11 +606,14 @@ class FrameDetector:
         if self.config.exposure_tolerance <= 0:
             return
         noted = None
+        # the current frame's samples, taken by _exposure_match for this very frame
+        cur, self._gain_cur = self._gain_cur, None
         for model in (self.ref, ring):
             if isinstance(model, (LagFrame, PreviousFrame)):  # newest() holds small's copy
                 buf = model.newest()
                 if noted is None:
-                    samples = self._grid_at(small)
+                    samples = cur[2] if cur is not None and cur[0] is small else \
+                        self._grid_at(small)
                     noted = (samples, _grid_ok(samples))
                 self._grid_samples[id(buf)] = (buf, *noted)
 
@@ -712,8 +737,10 @@ class FrameDetector:
         # (``small`` is a reused buffer: never kept beyond this call)
         self._gain_cur = None
         ref = self._exposure_match(small, ref)
-        cv2.absdiff(small, ref, dst=d)
-        cv2.bitwise_and(d, self._mask_w, dst=d)
+        r = self._roi
+        dr = d[r]
+        cv2.absdiff(small[r], ref[r], dst=dr)
+        cv2.bitwise_and(dr, self._mask_roi, dst=dr)
         if self.sigma is None or self._since_noise >= cfg.noise_update_frames:
             self._update_threshold(d)
             self._since_noise = 0
@@ -721,27 +748,28 @@ class FrameDetector:
         self.frames_processed += 1
         T = self.threshold
         # THRESH_BINARY keeps d > thresh: pass ceil(T) - 1 so that d >= ceil(T) survives
-        cv2.threshold(d, np.ceil(T) - 1, 255, cv2.THRESH_BINARY, dst=self._b)
-        pts = cv2.findNonZero(self._b)
+        br = self._b[r]
+        cv2.threshold(dr, math.ceil(T) - 1, 255, cv2.THRESH_BINARY, dst=br)
+        pts = self._nonzero(br)
         out: list[Blob] = []
         s = self.s
         if pts is None:
             self._clutter_update(None)
         if pts is not None:
-            boxes = self._group(pts.reshape(-1, 2))
-            if len(boxes) > cfg.max_blobs_per_frame:
+            bx0, by0, bx1, by1 = self._group(pts)
+            if len(bx0) > cfg.max_blobs_per_frame:
                 self.skipped_frames += 1
                 self._held = []
                 return []
             # large changed regions first: the smaller pieces of one object (the swaying
-            # branches of a tree) then fall inside its box and are not measured again
-            order = np.argsort(-(boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]),
-                               kind="stable")
+            # branches of a tree) then fall inside its box and are not measured again (a
+            # stable sort: equal areas keep the regions' order)
+            todo = sorted(zip(bx0, by0, bx1, by1, range(len(bx0))),
+                          key=lambda b: (b[0] - b[2]) * (b[3] - b[1]))
             # static clutter (see _region_clutter) is not measured; its changed box covers the
             # smaller clutter regions inside it as a measured object's box does
             suppress = cfg.clutter_suppress and self._regions is not None
             cl_boxes = []
-            todo = [(*b, k) for b, k in zip(boxes[order].tolist(), order.tolist())]
             todo.reverse()
             while todo:
                 x0, y0, x1, y1, k = todo.pop()
@@ -788,9 +816,11 @@ class FrameDetector:
         gain, nexp = self.gain, self.exposure_frames  # the exposure counters: short lag's
         ref = self._exposure_match(small, ref)
         self.gain, self.exposure_frames = gain, nexp
-        d2, b2 = self._d2, self._b2
-        cv2.absdiff(small, ref, dst=d2)
-        cv2.bitwise_and(d2, self._mask_w, dst=d2)
+        d2 = self._d2
+        r = self._roi
+        d2r = d2[r]
+        cv2.absdiff(small[r], ref[r], dst=d2r)
+        cv2.bitwise_and(d2r, self._mask_roi, dst=d2r)
         if self._sigma2 is None or self._since_noise2 >= cfg.noise_update_frames:
             st = self._step
             self._sigma2 = robust_sigma_u8(np.ascontiguousarray(d2[::st, ::st]), self._mask_sub)
@@ -800,34 +830,34 @@ class FrameDetector:
         # changes 1-2 work pixels by 15-18 grey levels; what passes is then checked in the
         # current frame against T itself (_long_present)
         T2 = max(cfg.k_sigma * self._sigma2, LONG_THRESHOLD_FRACTION * cfg.min_threshold)
-        cv2.threshold(d2, np.ceil(T2) - 1, 255, cv2.THRESH_BINARY, dst=b2)
-        cv2.subtract(b2, self._b, dst=b2)  # what the short lag changed is its own
-        pts = cv2.findNonZero(b2)
+        # binarized into the short lag's buffer (its pixels are found already); what the
+        # short lag changed (d >= ceil(T): ``_b`` was that) is its own, dropped by a look-up
+        # of the changed pixels instead of one more pass over the image
+        Tc = math.ceil(T)
+        b2 = self._b[r]
+        cv2.threshold(d2r, math.ceil(T2) - 1, 255, cv2.THRESH_BINARY, dst=b2)
+        pts = self._nonzero(b2)
         if pts is None:
             return
-        pts = pts.reshape(-1, 2)
-        g = self._cell
-        cy, cx = pts[:, 1] // g, pts[:, 0] // g
+        pf = pts[:, 1] * d2.shape[1] + pts[:, 0]  # flat pixel indices (d, d2 contiguous)
+        keep = self._d.ravel().take(pf) < Tc
+        ci, cx, cy = self._cells_of(pts)
         if self._clutter_on:
-            keep = self.clutter[cy, cx] < LONG_RECENT
-            if not keep.all():
-                pts, cy, cx = pts[keep], cy[keep], cx[keep]
-                if not len(pts):
-                    return
+            keep &= self.clutter.ravel().take(ci) < LONG_RECENT
+        if not keep.all():
+            pts, pf, cx, cy = pts[keep], pf[keep], cx[keep], cy[keep]
+            if not len(pts):
+                return
         # hysteresis (below): a box passes only with a pixel >= T; none at all (40 % of the
         # frames of a clean sky) - nothing to group
-        level = d2[pts[:, 1], pts[:, 0]]
-        if not np.any(level >= np.ceil(T)):
+        level = d2.ravel().take(pf)
+        if level.max() < Tc:
             return
-        grid = self._grid
-        grid[cy, cx] = 255
-        _, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
-        lab = labels[cy, cx]
-        grid[cy, cx] = 0
+        lab = self._cell_labels(cx, cy)
         order, starts, counts, xs, ys, x0, y0, x1, y1 = label_boxes(pts, lab)
         peak = np.maximum.reduceat(level[order], starts)
         s = self.s
-        ok = ((counts >= cfg.min_diff_px) & (peak >= np.ceil(T))  # hysteresis: one >= T
+        ok = ((counts >= cfg.min_diff_px) & (peak >= Tc)  # hysteresis: one >= T
               & ((x1 - x0) * (y1 - y0) * (s * s) <= 4 * cfg.hold_max_area_px))
         idx = np.flatnonzero(ok)
         if not len(idx):
@@ -969,7 +999,8 @@ class FrameDetector:
         return float(hp[Y0 - Ya:Y1 - Ya, X0 - Xa:X1 - Xa].max()) >= LONG_SHARP * peaks[0]
 
     def _clutter_update(self, cells) -> None:
-        """Count this frame's changed grid cells ``(cy, cx)`` (None: none) in the clutter map.
+        """Count this frame's changed grid cells (flat indices, see :meth:`_cells_of`; None:
+        none) in the clutter map.
 
         The limit is ``clutter_fraction`` of the count a cell changed in every frame so far
         would have (``clutter_fraction * clutter_frames`` in the steady state), so a tree is
@@ -979,7 +1010,7 @@ class FrameDetector:
             return
         self.clutter *= self._clutter_decay
         if cells is not None:
-            self.clutter[cells] += 1.0  # once per cell (buffered fancy-index add)
+            self.clutter.ravel()[cells] += 1.0  # once per cell (buffered fancy-index add)
         self._clutter_n += 1
         nc = self.config.clutter_frames
         if 5 * self._clutter_n >= nc:
@@ -1063,29 +1094,50 @@ class FrameDetector:
         out.sort(key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
         return out
 
-    def _group(self, pts: np.ndarray) -> np.ndarray:
-        """Join above-threshold pixels (N, 2) [x, y] into blobs; returns (M, 4) x0, y0, x1, y1.
+    def _cells_of(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ``join_px`` grid cells of the work pixels ``pts`` (N, 2) [x, y]: their flat
+        indices into the grid (and the clutter map), their columns and rows (N,) each."""
+        c = pts // self._cell
+        cx, cy = c[:, 0], c[:, 1]
+        return cy * self._grid.shape[1] + cx, cx, cy
+
+    @staticmethod
+    def _cell_labels(cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+        """8-connected component labels (N,) of the grid cells (cx, cy) (N >= 1), as
+        ``cv2.connectedComponents`` of the whole grid numbers them.
+
+        Labelled on the cells' bounding window only (the grid is sparse: ~100 us a call for
+        the whole 160 x 160 grid of a 960 px frame against a few us); the window starts at
+        an even row and column, so that OpenCV's 2 x 2 block scan (Spaghetti / BBDT) meets
+        the components in the same order, hence with the same numbers, as on the whole grid
+        (tests/test_detect_perframe.py checks this on random grids).
+        """
+        gx0, gy0 = int(cx.min()) & ~1, int(cy.min()) & ~1
+        ww = int(cx.max()) + 1 - gx0
+        flat = (cy - gy0) * ww + (cx - gx0)
+        win = np.zeros((int(cy.max()) + 1 - gy0, ww), np.uint8)
+        win.ravel()[flat] = 255
+        _, labels = cv2.connectedComponents(win, connectivity=8, ltype=cv2.CV_32S)
+        return labels.ravel().take(flat)
+
+    def _group(self, pts: np.ndarray) -> list[list[int]]:
+        """Join above-threshold pixels (N, 2) [x, y] into blobs; returns the lists x0, y0,
+        x1, y1 (M each) of their boxes (x1, y1 exclusive).
 
         Pixels are binned into cells of ``join_px``; cells that touch (8-connectivity) form
         one blob (the paper's dilation, done on a grid ``join_px`` times smaller). Blobs with
         fewer than ``min_diff_px`` pixels are dropped here, before any per-blob work.
         """
-        g = self._cell
-        cx = pts[:, 0] // g
-        cy = pts[:, 1] // g
-        grid = self._grid
-        grid[cy, cx] = 255
-        self._clutter_update((cy, cx))
-        n, labels = cv2.connectedComponents(grid, connectivity=8, ltype=cv2.CV_32S)
-        lab = labels[cy, cx]
-        grid[cy, cx] = 0  # reset the (sparse) grid for the next frame
+        ci, cx, cy = self._cells_of(pts)
+        self._clutter_update(ci)
+        lab = self._cell_labels(cx, cy)
         order, starts, counts, xs, ys, x0, y0, x1, y1 = label_boxes(pts, lab)
         keep = counts >= self.config.min_diff_px
         # per kept region: changed pixels, those in static-clutter cells (this frame counted),
         # first pixel in the label-sorted xs, ys; per pixel: not clean (CLEAN_FRACTION); for
         # :meth:`_region_clutter` and :meth:`_clean_parts`
-        if self._clutter_on and np.isfinite(self._clutter_limit):
-            cv = self.clutter[cy, cx][order]
+        if self._clutter_on and math.isfinite(self._clutter_limit):
+            cv = self.clutter.ravel().take(ci)[order]
             inc = cv >= self._clutter_limit
             self._regions = (counts[keep].tolist(),
                              np.add.reduceat(inc.astype(np.intp), starts)[keep].tolist(),
@@ -1093,7 +1145,9 @@ class FrameDetector:
                              cv >= CLEAN_FRACTION * self._clutter_limit)
         else:
             self._regions = None
-        return np.array([x0[keep], y0[keep], x1[keep], y1[keep]]).T
+        if keep.all():
+            return [x0.tolist(), y0.tolist(), x1.tolist(), y1.tolist()]
+        return [x0[keep].tolist(), y0[keep].tolist(), x1[keep].tolist(), y1[keep].tolist()]
 
     def _measure(self, gray, d, wx0, wy0, wx1, wy1, T, s) -> Blob | None:
         """Barycentre of the object in the current frame around work box [wx0, wx1) x ...
