@@ -5,6 +5,11 @@
     python bench/bench_identify.py --sim atsugi --work /tmp/bench-id   # simulator survey:
         simulate -> detect -> identify (track method and paper method) -> evaluate vs truth
     python bench/bench_identify.py --crops tests/data/identify_crops   # Table 3 by size
+    python bench/bench_identify.py --skip-basic --stage-time OUT [OUT ...]
+        seconds per part of identify (read, tracker, features, crops + CNN, decision) on
+        existing detections OUT/detect, one process, nothing written
+    python bench/bench_identify.py --same OUT1/identify OUT2/identify
+        assert two identify outputs are the same tables, bit for bit (speed work)
     python bench/bench_identify.py --skip-basic --eval OUT:SIMDIR [OUT:SIMDIR ...]
         [--compare-model OLD.onnx] [--split-depth 0]
         re-run identify on existing detections (OUT/detect) with the current decision and
@@ -243,6 +248,76 @@ def bench_eval(out: Path, sim: Path, paper_band_deg: float | None = None,
     return res
 
 
+def bench_stage_time(out: Path, model=None) -> dict:
+    """Seconds per part of identify on the detections of run folder ``out`` (every site,
+    one process, nothing written): Parquet read, tracker, track features, crop decode +
+    CNN, decision, gated path, merged blobs, and identify_site in all."""
+    import skyfix.identify.run as R
+    from skyfix.identify.classify import Classifier
+    from skyfix.identify.config import IdentifyConfig
+
+    cfg = IdentifyConfig()
+    clf = Classifier(model or cfg.model, threads=cfg.threads)
+    acc: dict[str, float] = {}
+
+    def timed(name, f):
+        def g(*args, **kw):
+            t0 = time.perf_counter()
+            try:
+                return f(*args, **kw)
+            finally:
+                acc[name] = acc.get(name, 0.0) + time.perf_counter() - t0
+        return g
+
+    saved = {n: getattr(R, n) for n in ("track_with_still_pieces", "track_features",
+                                        "decide_tracks", "gated_path", "merged_blobs")}
+    saved_pp = Classifier.predict_proba
+    res = {}
+    try:
+        for n, f in saved.items():
+            setattr(R, n, timed(n, f))
+        Classifier.predict_proba = timed("crops_decode_and_cnn", saved_pp)
+        sites = sorted(p.name for p in (out / "detect").iterdir() if p.is_dir())
+        for site in sites:
+            acc.clear()
+            t0 = time.perf_counter()
+            df = R._read_site(out, site)
+            t1 = time.perf_counter()
+            dets, tracks = R.identify_site(df, cfg, clf, site=site)
+            t2 = time.perf_counter()
+            res[site] = {"detections": len(df), "tracks": len(tracks), "read_s": t1 - t0,
+                         **{k + "_s": v for k, v in acc.items()}, "identify_site_s": t2 - t1,
+                         "total_s": t2 - t0}
+    finally:
+        for n, f in saved.items():
+            setattr(R, n, f)
+        Classifier.predict_proba = saved_pp
+    return res
+
+
+def same_outputs(a: Path, b: Path) -> list[str]:
+    """Assert two identify folders (OUT/identify) hold the same tables, bit for bit: every
+    ``<site>.parquet`` and ``<site>_tracks.csv`` (pandas assert_frame_equal, check_exact) and
+    the ``skyfix:complete`` flag. Returns one line per table."""
+    import pandas as pd
+    import pyarrow.parquet as pq
+    from pandas.testing import assert_frame_equal
+
+    names = sorted(p.name for p in a.iterdir() if p.suffix in (".parquet", ".csv"))
+    other = sorted(p.name for p in b.iterdir() if p.suffix in (".parquet", ".csv"))
+    assert names == other, (names, other)
+    lines = []
+    for n in names:
+        read = pd.read_parquet if n.endswith(".parquet") else pd.read_csv
+        x, y = read(a / n), read(b / n)
+        assert_frame_equal(x, y, check_exact=True)
+        if n.endswith(".parquet"):
+            fa, fb = (pq.read_schema(d / n).metadata.get(b"skyfix:complete") for d in (a, b))
+            assert fa == fb, (n, fa, fb)
+        lines.append(f"{n}: identical ({len(x)} rows x {x.shape[1]} columns)")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default=None)
@@ -261,7 +336,17 @@ def main() -> None:
                          "default config splits)")
     ap.add_argument("--crops", default=None, help="held-out crop set for Table 3 (else "
                     "1600 per class from the simulator, seed 1001)")
+    ap.add_argument("--stage-time", nargs="*", default=[], metavar="OUT",
+                    help="seconds per part of identify on the detections OUT/detect "
+                         "(nothing written)")
+    ap.add_argument("--same", nargs=2, default=None, metavar=("IDENTIFY_A", "IDENTIFY_B"),
+                    help="assert two OUT/identify folders hold identical tables, then exit")
     a = ap.parse_args()
+    if a.same:
+        for line in same_outputs(Path(a.same[0]), Path(a.same[1])):
+            print(line)
+        print("identical")
+        return
     print(f"# identify bench {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {machine()}")
     if not a.skip_basic:
         print("speed", json.dumps(bench_speed(a.model)))
@@ -276,6 +361,11 @@ def main() -> None:
         print("tracker", json.dumps(bench_tracker()))
     if a.train:
         print("train", json.dumps(bench_train(), default=str))
+    for out in a.stage_time:
+        for site, v in bench_stage_time(Path(out), a.model).items():
+            print(f"stage-time {out} {site}: " + json.dumps(
+                {k: round(x, 3) if isinstance(x, float) else x for k, x in v.items()}),
+                flush=True)
     for pair in a.eval:
         out, sim = pair.split(":", 1)
         r = bench_eval(Path(out), Path(sim), a.paper_band, a.compare_model, a.split_depth)

@@ -64,6 +64,24 @@ def _square(img: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(img, (size, size), interpolation=interp)
 
 
+def _decode_square(crops: Sequence, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Crops to uint8 (N, size, size, 3) BGR squares and a valid mask (see preprocess_crops)."""
+    x = np.zeros((len(crops), size, size, 3), np.uint8)
+    valid = np.zeros(len(crops), bool)
+    for i, c in enumerate(crops):
+        img = decode_crop(c)
+        if img is None:
+            continue
+        x[i] = _square(img[..., :3], size)
+        valid[i] = True
+    return x, valid
+
+
+def _to_input(x_u8: np.ndarray) -> np.ndarray:
+    """uint8 (N, S, S, 3) squares to the network input float32 (N, 3, S, S) in [0, 1]."""
+    return np.ascontiguousarray(x_u8.transpose(0, 3, 1, 2), np.float32) * np.float32(1 / 255)
+
+
 def preprocess_crops(crops: Iterable, size: int = DEFAULT_INPUT_SIZE
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Crops (PNG bytes or BGR arrays) to the network input.
@@ -73,16 +91,8 @@ def preprocess_crops(crops: Iterable, size: int = DEFAULT_INPUT_SIZE
     x : float32 (N, 3, size, size), BGR, [0, 1]
     valid : bool (N,), False where a crop was empty or not decodable (its x is zeros)
     """
-    crops = list(crops)
-    x = np.zeros((len(crops), size, size, 3), np.uint8)
-    valid = np.zeros(len(crops), bool)
-    for i, c in enumerate(crops):
-        img = decode_crop(c)
-        if img is None:
-            continue
-        x[i] = _square(img[..., :3], size)
-        valid[i] = True
-    return np.ascontiguousarray(x.transpose(0, 3, 1, 2), np.float32) * np.float32(1 / 255), valid
+    x, valid = _decode_square(list(crops), size)
+    return _to_input(x), valid
 
 
 class Classifier:
@@ -145,10 +155,16 @@ class Classifier:
 
     def predict_proba(self, crops: Sequence) -> np.ndarray:
         """Aircraft probability (N,) of crops (PNG bytes or BGR arrays); NaN where unreadable."""
-        x, valid = preprocess_crops(crops, self.input_size)
-        p = np.full(len(x), np.nan, np.float32)
-        if valid.any():
-            p[valid] = self.predict_proba_array(x[valid])
+        # the valid crops go to the network in batches of batch_size, as
+        # predict_proba_array(preprocess_crops(crops)[0][valid]) would send them, but the
+        # float input is made one batch at a time (not 12 KiB per crop for all at once)
+        x_u8, valid = _decode_square(list(crops), self.input_size)
+        p = np.full(len(x_u8), np.nan, np.float32)
+        rows = np.nonzero(valid)[0]
+        for i in range(0, len(rows), self.batch_size):
+            r = rows[i:i + self.batch_size]
+            out = self.session.run(None, {self.input_name: _to_input(x_u8[r])})[0]
+            p[r] = out[:, self._aircraft_col]
         return p
 
     def predict(self, crops: Sequence, threshold: float | None = None) -> np.ndarray:

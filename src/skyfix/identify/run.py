@@ -56,6 +56,32 @@ def _elevation_lengths_per_s(row) -> float:
     return d_el / dur / size
 
 
+class _Row:
+    """One table row as attributes and ``.get`` (what decide_tracks reads of a Series row)."""
+
+    __slots__ = ("_d",)
+
+    def __init__(self, d: dict):
+        self._d = d
+
+    def __getattr__(self, name):
+        try:
+            return self._d[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def get(self, name, default=None):
+        return self._d.get(name, default)
+
+
+def _rows(f: pd.DataFrame):
+    """The rows of ``f`` with the values ``iterrows`` gives (one object array per row, as
+    ``f.values``), without building a Series per row."""
+    names = list(f.columns)
+    for vals in f.to_numpy(object):
+        yield _Row(dict(zip(names, vals)))
+
+
 def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: float,
                   config: IdentifyConfig) -> pd.DataFrame:
     """Add n_votes, cnn_mean_prob, cnn_score, score, class, confidence to track features.
@@ -70,7 +96,7 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     lt_large = float(_logit(np.clip(ref, 1e-6, 1 - 1e-6)))
     ref_dot = c.cnn_dot_reference_prob if c.cnn_dot_reference_prob > 0 else ref
     lt_dot = float(_logit(np.clip(ref_dot, 1e-6, 1 - 1e-6)))
-    for _, row in f.iterrows():
+    for row in _rows(f):
         p = votes.get(int(row.track_id), np.zeros(0))
         p = p[np.isfinite(p)]
         n = len(p)

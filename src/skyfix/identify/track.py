@@ -45,6 +45,8 @@ __all__ = ["TrackerConfig", "Tracker", "track_detections", "nearest_neighbour_tr
 _BIG = 1e9
 _EYE3 = np.eye(3)[None]
 _EPS6 = 1e-14 * np.eye(6)[None]
+_I1, _I2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+_Z_AXIS, _X_AXIS = np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]])
 # TrackerConfig fields where 0 (off) is allowed
 _ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s", "size_cost_sigma_ln"}
 
@@ -181,7 +183,7 @@ def rays_of(df: pd.DataFrame, file=None) -> np.ndarray:
 def _tangent_basis(u: np.ndarray) -> np.ndarray:
     """Orthonormal tangent basis (N, 3, 2) at unit vectors u (N, 3); smooth, no pole issue
     in use because a fresh basis is built at every prediction."""
-    a = np.where(np.abs(u[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
+    a = np.where(np.abs(u[:, 2:3]) < 0.9, _Z_AXIS, _X_AXIS)
     e1 = _cross(a, u)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = _cross(u, e1)
@@ -190,9 +192,10 @@ def _tangent_basis(u: np.ndarray) -> np.ndarray:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product of (..., 3) arrays: np.cross's formula without its per-call overhead."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    # component i: a[i+1] b[i+2] - a[i+2] b[i+1], the same products as the formula
+    # (C order, as np.stack gives: einsum over the result sums in memory order)
+    a, b = np.broadcast_arrays(a, b)
+    return np.ascontiguousarray(a[..., _I1] * b[..., _I2] - a[..., _I2] * b[..., _I1])
 
 
 class Tracker:
@@ -221,7 +224,8 @@ class Tracker:
         self.assoc: list[tuple[int, int]] = []  # (detection index, internal track id)
 
     # -- Kalman filter pieces, vectorized over tracks ------------------------------------
-    def _predict(self, t: float) -> None:
+    def _predict(self, t) -> None:
+        """Predict every track to time ``t`` (a float, or one time per track)."""
         if len(self.x) == 0:
             return
         dt1 = t - self.t_last
@@ -276,8 +280,10 @@ class Tracker:
         r2 = np.full(len(z), self._r2) if r2 is None else r2
         S = S0[:, None] + r2[None, :, None, None] * np.eye(2)
         det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-        Sinv = np.stack([np.stack([S[..., 1, 1], -S[..., 0, 1]], -1),
-                         np.stack([-S[..., 1, 0], S[..., 0, 0]], -1)], -2) / det[..., None, None]
+        Sinv = np.empty_like(S)
+        Sinv[..., 0, 0], Sinv[..., 0, 1] = S[..., 1, 1], -S[..., 0, 1]
+        Sinv[..., 1, 0], Sinv[..., 1, 1] = -S[..., 1, 0], S[..., 0, 0]
+        Sinv /= det[..., None, None]
         y = np.einsum("nki,mk->nmi", B, z)  # B^T z: tangent components of the measurement
         cosang = u @ z.T
         return y, S, Sinv, H, cosang, det
@@ -289,16 +295,23 @@ class Tracker:
         return d2, d2 + np.log(det), (y, Sinv, H)
 
     def _update(self, k: int, y: np.ndarray, Sinv: np.ndarray, H: np.ndarray):
-        P = self.P[k]
-        K = P @ H.T @ Sinv
-        x = self.x[k] + K @ y
+        self._update_many(np.array([k]), y[None], Sinv[None], H[None])
+
+    def _update_many(self, ks: np.ndarray, y: np.ndarray, Sinv: np.ndarray, H: np.ndarray):
+        """Kalman update of tracks ``ks`` (distinct rows) with residuals y (n, 2), Sinv
+        (n, 2, 2), H (n, 2, 6). Per track the arithmetic of a one-track update: batched
+        matmuls run the same BLAS kernel per matrix, and the 1-D dot products are
+        (1, 3) @ (3, 1) matmuls (BLAS dot, as ``a @ b`` and ``np.linalg.norm`` of a vector)."""
+        P = self.P[ks]
+        K = P @ H.transpose(0, 2, 1) @ Sinv
+        x = self.x[ks] + (K @ y[:, :, None])[:, :, 0]
         P = (np.eye(6) - K @ H) @ P
         # back onto the sphere: unit p, tangent v
-        n = np.linalg.norm(x[:3])
-        p = x[:3] / n
-        v = x[3:] - p * (x[3:] @ p)
-        self.x[k] = np.concatenate([p, v])
-        self.P[k] = self._tangent_only(P[None], p[None])[0]
+        n = np.sqrt((x[:, None, :3] @ x[:, :3, None])[:, 0, 0])
+        p = x[:, :3] / n[:, None]
+        v = x[:, 3:] - p * (x[:, None, 3:] @ p[:, :, None])[:, 0]
+        self.x[ks] = np.concatenate([p, v], axis=1)
+        self.P[ks] = self._tangent_only(P, p)
 
     def _spawn(self, z: np.ndarray, t: float, r2: np.ndarray | None = None) -> np.ndarray:
         n = len(z)
@@ -340,13 +353,11 @@ class Tracker:
             cost = cost + (np.log(a / b) / self.config.size_cost_sigma_ln) ** 2
         c = np.where(gated, cost, _BIG)
         rows, cols = linear_sum_assignment(c)
-        out = []
-        for r, cc in zip(rows, cols):
-            if gated[r, cc]:
-                k = idx[r]
-                self._update(k, y[r, cc], Sinv[r, cc], H[r])
-                out.append((k, free[cc]))
-        return out
+        ok = gated[rows, cols]
+        rows, cols = rows[ok], cols[ok]
+        if len(rows):  # distinct tracks: all updates at once
+            self._update_many(idx[rows], y[rows, cols], Sinv[rows, cols], H[rows])
+        return [(idx[r], free[cc]) for r, cc in zip(rows, cols)]
 
     # -- public -----------------------------------------------------------------------------
     def step(self, t_unix_s: float, rays: np.ndarray, det_index: np.ndarray | None = None,
@@ -440,15 +451,57 @@ class Tracker:
     def _filter_backward(self, rays: np.ndarray, t: np.ndarray):
         """Filter one piece's detections backwards in time; state at its first detection,
         in reversed time (velocity points backwards)."""
+        x, P = self._filter_backward_many([rays], [t])
+        return x[0], P[0]
+
+    def _filter_backward_many(self, rays_list, t_list) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_filter_backward` of several pieces at once: states (n, 6), P (n, 6, 6).
+
+        The filters run in lockstep, one detection of every piece per round, with the
+        arithmetic of the one-piece filter (the same matmul, dot and norm kernels per piece,
+        so the states are bit for bit those of one filter per piece).
+        """
+        n = len(rays_list)
+        seq_z, seq_t = [], []
+        for rays, t in zip(rays_list, t_list):
+            rt = -np.asarray(t, float)[::-1]  # reversed time, non-decreasing
+            keep = np.r_[True, rt[1:] > rt[:-1]]  # same-time detections: the first is enough
+            seq_z.append(np.asarray(rays, float)[::-1][keep])
+            seq_t.append(rt[keep])
+        lens = np.array([len(s) for s in seq_t])
+        L = int(lens.max()) if n else 0
+        Z = np.zeros((n, max(L, 1), 3))
+        TT = np.zeros((n, max(L, 1)))
+        for i, (z, tt) in enumerate(zip(seq_z, seq_t)):
+            Z[i, :len(z)], TT[i, :len(tt)] = z, tt
         k = Tracker(self.config)
-        k._spawn(rays[-1:], -t[-1])
-        for z, tt in zip(rays[-2::-1], t[-2::-1]):
-            if -tt <= k.t_last[0]:
-                continue  # same-time detections (split blobs): the first is enough
-            k._predict(-tt)
-            y, S, Sinv, H, _, _ = k._innovation(np.array([0]), z[None])
-            k._update(0, y[0, 0], Sinv[0, 0], H[0])
-        return k.x[0], k.P[0]
+        k._spawn(Z[:, 0], TT[:, 0])
+        eye2 = np.eye(2)
+        for j in range(1, L):
+            act = np.nonzero(lens > j)[0]
+            w = Tracker(self.config)
+            w.x, w.P, w.t_last = k.x[act], k.P[act], k.t_last[act]
+            w._predict(TT[act, j])
+            x, P, z = w.x, w.P, Z[act, j]
+            m = len(act)
+            # Tracker._innovation of one track and one measurement, per piece
+            p = x[:, :3]
+            norm = np.linalg.norm(p, axis=1)
+            u = p / norm[:, None]
+            B = _tangent_basis(u)
+            H = np.zeros((m, 2, 6))
+            H[:, :, :3] = B.transpose(0, 2, 1) / norm[:, None, None]
+            S = H @ P @ H.transpose(0, 2, 1) + np.full(m, self._r2)[:, None, None] * eye2
+            det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+            Sinv = np.empty_like(S)
+            Sinv[:, 0, 0], Sinv[:, 0, 1] = S[:, 1, 1], -S[:, 0, 1]
+            Sinv[:, 1, 0], Sinv[:, 1, 1] = -S[:, 1, 0], S[:, 0, 0]
+            Sinv /= det[:, None, None]
+            y = np.stack([np.einsum("nki,mk->nmi", B[i:i + 1], z[i:i + 1])[0, 0]
+                          for i in range(m)])
+            w._update_many(np.arange(m), y, Sinv, H)
+            k.x[act], k.P[act], k.t_last[act] = w.x, w.P, w.t_last
+        return k.x, k.P
 
     def stitch(self, assoc: np.ndarray, rays: np.ndarray, t_unix_s: np.ndarray) -> dict[int, int]:
         """Join confirmed track pieces across gaps: {internal id: id of the chain's head}.
@@ -464,18 +517,26 @@ class Tracker:
                   if n >= c.min_hits and int(i) in self.last_state]
         if len(pieces) < 2:
             return {}
-        det_of = {i: assoc[assoc[:, 1] == i, 0] for i in pieces}
+        # detections of each piece: one sort by (track, detection index) instead of a scan
+        # of the whole association table per piece
+        o = np.lexsort((np.arange(len(assoc)), assoc[:, 1]))
+        sa = assoc[o]
+        lo_i = np.searchsorted(sa[:, 1], pieces, "left")
+        hi_i = np.searchsorted(sa[:, 1], pieces, "right")
+        det_of = {i: sa[a:b, 0] for i, a, b in zip(pieces, lo_i, hi_i)}
         t_start = {i: float(t_unix_s[det_of[i]].min()) for i in pieces}
         t_end = {i: self.last_state[i][2] for i in pieces}
         starts = sorted(pieces, key=t_start.get)
         cost = np.full((len(pieces), len(pieces)), _BIG)
-        back: dict[int, tuple] = {}
         ts = np.array([t_start[i] for i in pieces])
         te = np.array([t_end[i] for i in pieces])
         first_ray = {i: rays[det_of[i][np.argmin(t_unix_s[det_of[i]])]] for i in pieces}
         end_p = np.array([self.last_state[i][0][:3] for i in pieces])
         by_start = np.argsort(ts, kind="stable")
         max_rate = math.radians(c.max_rate_deg_s)
+        # candidate pairs (coarse gate: it cannot have moved faster than max_rate_deg_s in
+        # the gap), then every pair's predictions to the middle of its gap at once
+        pa_i, pb_i = [], []
         for ia, A in enumerate(pieces):
             lo = np.searchsorted(ts[by_start], te[ia], side="right")
             hi = np.searchsorted(ts[by_start], te[ia] + c.max_gap_s, side="right")
@@ -484,36 +545,52 @@ class Tracker:
                 gap = ts[ib] - te[ia]
                 if A == B or not (0 < gap <= c.max_gap_s):
                     continue
-                # coarse gate: it cannot have moved faster than max_rate_deg_s in the gap
                 if math.acos(min(1.0, float(end_p[ia] @ first_ray[B]))) > max_rate * gap + \
                         math.radians(5 * c.sigma_meas_deg + 1.0):
                     continue
-                if B not in back:
-                    d = det_of[B]
-                    d = d[np.argsort(t_unix_s[d], kind="stable")][:40]
-                    back[B] = self._filter_backward(rays[d], t_unix_s[d])
-                xa, Pa, ta = self.last_state[A]
-                xb, Pb = back[B]
-                tm = 0.5 * (ta + t_start[B])
-                ka = Tracker(c)
-                ka.x, ka.P, ka.t_last = xa[None].copy(), Pa[None].copy(), np.array([ta])
-                ka._predict(tm)
-                kb = Tracker(c)
-                kb.x, kb.P, kb.t_last = xb[None].copy(), Pb[None].copy(), np.array([-t_start[B]])
-                kb._predict(-tm)
-                pa, va = ka.x[0, :3], ka.x[0, 3:]
-                pb, vb = kb.x[0, :3], -kb.x[0, 3:]
-                if pa @ pb <= 0:
-                    continue
-                Bt = _tangent_basis(pa[None])[0]  # (3, 2)
-                J = np.zeros((4, 6))
-                J[:2, :3] = Bt.T
-                J[2:, 3:] = Bt.T
-                r = np.concatenate([Bt.T @ (pb - pa), Bt.T @ (vb - va)])
-                S = J @ (ka.P[0] + kb.P[0]) @ J.T + 1e-12 * np.eye(4)
-                d2 = float(r @ np.linalg.solve(S, r))
-                if d2 <= c.stitch_chi2:
-                    cost[ia, ib] = d2 + math.log(np.linalg.det(S))
+                pa_i.append(ia)
+                pb_i.append(int(ib))
+        if not pa_i:
+            return {}
+        pa_i, pb_i = np.asarray(pa_i, np.int64), np.asarray(pb_i, np.int64)
+        need = list(dict.fromkeys(pb_i.tolist()))  # first-use order
+        sel = []
+        for ib in need:
+            d = det_of[pieces[ib]]
+            sel.append(d[np.argsort(t_unix_s[d], kind="stable")][:40])
+        xb_all, Pb_all = self._filter_backward_many([rays[d] for d in sel],
+                                                     [t_unix_s[d] for d in sel])
+        row_of = {ib: r for r, ib in enumerate(need)}
+        rb = np.array([row_of[int(ib)] for ib in pb_i], np.int64)
+        ta = np.array([self.last_state[pieces[ia]][2] for ia in pa_i], float)
+        tb = ts[pb_i]
+        tm = 0.5 * (ta + tb)
+        ka = Tracker(c)
+        ka.x = np.stack([self.last_state[pieces[ia]][0] for ia in pa_i])
+        ka.P = np.stack([self.last_state[pieces[ia]][1] for ia in pa_i])
+        ka.t_last = ta.copy()
+        ka._predict(tm)
+        kb = Tracker(c)
+        kb.x, kb.P, kb.t_last = xb_all[rb], Pb_all[rb], -tb
+        kb._predict(-tm)
+        pa, va = ka.x[:, :3], ka.x[:, 3:]
+        pb, vb = kb.x[:, :3], -kb.x[:, 3:]
+        # the gate per pair, batched: (1, k) @ (k, 1) and (2, 3) @ (3, 1) matmuls run the
+        # BLAS dot and gemv of the one-pair vector products, solve the same LAPACK gesv
+        front = (pa[:, None, :] @ pb[:, :, None])[:, 0, 0] > 0
+        Bt = _tangent_basis(np.ascontiguousarray(pa))  # (n, 3, 2)
+        BtT = Bt.transpose(0, 2, 1)
+        npair = len(pa_i)
+        J = np.zeros((npair, 4, 6))
+        J[:, :2, :3] = BtT
+        J[:, 2:, 3:] = BtT
+        r = np.concatenate([(BtT @ (pb - pa)[:, :, None])[:, :, 0],
+                            (BtT @ (vb - va)[:, :, None])[:, :, 0]], axis=1)
+        S = J @ (ka.P + kb.P) @ J.transpose(0, 2, 1) + 1e-12 * np.eye(4)
+        sol = np.linalg.solve(S, r[:, :, None])[:, :, 0]
+        d2 = (r[:, None, :] @ sol[:, :, None])[:, 0, 0]
+        for j in np.nonzero(front & (d2 <= c.stitch_chi2))[0]:
+            cost[pa_i[j], pb_i[j]] = float(d2[j]) + math.log(np.linalg.det(S[j]))
         if not (cost < _BIG).any():
             return {}
         rows, cols = linear_sum_assignment(cost)
@@ -997,6 +1074,29 @@ def _wobble(t: np.ndarray, r: np.ndarray, window_s: float = 4.0,
     return float(np.median(res)) if res else float("nan")
 
 
+def _arc_subsample(t: list, r: np.ndarray, min_step_s: float, min_arc_rad: float) -> list:
+    """Indices 0 = i0 < i1 < ... where each is the first detection at least ``min_step_s``
+    and ``min_arc_rad`` (:func:`_angle`) after the previous one (t: list of floats)."""
+    keep = [0]
+    n = len(t)
+    i = 1
+    while i < n:
+        last = keep[-1]
+        # the first later detection past the time step, then the angles from the last
+        # kept ray to it and all after it in one call (the same per-pair arithmetic)
+        while i < n and not t[i] - t[last] >= min_step_s:
+            i += 1
+        if i >= n:
+            break
+        ang = _angle(r[i:], r[last][None, :])
+        hit = np.nonzero(ang >= min_arc_rad)[0]
+        if len(hit) == 0:
+            break
+        keep.append(i + int(hit[0]))
+        i = keep[-1] + 1
+    return keep
+
+
 def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
                    min_arc_deg: float = 2.0, wobble_window_s: float = 4.0) -> pd.DataFrame:
     """One row per track (``track_id >= 0``) with motion and appearance features.
@@ -1066,9 +1166,10 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
         path = float(np.degrees(steps.sum()))
         chord = float(np.degrees(_angle(r[0], r[-1])))
         # subsample to >= min_step_s for rates and turning
+        tl = t.tolist()
         keep = [0]
-        for i in range(1, len(t)):
-            if t[i] - t[keep[-1]] >= min_step_s:
+        for i in range(1, len(tl)):
+            if tl[i] - tl[keep[-1]] >= min_step_s:
                 keep.append(i)
         rs, tsub = r[keep], t[keep]
         if len(rs) >= 2:
@@ -1079,11 +1180,7 @@ def track_features(df: pd.DataFrame, *, min_step_s: float = 0.2,
             med, cv = np.nan, np.nan
         # turning is measured over arcs of at least min_arc_deg: over short steps the
         # detection noise alone turns the path by tens of degrees per degree travelled
-        keep_c = [0]
-        for i in range(1, len(t)):
-            if t[i] - t[keep_c[-1]] >= min_step_s and \
-                    _angle(r[i], r[keep_c[-1]]) >= math.radians(min_arc_deg):
-                keep_c.append(i)
+        keep_c = _arc_subsample(tl, r, min_step_s, math.radians(min_arc_deg))
         rc = r[keep_c]
         if len(rc) >= 3:
             m1 = _cross(_cross(rc[:-2], rc[1:-1]), rc[1:-1])  # incoming direction at mid
