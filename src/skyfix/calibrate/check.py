@@ -35,7 +35,7 @@ from skyfix.calibrate._io import read_numeric_csv, read_table
 from skyfix.calibrate.orientation import ObservationSet, fit_orientation
 from skyfix.errors import DataError, SkyfixError
 
-__all__ = ["SiteCheck", "check_run"]
+__all__ = ["SiteCheck", "CheckDetail", "check_run", "check_run_detail"]
 
 
 @dataclass
@@ -98,18 +98,52 @@ def _camera_of(site, out: Path):
     raise SkyfixError(f"site {site.name}: camera.toml has no center_px and {p} is missing")
 
 
+@dataclass
+class CheckDetail:
+    """Result of :func:`check_run_detail`: the per-site checks and what they were made of.
+
+    ``matched[site]``: the site's aircraft detections paired with a located track, as
+    ``t`` (reference-clock s), ``u``, ``v`` (px), ``k`` (track index), ``cam`` (the camera
+    used), ``ray`` (ENU rays), ``pos`` (site ENU, m), ``p`` (the joint trajectory there, ENU
+    m) and, with three or more sites, ``p_loo`` (the point located from the other sites,
+    NaN where they do not see it). ``offsets``: the clock offsets used (s). ``loo``: whether
+    the leave-one-site-out references were used.
+    """
+
+    results: list
+    matched: dict
+    offsets: dict
+    loo: bool
+
+
 def check_run(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: float = 2.0,
               rms_threshold_deg: float = 1.0, bias_threshold_deg: float = 0.15,
               min_points: int = 20) -> list[SiteCheck]:
     """Check every site of ``survey`` (a :class:`skyfix.survey.Survey`) against run ``out``."""
+    return check_run_detail(out, survey, gate_px=gate_px, max_gap_s=max_gap_s,
+                            rms_threshold_deg=rms_threshold_deg,
+                            bias_threshold_deg=bias_threshold_deg,
+                            min_points=min_points).results
+
+
+def check_run_detail(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: float = 2.0,
+                     rms_threshold_deg: float = 1.0, bias_threshold_deg: float = 0.15,
+                     min_points: int = 20, cameras: dict | None = None,
+                     offsets: dict | None = None) -> CheckDetail:
+    """:func:`check_run` with the paired detections and references (:class:`CheckDetail`).
+
+    ``cameras``: optional ``{site: Camera}`` used instead of the survey's (a refined one);
+    ``offsets``: optional ``{site: offset_s}`` replacing those of fuse/clock_offsets.csv.
+    """
     out = Path(out)
+    cameras = cameras or {}
     traj_path = out / "trajectory.csv"
     if not traj_path.is_file():
         raise SkyfixError(f"{traj_path} not found: run 'skyfix locate' first")
     from skyfix.trajectory import read_trajectory_csv
 
     traj = read_trajectory_csv(traj_path)
-    offsets = _clock_offsets(out)
+    offsets = {**_clock_offsets(out), **(offsets or {})}
     tracks = []
     for tid, g in traj.groupby("track_id"):
         g = g.sort_values("t_unix_s")
@@ -121,7 +155,7 @@ def check_run(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: floa
         det = _site_detections(out, site.name)
         if det is None or not det["t_unix_s"].size or not tracks:
             continue
-        cam = _camera_of(site, out)
+        cam = cameras.get(site.name) or _camera_of(site, out)
         t_ref = det["t_unix_s"] - offsets.get(site.name, 0.0)
         u, v = det["u_px"], det["v_px"]
         best_d = np.full(u.size, np.inf)
@@ -174,7 +208,8 @@ def check_run(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: floa
         if len(others) < 2:
             return np.full((n, 3), np.nan)
         origins = np.broadcast_to(np.stack([o["pos"] for o in others])[None], rays.shape)
-        tri = triangulate(origins, rays, 1e-3, valid)
+        with np.errstate(invalid="ignore"):  # invalid pairs carry NaN rays; flagged below
+            tri = triangulate(origins, rays, 1e-3, valid)
         good = np.isfinite(tri.point_enu).all(-1) & (tri.flags == 0)
         return np.where(good[:, None], tri.point_enu, np.nan)
 
@@ -288,4 +323,4 @@ def check_run(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: floa
         for r in results:
             if r is not worst and r.flagged:
                 r.reason += " (two sites: probably caused by " + worst.site + ")"
-    return results
+    return CheckDetail(results, matched, offsets, loo)

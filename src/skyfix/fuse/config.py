@@ -114,6 +114,24 @@ class FuseConfig:
     outlier_p: float = 1e-3
     min_convergence_deg: float = 1.0
     inflate_from_residuals: bool = True
+    # orientation refinement (skyfix.fuse.orientation; three or more sites only): a site
+    # that `skyfix calibrate check`'s test flags against the OTHER sites' located aircraft
+    # (a ray bias > 0.15 deg at > 3 standard errors) gets its heading and tilt refitted
+    # (jointly with its clock offset), its rays recomputed and the fuse rerun; reported in
+    # summary.txt, the refined camera in fuse/<site>.camera.refined.toml. A correction
+    # larger than refine_max_deg is reported, not applied
+    refine_orientation: bool = True
+    refine_max_deg: float = 10.0
+    refine_max_passes: int = 4
+    # ... and one whose heading or tilt sigma (over independent seconds) exceeds this is
+    # reported, not applied
+    refine_max_sigma_deg: float = 0.2
+    # also the lens centre (prior sigma refine_center_sigma_px about the current centre), used
+    # only where fit_orientation finds it separable from the tilt. Off: on aircraft passes it
+    # rarely is, and where the test passed it still traded off with the tilt (synthetic
+    # three-site case, tests/test_fuse_orientation.py: tilt 0.17 deg off with it, 0.01 without)
+    refine_center: bool = False
+    refine_center_sigma_px: float = 3.0
     # smoothing
     smoother: str = "rts"
     process_noise_grid: tuple = (0.003, 0.03, 0.3, 3.0, 30.0)

@@ -4,7 +4,9 @@ Writes ``OUT/trajectory.csv`` / ``.geojson`` / ``.kml`` (skyfix.trajectory), and
 ``OUT/fuse/``: ``clock_offsets.csv`` (site, offset_s, sigma_s, reference, n_rays, status),
 ``association.csv`` (which site tracks make each located track), ``pairs.csv`` (every scored
 pair of site tracks), ``epochs.parquet`` (per-epoch unsmoothed triangulation, for diagnosis),
-``done.json`` (written last); and ``OUT/summary.txt``.
+``done.json`` (written last); and ``OUT/summary.txt``. With three or more sites a site whose
+rays disagree with the others' is refined (:mod:`skyfix.fuse.orientation`):
+``orientation.csv`` and ``<site>.camera.refined.toml``, and a WARNING line in the summary.
 """
 
 from __future__ import annotations
@@ -59,9 +61,15 @@ def _camera_for_sigma(site, out_dir: Path):
         return site.camera_with_center(((w - 1) / 2, (h - 1) / 2))
 
 
-def load_site_tracks(out_dir: str | Path, survey: Survey, config: FuseConfig):
-    """Ray tracks of every site from ``OUT/identify/<site>.parquet``."""
+def load_site_tracks(out_dir: str | Path, survey: Survey, config: FuseConfig,
+                     cameras: dict | None = None):
+    """Ray tracks of every site from ``OUT/identify/<site>.parquet``.
+
+    ``cameras``: optional ``{site: Camera}`` whose rays replace the table's (recomputed from
+    ``u_px, v_px``): a camera refined by :mod:`skyfix.fuse.orientation`.
+    """
     out_dir = Path(out_dir)
+    cameras = cameras or {}
     tracks = []
     for site in survey.sites:
         path = out_dir / "identify" / f"{site.name}.parquet"
@@ -72,7 +80,15 @@ def load_site_tracks(out_dir: str | Path, survey: Survey, config: FuseConfig):
             df = pq.read_table(path).to_pandas()
         except Exception as exc:  # noqa: BLE001 - pyarrow raises several kinds
             raise DataError(path, f"not a readable Parquet table: {exc}") from None
-        tracks.extend(tracks_from_table(df, site.name, _camera_for_sigma(site, out_dir),
+        cam = cameras.get(site.name)
+        if cam is not None:
+            if not {"u_px", "v_px"} <= set(df.columns):
+                raise DataError(path, "identify table has no u_px/v_px: cannot recompute "
+                                      f"site {site.name!r}'s rays through its refined camera")
+            ray = cam.pixel_to_ray_enu(df["u_px"].to_numpy(float), df["v_px"].to_numpy(float))
+            df = df.assign(ray_e=ray[:, 0], ray_n=ray[:, 1], ray_u=ray[:, 2])
+            df = df.drop(columns=[c for c in ("azimuth_deg", "elevation_deg") if c in df])
+        tracks.extend(tracks_from_table(df, site.name, cam or _camera_for_sigma(site, out_dir),
                                         config, path))
     return tracks
 
@@ -149,11 +165,14 @@ def _unlocated_lines(result: FuseResult) -> list[str]:
     return lines
 
 
-def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: float) -> str:
+def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: float,
+             notes: list[str] | None = None) -> str:
     lines = [f"skyfix locate: survey {survey.name!r} ({survey.path})",
              f"sites: {', '.join(result.site_names)}",
              "site tracks (aircraft): " + ", ".join(f"{k} {v}" for k, v in result.n_site_tracks.items()),
              f"located tracks: {len(result.tracks)}", ""]
+    if notes:
+        lines += [f"WARNING: {n}" for n in notes] + [""]
     lines.append("clock offsets (stamp = reference time + offset):")
     for r in result.offsets.itertuples():
         sig = "" if not np.isfinite(r.sigma_s) else f" +- {1e3 * r.sigma_s:.2f} ms"
@@ -202,11 +221,99 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
     tracks = load_site_tracks(out_dir, survey, cfg)
     names = [s.name for s in survey.sites]
     result = fuse_tracks(tracks, names, survey.sites_enu, cfg)
-    return write_outputs(out_dir, survey, result, time.perf_counter() - t0)
+    fdir = out_dir / "fuse"
+    for p in fdir.glob("*.camera.refined.toml") if fdir.is_dir() else ():
+        p.unlink()
+    (fdir / "orientation.csv").unlink(missing_ok=True)
+    if not (cfg.refine_orientation and len(survey.sites) >= 3):
+        return write_outputs(out_dir, survey, result, time.perf_counter() - t0)
+    # a site whose rays disagree with the others' located aircraft: refit its heading and
+    # tilt against them, recompute its rays, fuse again (skyfix.fuse.orientation)
+    from skyfix.camera import camera_to_toml
+    from skyfix.fuse.orientation import find_refinement
+
+    cameras, refinements = {}, []
+    traj = write_outputs(out_dir, survey, result, time.perf_counter() - t0)
+    for _ in range(cfg.refine_max_passes):
+        ref_rows = result.offsets[result.offsets.status == "reference"]
+        ref_site = str(ref_rows.site.iloc[0]) if len(ref_rows) else None
+        r = find_refinement(out_dir, survey, cfg, ref_site, cameras)
+        if r is None:
+            break
+        refinements.append(r)
+        if not r.applied:
+            break
+        cameras[r.site] = r.camera
+        tracks = load_site_tracks(out_dir, survey, cfg, cameras)
+        result = fuse_tracks(tracks, names, survey.sites_enu, cfg)
+        traj = write_outputs(out_dir, survey, result, time.perf_counter() - t0)
+        if abs(r.delta_heading_deg) < 3 * r.sigma_heading_deg and max(
+                abs(r.tilt_e_deg - r.extra["tilt_before_e_deg"]),
+                abs(r.tilt_n_deg - r.extra["tilt_before_n_deg"])) < 3 * max(
+                r.sigma_tilt_e_deg, r.sigma_tilt_n_deg):
+            break   # converged: this pass's change is within its noise
+    if not refinements:
+        return traj
+    for site, cam in cameras.items():
+        (fdir / f"{site}.camera.refined.toml").write_text(
+            f"# camera of site {site} refined by skyfix locate from the other sites' located "
+            "aircraft (fuse/orientation.csv)\n" + camera_to_toml(cam))
+    pd.DataFrame([{"pass": i + 1, "site": r.site, "applied": r.applied, "reason": r.reason,
+                   "delta_heading_deg": r.delta_heading_deg,
+                   "sigma_heading_deg": r.sigma_heading_deg, "tilt_e_deg": r.tilt_e_deg,
+                   "tilt_n_deg": r.tilt_n_deg, "sigma_tilt_e_deg": r.sigma_tilt_e_deg,
+                   "sigma_tilt_n_deg": r.sigma_tilt_n_deg, "offset_s": r.offset_s,
+                   "sigma_offset_s": r.sigma_offset_s,
+                   "corr_heading_offset": r.corr_heading_offset,
+                   "rms_before_deg": r.rms_before_deg, "rms_after_deg": r.rms_after_deg,
+                   "n": r.n, "lens_center": r.extra.get("center", ""),
+                   "cx_px": r.extra.get("cx_px", np.nan), "cy_px": r.extra.get("cy_px", np.nan),
+                   "consistency_before_deg": r.extra.get("consistency_before_deg", np.nan),
+                   "consistency_after_deg": r.extra.get("consistency_after_deg", np.nan)}
+                  for i, r in enumerate(refinements)]).to_csv(
+        fdir / "orientation.csv", index=False, float_format="%.6f")
+    notes = [_refinement_note(site, [r for r in refinements if r.site == site], cameras)
+             for site in dict.fromkeys(r.site for r in refinements)]
+    for n in notes:
+        log.warning("%s", n)
+    return write_outputs(out_dir, survey, result, time.perf_counter() - t0, notes)
 
 
-def write_outputs(out_dir: Path, survey: Survey, result: FuseResult, elapsed_s: float
-                  ) -> pd.DataFrame:
+def _center_text(cam, applied: list) -> str:
+    if any(r.extra.get("center") == "fitted" for r in applied):
+        return f"fitted: {cam.lens.cx_px:.1f}, {cam.lens.cy_px:.1f} px"
+    if any(r.extra.get("center", "held") != "held" for r in applied):
+        return "held (not separable from the tilt by these passes)"
+    return "held (fuse.refine_center = false)"
+
+
+def _refinement_note(site: str, refs: list, cameras: dict) -> str:
+    """One summary line per refined (or flagged) site: total correction of all passes."""
+    last = refs[-1]
+    if site not in cameras:
+        return last.summary_line()
+    first = refs[0]
+    b, c = first.camera_before, cameras[site]
+    applied = [r for r in refs if r.applied]
+    corr = f"{last.corr_heading_offset:+.2f}" if np.isfinite(last.corr_heading_offset) else "n/a"
+    return (f"site {site}: orientation refined from the other sites' located aircraft "
+            f"({len(applied)} pass(es)): heading {b.heading_deg:.3f} -> {c.heading_deg:.3f} deg "
+            f"({(c.heading_deg - b.heading_deg + 180) % 360 - 180:+.3f} +- "
+            f"{last.sigma_heading_deg:.3f}), tilt {b.tilt_deg:.3f} -> {c.tilt_deg:.3f} deg "
+            f"toward azimuth {c.tilt_azimuth_deg:.1f} (+- {max(last.sigma_tilt_e_deg, last.sigma_tilt_n_deg):.3f}); "
+            f"lens centre {_center_text(c, applied)}; "
+            f"ray RMS {first.rms_before_deg:.3f} -> {applied[-1].rms_after_deg:.3f} deg against "
+            f"the other sites' points (all sites' consistency "
+            f"{first.extra.get('consistency_before_deg', np.nan):.3f} -> "
+            f"{applied[-1].extra.get('consistency_after_deg', np.nan):.3f} deg); "
+            f"clock fitted jointly (heading-offset correlation {corr}); gate (calibrate "
+            f"check flags): {first.check_reason}. Rays recomputed through fuse/{site}.camera.refined.toml: "
+            "RECALIBRATE this camera (skyfix calibrate) or copy that file to its camera.toml"
+            + ("" if last.applied else f" (converged: a further pass's {last.reason})"))
+
+
+def write_outputs(out_dir: Path, survey: Survey, result: FuseResult, elapsed_s: float,
+                  notes: list[str] | None = None) -> pd.DataFrame:
     """Write every fuse output of ``result`` into ``out_dir``; returns the trajectory table."""
     fdir = out_dir / "fuse"
     fdir.mkdir(parents=True, exist_ok=True)
@@ -229,7 +336,7 @@ def write_outputs(out_dir: Path, survey: Survey, result: FuseResult, elapsed_s: 
     write_trajectory_csv(traj, out_dir / "trajectory.csv")
     write_trajectory_geojson(traj, out_dir / "trajectory.geojson")
     write_trajectory_kml(traj, out_dir / "trajectory.kml", name=survey.name)
-    (out_dir / "summary.txt").write_text(_summary(result, traj, survey, elapsed_s))
+    (out_dir / "summary.txt").write_text(_summary(result, traj, survey, elapsed_s, notes))
     done.write_text(json.dumps({"n_tracks": len(result.tracks), "n_rows": len(traj),
                                 "elapsed_s": round(elapsed_s, 3)}))
     return traj

@@ -1,0 +1,293 @@
+"""Refine a bumped site's orientation from the other sites' located aircraft (locate, 3+ sites).
+
+A camera whose heading or tilt is off (knocked, re-installed, never calibrated) sends rays
+that miss the other sites' by a nearly constant angle; the clock fit then absorbs part of it
+(a heading error along the flight direction looks like a time shift) and drags the other
+clocks. With three or more sites, :func:`skyfix.calibrate.check.check_run_detail` compares
+each site's aircraft detections with the aircraft located from the OTHER sites and flags a
+site whose residuals carry a significant bias (``bias > 0.15 deg`` at more than 3 standard
+errors over independent seconds; see docs/calibrate.md "## check"). That is the gate here.
+
+For the most significant flagged site the heading and tilt are fitted
+(:func:`skyfix.calibrate.orientation.fit_orientation`) to its detections' pixels against the
+directions to the other sites' points, jointly with the site's clock offset (the reference
+points are shifted along their track by the trial offset), unless the site is the clock
+reference, whose clock stays fixed. Their correlation is reported. A correction larger than
+``refine_max_deg`` is reported, not applied. Applied: the site's rays are recomputed from
+``u_px, v_px`` through the refined :class:`skyfix.camera.Camera`, the fuse runs again, and
+the check is repeated (a second site, or a second pass on the same site once the others'
+clocks are no longer dragged), up to ``refine_max_passes`` times.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skyfix.errors import SkyfixError
+
+__all__ = ["OrientationRefinement", "refine_site_orientation", "find_refinement"]
+
+log = logging.getLogger("skyfix.fuse")
+
+
+@dataclass
+class OrientationRefinement:
+    """One site's orientation correction found by the fuse stage.
+
+    ``camera`` is the refined camera (None when not applied). Angles in degrees; the deltas
+    are refined minus given; ``sigma_*`` 1-sigma; ``corr_heading_offset`` the correlation of
+    heading and clock offset in the joint fit (NaN when the clock was held).
+    """
+
+    site: str
+    applied: bool
+    reason: str
+    camera_before: object
+    camera: object | None
+    delta_heading_deg: float
+    sigma_heading_deg: float
+    tilt_e_deg: float
+    tilt_n_deg: float
+    sigma_tilt_e_deg: float
+    sigma_tilt_n_deg: float
+    offset_s: float = math.nan
+    sigma_offset_s: float = math.nan
+    corr_heading_offset: float = math.nan
+    rms_before_deg: float = math.nan
+    rms_after_deg: float = math.nan
+    n: int = 0
+    check_reason: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def tilt_deg(self) -> float:
+        return math.hypot(self.tilt_e_deg, self.tilt_n_deg)
+
+    @property
+    def tilt_azimuth_deg(self) -> float:
+        return math.degrees(math.atan2(self.tilt_e_deg, self.tilt_n_deg)) % 360.0
+
+    def summary_line(self) -> str:
+        """The OUT/summary.txt line."""
+        b = self.camera_before
+        what = (f"site {self.site}: orientation refined from the other sites' aircraft: "
+                if self.applied else f"site {self.site}: orientation correction NOT applied "
+                f"({self.reason}): ")
+        s = (f"{what}heading {b.heading_deg:.3f} -> {b.heading_deg + self.delta_heading_deg:.3f}"
+             f" deg ({self.delta_heading_deg:+.3f} +- {self.sigma_heading_deg:.3f}), tilt "
+             f"{b.tilt_deg:.3f} -> {self.tilt_deg:.3f} deg toward azimuth "
+             f"{self.tilt_azimuth_deg:.1f} (east {self.tilt_e_deg:+.3f} +- "
+             f"{self.sigma_tilt_e_deg:.3f}, north {self.tilt_n_deg:+.3f} +- "
+             f"{self.sigma_tilt_n_deg:.3f}); ray RMS {self.rms_before_deg:.3f} -> "
+             f"{self.rms_after_deg:.3f} deg over {self.n} detections")
+        if math.isfinite(self.corr_heading_offset):
+            s += (f"; fitted jointly with its clock offset ({1e3 * self.offset_s:+.1f} +- "
+                  f"{1e3 * self.sigma_offset_s:.1f} ms, correlation with heading "
+                  f"{self.corr_heading_offset:+.2f})")
+        s += f"; gate (calibrate check flags): {self.check_reason}."
+        if self.applied:
+            s += (f" Rays recomputed through fuse/{self.site}.camera.refined.toml: RECALIBRATE "
+                  "this camera (skyfix calibrate) or copy that file to its camera.toml.")
+        else:
+            s += " Check this camera's installation and recalibrate it."
+        return s
+
+
+def _shifted_directions(S: dict, p_ref: np.ndarray, offset0_s: float):
+    """``offset_s -> (n, 3)`` unit ENU directions from the site to the reference points,
+    each moved along its own track to the detection stamp minus ``offset_s``."""
+    # times relative to the first detection: a trial offset's finite-difference step
+    # (~1e-8 s) is below the resolution of a UNIX time (~2e-7 s)
+    t_rel = S["t"] - S["t"].min()
+    k = S["k"]
+    groups = []
+    for kk in np.unique(k):
+        sel = np.flatnonzero(k == kk)
+        o = sel[np.argsort(t_rel[sel])]
+        groups.append((sel, t_rel[o], p_ref[o]))
+
+    def direction(offset_s: float) -> np.ndarray:
+        p = np.empty((t_rel.size, 3))
+        for sel, tt, pp in groups:
+            tq = t_rel[sel] + (offset0_s - offset_s)
+            p[sel] = np.stack([np.interp(tq, tt, pp[:, c]) for c in range(3)], -1)
+        d = p - S["pos"]
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    return direction
+
+
+def refine_site_orientation(S: dict, p_ref: np.ndarray, offset_s: float, *, fit_offset: bool,
+                            site: str = "", sigma_px: float = 1.0,
+                            center_sigma_px: float | None = None) -> OrientationRefinement:
+    """Fit heading and tilt (and the clock offset) of a site to reference points.
+
+    Parameters
+    ----------
+    S : the site's paired detections (:class:`skyfix.calibrate.check.CheckDetail` ``matched``)
+    p_ref : (n, 3) ENU points (m) the detections should see (NaN: not known)
+    offset_s : the site's current clock offset (stamp = reference time + offset)
+    fit_offset : fit the offset jointly (False for the clock-reference site)
+    center_sigma_px : prior 1-sigma (px) of the lens centre for a trial fit with it free;
+        its result is used only when the data separate centre and tilt (None: never)
+    """
+    from skyfix.calibrate.orientation import ObservationSet, fit_orientation
+
+    m = np.isfinite(p_ref).all(-1)
+    Sm = {key: (val[m] if isinstance(val, np.ndarray) and val.shape[:1] == m.shape else val)
+          for key, val in S.items()}
+    cam = S["cam"]
+    obs = ObservationSet("located by the other sites", Sm["u"], Sm["v"],
+                         _shifted_directions(Sm, p_ref[m], offset_s), 0.0, sigma_px,
+                         uses_offset=fit_offset)
+    fit = fit_orientation(cam, [obs], fit_offset=fit_offset, offset_s=offset_s)
+    center_note = "held"
+    if center_sigma_px:
+        # the lens centre too, only where the data separate it from the tilt (one pass
+        # seldom does: fit_orientation's separability warning); else heading/tilt only
+        try:
+            fc = fit_orientation(cam, [obs], fit_offset=fit_offset, offset_s=offset_s,
+                                 center_prior=(cam.lens.cx_px, cam.lens.cy_px,
+                                               center_sigma_px))
+        except SkyfixError:
+            fc = None
+        if fc is not None and fc.success and not fc.warnings:
+            fit, center_note = fc, "fitted"
+        elif fc is not None:
+            center_note = "held (not separable from the tilt: " + "; ".join(fc.warnings)[:80] + ")"
+    d0 = _shifted_directions(Sm, p_ref[m], offset_s)(offset_s)
+    ang0 = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", Sm["ray"], d0), -1, 1)))
+    names = list(fit.param_names)
+    cov = np.asarray(fit.covariance)
+    corr = math.nan
+    if fit_offset and "offset_s" in names:
+        i, j = names.index("heading_deg"), names.index("offset_s")
+        corr = float(cov[i, j] / math.sqrt(cov[i, i] * cov[j, j]))
+    # the fit's sigmas treat every detection as independent; the reference points' errors
+    # (and the detections') are correlated within a second: count independent seconds
+    # instead, as check.py does for its bias standard errors
+    n_sec = np.unique(np.floor(Sm["t"])).size
+    inflate = math.sqrt(max(Sm["t"].size / max(n_sec, 1), 1.0))
+    p = fit.params
+    s = {k: float(v) * inflate for k, v in fit.sigmas.items()}
+    tilt_az = math.radians(cam.tilt_azimuth_deg)
+    return OrientationRefinement(
+        site=site, applied=False, reason="", camera_before=cam, camera=fit.camera,
+        delta_heading_deg=float((p["heading_deg"] - cam.heading_deg + 180) % 360 - 180),
+        sigma_heading_deg=float(s["heading_deg"]),
+        tilt_e_deg=float(p["tilt_e_deg"]), tilt_n_deg=float(p["tilt_n_deg"]),
+        sigma_tilt_e_deg=float(s["tilt_e_deg"]), sigma_tilt_n_deg=float(s["tilt_n_deg"]),
+        offset_s=float(p.get("offset_s", offset_s)),
+        sigma_offset_s=float(s.get("offset_s", math.nan)), corr_heading_offset=corr,
+        rms_before_deg=float(np.sqrt(np.mean(ang0 ** 2))), rms_after_deg=float(fit.rms_deg),
+        n=int(m.sum()),
+        extra={"center": center_note, "cx_px": float(fit.camera.lens.cx_px),
+               "cy_px": float(fit.camera.lens.cy_px),
+               "tilt_before_e_deg": cam.tilt_deg * math.sin(tilt_az),
+               "tilt_before_n_deg": cam.tilt_deg * math.cos(tilt_az)})
+
+
+def consistency_deg(det) -> float:
+    """Pooled RMS angle (deg) between every site's rays and the points the OTHER sites locate
+    there (leave-one-site-out; each angle clipped at 5 deg so a stray pairing cannot rule)."""
+    sq, n = 0.0, 0
+    for S in det.matched.values():
+        p = S.get("p_loo")
+        if p is None:
+            continue
+        m = np.isfinite(p).all(-1)
+        d = p[m] - S["pos"]
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        a = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", S["ray"][m], d), -1, 1)))
+        sq += float(np.sum(np.minimum(a, 5.0) ** 2))
+        n += int(m.sum())
+    return math.sqrt(sq / n) if n else math.nan
+
+
+def find_refinement(out_dir, survey, cfg, reference_site: str | None,
+                    cameras: dict) -> OrientationRefinement | None:
+    """Check run ``out_dir`` (written) and refine the site whose correction explains most.
+
+    The gate (first pass): :func:`skyfix.calibrate.check.check_run_detail` flags a site (a
+    significant ray bias against the other sites' located aircraft). Every site with a
+    leave-one-out reference is then a hypothesis: its heading, tilt and clock are refitted
+    against the other sites' points, and the pooled consistency of ALL sites
+    (:func:`consistency_deg`, the other sites' references recomputed with the refitted rays)
+    scored; the best hypothesis wins if it improves on the cameras as they are. (check.py's
+    own suspect, the most significant bias, can name a good site whose reference contains the
+    bumped one.) Later passes (``cameras``: sites refined so far) need no flag for those
+    sites, only a correction of at least 0.02 deg at 3 sigma that improves the consistency
+    (a site not yet refined still needs the flag). Returns None
+    when nothing passes.
+    """
+    from skyfix.calibrate.check import check_run_detail
+
+    if len(survey.sites) < 3:
+        return None
+    try:
+        det = check_run_detail(out_dir, survey, cameras=cameras)
+    except SkyfixError as exc:
+        log.warning("orientation check skipped: %s", exc)
+        return None
+    if not det.loo:
+        return None
+    flagged = [r for r in det.results if r.flagged]
+    if not flagged and not cameras:
+        return None   # the gate: no site's residuals carry a significant bias
+    base = consistency_deg(det)
+    best = None
+    for r in det.results:
+        S = det.matched.get(r.site)
+        if not r.n or S is None or "p_loo" not in S:
+            continue
+        if cameras and not flagged and r.site not in cameras:
+            continue   # later passes without a flag only revisit the refined sites
+        off = det.offsets.get(r.site, 0.0)
+        is_ref = reference_site is not None and r.site == reference_site
+        try:
+            ref = refine_site_orientation(
+                S, S["p_loo"], off, fit_offset=not is_ref, site=r.site,
+                center_sigma_px=cfg.refine_center_sigma_px if cfg.refine_center else None)
+            d2 = check_run_detail(out_dir, survey, cameras={**cameras, r.site: ref.camera},
+                                  offsets={r.site: ref.offset_s})
+        except SkyfixError as exc:
+            log.warning("site %s: orientation refit failed: %s", r.site, exc)
+            continue
+        ref.extra.update(consistency_before_deg=base, consistency_after_deg=consistency_deg(d2))
+        log.info("orientation hypothesis %s: consistency %.3f -> %.3f deg", r.site, base,
+                 ref.extra["consistency_after_deg"])
+        if best is None or ref.extra["consistency_after_deg"] < best.extra["consistency_after_deg"]:
+            best = ref
+    if best is None:
+        return None
+    ref = best
+    ref.check_reason = "; ".join(f"{f.site}: {f.reason}" for f in flagged) or "refit pass"
+    big = max(abs(ref.delta_heading_deg),
+              math.hypot(ref.tilt_e_deg - ref.extra["tilt_before_e_deg"],
+                         ref.tilt_n_deg - ref.extra["tilt_before_n_deg"]))
+    dt = math.hypot(ref.tilt_e_deg - ref.extra["tilt_before_e_deg"],
+                    ref.tilt_n_deg - ref.extra["tilt_before_n_deg"])
+    sig = max(abs(ref.delta_heading_deg) / max(ref.sigma_heading_deg, 1e-9),
+              dt / max(ref.sigma_tilt_e_deg, ref.sigma_tilt_n_deg, 1e-9))
+    min_deg = 0.15   # check.py's bias threshold, in every pass: smaller ones did not help
+    worst_sigma = max(ref.sigma_heading_deg, ref.sigma_tilt_e_deg, ref.sigma_tilt_n_deg)
+    if big > cfg.refine_max_deg:
+        ref.reason = f"correction {big:.2f} deg exceeds fuse.refine_max_deg = {cfg.refine_max_deg}"
+    elif not worst_sigma <= cfg.refine_max_sigma_deg:
+        ref.reason = (f"too uncertain: sigma {worst_sigma:.3f} deg > fuse.refine_max_sigma_deg"
+                      f" = {cfg.refine_max_sigma_deg} (too few detections seen by the others)")
+    elif big < min_deg or sig < 3:
+        ref.reason = (f"correction {big:.3f} deg at {sig:.1f} sigma: below the gate "
+                      f"({min_deg} deg at 3 sigma)")
+    elif not ref.extra["consistency_after_deg"] < 0.99 * base:
+        ref.reason = (f"the refit does not make the sites more consistent ({base:.3f} -> "
+                      f"{ref.extra['consistency_after_deg']:.3f} deg)")
+    else:
+        ref.applied = True
+    if not ref.applied:
+        ref.camera = None
+    return ref

@@ -1,0 +1,121 @@
+"""locate's fuse refines a bumped site's heading/tilt from the other sites (3+ sites only)."""
+
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from skyfix.camera import Camera, Equidistant, camera_to_toml, load_camera_toml
+from skyfix.frames import Geodetic, enu_to_geodetic
+from skyfix.fuse import fuse_run
+from skyfix.survey import load_survey
+
+ORIGIN = Geodetic(35.4546, 139.4500, 60.0)
+SITES = {"A": np.array([0.0, 0.0, 0.0]), "B": np.array([600.0, 150.0, 0.0]),
+         "C": np.array([-250.0, 500.0, 0.0])}
+T0 = 1653030000.0
+
+
+def _truth(t):
+    """Two passes (different directions: a heading error and a clock offset then differ)."""
+    a = np.array([900.0, 1300.0, 300.0]) + (t - T0)[:, None] * np.array([-45.0, -55.0, -3.0])
+    b = np.array([-900.0, 700.0, 250.0]) + (t - T0 - 40)[:, None] * np.array([60.0, -10.0, 0.0])
+    return np.where((t < T0 + 35)[:, None], a, b)
+
+
+def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0):
+    """Survey whose camera.toml says heading 0; site tables from the cameras as they are
+    (``bumped[name]`` degrees of heading off); rays computed through the written camera,
+    as the detect stage does."""
+    rng = np.random.default_rng(seed)
+    written = Camera(Equidistant(4.807, 479.5, 479.5), 960, 960, heading_deg=0.0)
+    lines = ['name = "t"', "[origin]", f"lat_deg = {ORIGIN.lat_deg}",
+             f"lon_deg = {ORIGIN.lon_deg}", f"alt_m = {ORIGIN.alt_m}"]
+    for name in sites:
+        d = tmp_path / name
+        d.mkdir(parents=True)
+        (d / "camera.toml").write_text(camera_to_toml(written))
+        (d / "seg-0001.mp4").write_bytes(b"")
+        (d / "seg-0001.frames.csv").write_text("frame_index,t_unix_s\n0,1.0\n")
+        lat, lon, alt = enu_to_geodetic(SITES[name], ORIGIN)
+        lines += ["[[sites]]", f'name = "{name}"', f"lat_deg = {float(lat)!r}",
+                  f"lon_deg = {float(lon)!r}", f"alt_m = {float(alt)!r}",
+                  f'camera = "{name}/camera.toml"', f'videos = ["{name}/seg-*.mp4"]']
+    (tmp_path / "survey.toml").write_text("\n".join(lines) + "\n")
+    survey = load_survey(tmp_path / "survey.toml")
+    out = tmp_path / "OUT"
+    (out / "identify").mkdir(parents=True)
+    t = np.concatenate([T0 + np.arange(0.0, 30.0, 1 / 15), T0 + np.arange(40.0, 70.0, 1 / 15)])
+    P = _truth(t)
+    for s in survey.sites:
+        actual = written.with_orientation(bumped.get(s.name, 0.0))
+        u, v = actual.enu_to_pixel(P - s.position_enu)
+        u = u + rng.normal(0, 0.3, u.size)
+        v = v + rng.normal(0, 0.3, v.size)
+        ray = written.pixel_to_ray_enu(u, v)
+        n = t.size
+        pq.write_table(pa.table({"t_unix_s": t, "u_px": u, "v_px": v, "ray_e": ray[:, 0],
+                                 "ray_n": ray[:, 1], "ray_u": ray[:, 2],
+                                 "track_id": np.where(t < T0 + 35, 1, 2), "class": ["aircraft"] * n,
+                                 "confidence": np.full(n, 0.99)}),
+                       out / "identify" / f"{s.name}.parquet")
+    return out, survey
+
+
+def _rms_3d(traj):
+    p = traj[["east_m", "north_m", "up_m"]].to_numpy(float)
+    return float(np.sqrt(np.mean(np.sum((p - _truth(traj.t_unix_s.to_numpy(float))) ** 2, -1))))
+
+
+def test_bumped_heading_is_recovered_and_error_restored(tmp_path):
+    ok_out, ok_survey = build(tmp_path / "ok", {})
+    ref_err = _rms_3d(fuse_run(ok_out, ok_survey))
+    out, survey = build(tmp_path / "bumped", {"C": 1.5})
+    plain = _rms_3d(fuse_run(out, survey, config={"refine_orientation": False}))
+    assert not list((out / "fuse").glob("*.refined.toml"))
+    traj = fuse_run(out, survey)
+    err = _rms_3d(traj)
+    cam = load_camera_toml(out / "fuse" / "C.camera.refined.toml")
+    assert abs((cam.heading_deg - 1.5 + 180) % 360 - 180) < 0.1
+    assert cam.tilt_deg < 0.1
+    assert plain > 3 * ref_err            # the bump matters ...
+    assert err < 1.5 * ref_err + 0.2      # ... and is undone
+    summary = (out / "summary.txt").read_text()
+    assert "site C: orientation refined" in summary and "RECALIBRATE" in summary
+    assert not (out / "fuse" / "A.camera.refined.toml").exists()
+
+
+def test_two_sites_never_refined(tmp_path):
+    out, survey = build(tmp_path, {"B": 1.5}, sites=("A", "B"))
+    fuse_run(out, survey)
+    assert not list((out / "fuse").glob("*.refined.toml"))
+    assert not (out / "fuse" / "orientation.csv").exists()
+    assert "orientation" not in (out / "summary.txt").read_text()
+
+
+def test_correct_cameras_not_corrected(tmp_path):
+    out, survey = build(tmp_path, {})
+    fuse_run(out, survey)
+    assert not list((out / "fuse").glob("*.refined.toml"))
+    assert "orientation refined" not in (out / "summary.txt").read_text()
+
+
+def test_insane_correction_reported_not_applied(tmp_path):
+    out, survey = build(tmp_path, {"C": 1.5})
+    fuse_run(out, survey, config={"refine_max_deg": 0.5})
+    assert not list((out / "fuse").glob("*.refined.toml"))
+    s = (out / "summary.txt").read_text()
+    assert "site C: orientation correction NOT applied" in s and "refine_max_deg" in s
+
+
+def test_reference_site_bumped_clock_held(tmp_path):
+    out, survey = build(tmp_path, {"A": 1.5})
+    fuse_run(out, survey)
+    cam = load_camera_toml(out / "fuse" / "A.camera.refined.toml")
+    assert abs((cam.heading_deg - 1.5 + 180) % 360 - 180) < 0.1
+    import pandas as pd
+
+    o = pd.read_csv(out / "fuse" / "orientation.csv")
+    row = o[o.applied].iloc[0]
+    assert row.site == "A" and row.offset_s == 0.0 and np.isnan(row.corr_heading_offset)
