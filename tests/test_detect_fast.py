@@ -132,6 +132,9 @@ def test_fast_object_measure_equals_the_straightforward_one():
         n_multi += n > 2
         assert np.array_equal(got[0], ref[0]), t
         assert np.array_equal(got[1], ref[1]) and got[2] == ref[2] and got[3] == ref[3], t
+        # the mask _occlusion reuses: unmasked |frame - sky| above the noise threshold
+        thr = max(det.config.object_k_sigma * ref[3], 0.5 * det.config.min_threshold)
+        assert np.array_equal(got[4], (ref[1] > thr) & (det.mask[Y0:Y1, X0:X1] > 0)), t
     assert n_found > 100 and n_none > 30 and n_multi > 10, (n_found, n_none, n_multi)
 
 

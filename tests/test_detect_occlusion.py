@@ -98,3 +98,71 @@ def test_old_detection_tables_read_with_occluded_frac_zero(tmp_path):
     assert df["occluded_frac"].tolist() == [0.0]
     df = read_detections(tmp_path, "A", columns=["u_px", "occluded_frac"])
     assert df["occluded_frac"].tolist() == [0.0] and df["u_px"].tolist() == [1.0]
+
+
+def _occlusion_oracle(det, obj, allowed, d, X0, Y0, T, s):
+    """occluded_frac by its definition, on whole-image canvases: the 5 x 5 ring of the
+    object; ring pixels beyond the ROI (inside the image) are cut; inside the ROI, masked
+    ones and unmasked non-sky (``allowed``) ones with no changed work pixel within
+    ``ceil(OCC_NEAR_PX / s)`` work px are static."""
+    from skyfix.detect.core import OCC_NEAR_PX
+    H, W = det.shape
+    hh, ww = obj.shape
+    big = np.zeros((H, W), np.uint8)
+    big[Y0:Y0 + hh, X0:X0 + ww] = obj
+    ring = (cv2.dilate(big, np.ones((5, 5), np.uint8)) > 0) & (big == 0)
+    in_roi = np.zeros((H, W), bool)
+    in_roi[Y0:Y0 + hh, X0:X0 + ww] = True
+    n = int(np.count_nonzero(ring & in_roi))
+    if n == 0:
+        return 0.0
+    cut = int(np.count_nonzero(ring & ~in_roi))
+    masked = ring & in_roi & (det.mask == 0)
+    al = np.zeros((H, W), bool)
+    al[Y0:Y0 + hh, X0:X0 + ww] = allowed
+    rw = -(-OCC_NEAR_PX // s)
+    near = cv2.dilate((d >= np.ceil(T)).astype(np.uint8), np.ones((2 * rw + 1,) * 2, np.uint8))
+    yy, xx = np.mgrid[0:H, 0:W]
+    near_full = near[np.minimum(yy // s, d.shape[0] - 1), np.minimum(xx // s, d.shape[1] - 1)]
+    static = ring & in_roi & ~masked & al & (near_full == 0)
+    k = int(np.count_nonzero(masked)) + int(np.count_nonzero(static))
+    return min(1.0, (k + cut) / (n + cut))
+
+
+@pytest.mark.parametrize("s", [1, 2])
+def test_occlusion_equals_its_definition_near_roi_and_image_borders(s):
+    """Random objects in ROIs at the image's corners and inside it, cut by the ROI's sides,
+    partly masked, with non-sky ring pixels near and far from changed pixels: the fast
+    ``_occlusion`` (one dilation with a margin for the cut sides, bounding-box window of the
+    difference) equals the whole-image definition exactly."""
+    rng = np.random.default_rng(11 + s)
+    mask = _circle()
+    mask[:, :40] = 0  # a straight masked edge too
+    det = FrameDetector(mask, DetectConfig(diff_scale=s))
+    n_cut = n_masked = n_static = 0
+    for t in range(300):
+        hh, ww = int(rng.integers(6, 60)), int(rng.integers(6, 60))
+        X0 = int(rng.choice([0, W - ww, rng.integers(0, W - ww + 1)]))
+        Y0 = int(rng.choice([0, H - hh, rng.integers(0, H - hh + 1)]))
+        yy, xx = np.mgrid[0:hh, 0:ww]
+        obj = np.zeros((hh, ww), bool)
+        for _ in range(int(rng.integers(1, 3))):
+            cx, cy = rng.uniform(-3, ww + 3), rng.uniform(-3, hh + 3)
+            a, b = rng.uniform(0.5, 10), rng.uniform(0.5, 10)
+            obj |= ((xx - cx) / a) ** 2 + ((yy - cy) / b) ** 2 <= 1
+        obj &= mask[Y0:Y0 + hh, X0:X0 + ww] > 0
+        if not obj.any():
+            continue
+        allowed = (rng.random((hh, ww)) < rng.uniform(0, 0.6)) | obj
+        allowed &= mask[Y0:Y0 + hh, X0:X0 + ww] > 0
+        d = np.where(rng.random((H // s, W // s)) < rng.uniform(0, 0.02), 40, 0).astype(np.uint8)
+        T = float(rng.uniform(5, 30))
+        ys, xs = np.nonzero(obj)
+        got = det._occlusion(obj, allowed, d, X0, Y0, T, s, int(xs.min()), int(ys.min()),
+                             int(xs.max()), int(ys.max()))
+        want = _occlusion_oracle(det, obj.view(np.uint8), allowed, d, X0, Y0, T, s)
+        assert got == want, (t, got, want)
+        n_cut += (xs.min() < 2 < X0 + 2) or (ys.min() < 2 < Y0 + 2)
+        n_masked += not det._unmasked(X0, Y0, X0 + ww, Y0 + hh)
+        n_static += 0 < got < 1
+    assert n_cut > 20 and n_masked > 20 and n_static > 50, (n_cut, n_masked, n_static)

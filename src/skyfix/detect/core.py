@@ -241,7 +241,9 @@ def _plane(A: np.ndarray, z: np.ndarray, AtA: np.ndarray | None = None) -> np.nd
     """Least-squares plane coefficients (normal equations; A is [1, x, y] with x, y small),
     the 3x3 system solved in closed form; ``AtA``: ``A.T @ A`` when known (cached per ROI
     shape by :func:`_band`). A degenerate ring (one line of points): its median level."""
-    coef = _solve3(A.T @ A if AtA is None else AtA, A.T @ z)
+    # A and z (grey levels) hold integers: these sums are exact in float64 in any order,
+    # so ndarray.dot (no matmul ufunc overhead) gives the same bits as ``A.T @ z``
+    coef = _solve3(A.T.dot(A) if AtA is None else AtA, A.T.dot(z))
     if coef is None:
         return np.array([float(np.median(z)), 0.0, 0.0])
     return coef
@@ -381,6 +383,17 @@ def _grow_px(x0: int, y0: int, x1: int, y1: int) -> int:
     """Margin (px) by which a changed box (full-resolution px) grows into its ROI: its own
     half size, within [MIN_GROW_PX, MAX_GROW_PX]."""
     return int(min(MAX_GROW_PX, max(MIN_GROW_PX, 0.5 * max(x1 - x0, y1 - y0))))
+
+
+_SQUARES: dict[int, np.ndarray] = {}
+
+
+def _square(n: int) -> np.ndarray:
+    """The n x n all-ones uint8 structuring element (cached)."""
+    k = _SQUARES.get(n)
+    if k is None:
+        k = _SQUARES[n] = np.ones((n, n), np.uint8)
+    return k
 
 
 def _overlap(a: Blob, b: Blob) -> bool:
@@ -1168,7 +1181,7 @@ class FrameDetector:
             res = self._object(gray, X0, Y0, X1, Y1, x0, y0, x1, y1)
             if res is None:
                 return None
-            obj, a, touches, sky_sigma = res
+            obj, a, touches, sky_sigma, allowed = res
             if not touches or g >= WIDE_GROW_PX:
                 break
             # what the ROI border cut off is a tree or the skyline (static clutter): looking
@@ -1202,9 +1215,12 @@ class FrameDetector:
         by0, by1 = int(ys.min()), int(ys.max())
         dd = d[wy0:wy1, wx0:wx1]
         sel = dd >= np.ceil(T)
-        contrast = float(dd[sel].mean()) if sel.any() else float(dd.max())
-        occ = self._occlusion(obj, a, max(cfg.object_k_sigma * sky_sigma, 0.5 * cfg.min_threshold),
-                              d, X0, Y0, T, s, bx0, by0, bx1, by1)
+        if sel.any():  # the mean of the changed levels (np.mean's exact float64 sum / count)
+            dsel = dd[sel]
+            contrast = float(dsel.sum(dtype=np.float64)) / dsel.size
+        else:
+            contrast = float(dd.max())
+        occ = self._occlusion(obj, allowed, d, X0, Y0, T, s, bx0, by0, bx1, by1)
         return Blob(u, v, X0 + bx0, Y0 + by0, bx1 - bx0 + 1, by1 - by0 + 1, float(area), contrast,
                     float(sky_sigma), float(a_obj.max()), occ)
 
@@ -1229,7 +1245,9 @@ class FrameDetector:
             ys, xs = np.nonzero(ring)
             A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
             AtA = None
-        vals = g8[ys, xs].astype(np.float32)
+        # grey levels in float64 (float32 before: the same values, exactly; the fit and
+        # residuals are float64 either way, without the mixed-type casts)
+        vals = g8[ys, xs].astype(np.float64)
         # local sky: least-squares plane on the ring, once refitted without outliers
         coef = _plane(A, vals, AtA)
         r = vals - A @ coef
@@ -1287,7 +1305,8 @@ class FrameDetector:
         if not lut.any():
             return None
         # every seed piece reaches into the box (the usual case): dilate the seed itself
-        grown = cv2.dilate(seed if lut[1:].all() else np.take(lut, lab), _K3) > 0
+        # (0/1 images: the dilation is 0/1 too, viewed as bool without a compare pass)
+        grown = cv2.dilate(seed if lut[1:].all() else np.take(lut, lab), _K3).view(bool)
         obj = (grown & allowed).view(np.uint8)
         min_px = max(2, cfg.min_area_px)
         if n == 2:
@@ -1311,13 +1330,14 @@ class FrameDetector:
         touches = bool((X0 > 0 and sel[:, 0].any()) or (Y0 > 0 and sel[0].any())
                        or (X1 < self.shape[1] and sel[:, -1].any())
                        or (Y1 < self.shape[0] and sel[-1].any()))
-        return sel, a, touches, sigma
+        return sel, a, touches, sigma, allowed
 
-    def _occlusion(self, obj, a, thr, d, X0, Y0, T, s, bx0, by0, bx1, by1) -> float:
+    def _occlusion(self, obj, allowed, d, X0, Y0, T, s, bx0, by0, bx1, by1) -> float:
         """Fraction of the ``OCC_RING_PX`` outer ring of object ``obj`` (bool ROI at
         full-resolution X0, Y0; its bbox [bx0, bx1] x [by0, by1] in the ROI) that is static
-        structure: masked out, cut by the ROI border, or differing from the sky plane (``a``
-        > ``thr``) without a changed pixel of ``d`` within ``OCC_NEAR_PX``.
+        structure: masked out, cut by the ROI border, or differing from the sky plane
+        (``allowed``: ``_object``'s unmasked ``|frame - sky| > thr`` of the ROI) without a
+        changed pixel of ``d`` within ``OCC_NEAR_PX``.
 
         Seen from the ground, static structure (a tree, a building, the skyline, the mask's
         edge) stands in front of an aircraft: a moving object that touches it is probably
@@ -1325,13 +1345,31 @@ class FrameDetector:
         """
         r = OCC_RING_PX
         hh, ww = obj.shape
+        H, W = self.shape
         qx0, qy0 = max(0, bx0 - r), max(0, by0 - r)
         qx1, qy1 = min(ww, bx1 + r + 1), min(hh, by1 + r + 1)
         o = obj[qy0:qy1, qx0:qx1].view(np.uint8)
-        ring = cv2.dilate(o, _K5) > o
-        n = int(np.count_nonzero(ring))
-        if n == 0:
-            return 0.0
+        # the ring beyond the ROI's sides that are not the image's (the ROI border cut the
+        # object there): a zero margin of that width, dilated with the window in one pass
+        pl = max(0, min(r - bx0, X0))
+        pt = max(0, min(r - by0, Y0))
+        pr = max(0, min(bx1 + r + 1 - ww, W - X0 - ww))
+        pb = max(0, min(by1 + r + 1 - hh, H - Y0 - hh))
+        cut = 0
+        if pl or pt or pr or pb:
+            big = cv2.copyMakeBorder(o, pt, pb, pl, pr, cv2.BORDER_CONSTANT, value=0)
+            bring = cv2.dilate(big, _K5) > big
+            ring = bring[pt:pt + o.shape[0], pl:pl + o.shape[1]]
+            n = int(np.count_nonzero(ring))
+            if n == 0:
+                return 0.0
+            cut = int(np.count_nonzero(bring)) - n
+            ring = ring.copy()
+        else:
+            ring = cv2.dilate(o, _K5) > o
+            n = int(np.count_nonzero(ring))
+            if n == 0:
+                return 0.0
         FX0, FY0 = X0 + qx0, Y0 + qy0
         qh, qw = o.shape
         k = 0
@@ -1340,40 +1378,23 @@ class FrameDetector:
             k = int(np.count_nonzero(masked))
             ring &= ~masked
         # non-sky ring pixels (usually none: a free blob's ring is sky) ...
-        ys, xs = np.nonzero(ring & (a[qy0:qy1, qx0:qx1] > thr))
-        if len(ys):
+        pts = cv2.findNonZero((ring & allowed[qy0:qy1, qx0:qx1]).view(np.uint8))
+        if pts is not None:
             # ... that are static: no changed pixel of the difference (work resolution)
-            # within OCC_NEAR_PX
+            # within OCC_NEAR_PX (floor division is monotonic: the window of their work
+            # pixels is the work window of their bounding box)
             rw = -(-OCC_NEAR_PX // s)
             Hw, Ww = d.shape
-            wy = (FY0 + ys) // s
-            wx = (FX0 + xs) // s
-            wy0, wx0 = max(0, int(wy.min()) - rw), max(0, int(wx.min()) - rw)
-            wy1, wx1 = min(Hw, int(wy.max()) + rw + 1), min(Ww, int(wx.max()) + rw + 1)
+            bx, by, bw, bh = cv2.boundingRect(pts)
+            wy0, wx0 = max(0, (FY0 + by) // s - rw), max(0, (FX0 + bx) // s - rw)
+            wy1 = min(Hw, (FY0 + by + bh - 1) // s + rw + 1)
+            wx1 = min(Ww, (FX0 + bx + bw - 1) // s + rw + 1)
             ch = (d[wy0:wy1, wx0:wx1] >= np.ceil(T)).view(np.uint8)
             if rw > 0:
-                ch = cv2.dilate(ch, np.ones((2 * rw + 1, 2 * rw + 1), np.uint8))
-            k += int(np.count_nonzero(ch[wy - wy0, wx - wx0] == 0))
-        # ring pixels beyond the ROI (not the image): the ROI border cut the object
-        H, W = self.shape
-        cut = 0
-        if bx0 - r < 0 < X0 or by0 - r < 0 < Y0 or (bx1 + r >= ww and X0 + ww < W) or (
-                by1 + r >= hh and Y0 + hh < H):
-            cut = self._cut_ring(obj, r, bx0, by0, bx1, by1, X0, Y0)
+                ch = cv2.dilate(ch, _square(2 * rw + 1))
+            w = (pts.reshape(-1, 2) + (FX0, FY0)) // s - (wx0, wy0)
+            k += len(w) - int(np.count_nonzero(ch[w[:, 1], w[:, 0]]))
         return min(1.0, (k + cut) / (n + cut))
-
-    def _cut_ring(self, obj, r, bx0, by0, bx1, by1, X0, Y0) -> int:
-        """Ring pixels of ``obj`` that fall outside its ROI but inside the image."""
-        H, W = self.shape
-        hh, ww = obj.shape
-        big = np.zeros((by1 - by0 + 1 + 2 * r, bx1 - bx0 + 1 + 2 * r), np.uint8)
-        big[r:-r, r:-r] = obj[by0:by1 + 1, bx0:bx1 + 1]
-        ring = cv2.dilate(big, _K5) > big
-        ys, xs = np.nonzero(ring)
-        ys, xs = ys + by0 - r, xs + bx0 - r  # ROI coordinates
-        out = (xs < 0) | (ys < 0) | (xs >= ww) | (ys >= hh)
-        inside = (X0 + xs >= 0) & (Y0 + ys >= 0) & (X0 + xs < W) & (Y0 + ys < H)
-        return int(np.count_nonzero(out & inside))
 
     @staticmethod
     def _inner(hh, ww, X0, Y0, x0, y0, x1, y1):
