@@ -154,3 +154,34 @@ def test_pixel_noise_sees_centroid_error_that_sticks_for_frames():
     with pytest.raises(ConfigError, match="noise_lowfreq_window"):
         FuseConfig.from_dict({"noise_lowfreq_window": 4})
     assert FuseConfig.from_dict({"noise_lowfreq_window": 0}).noise_lowfreq_window == 0
+
+
+def test_group_lag_fit_resists_a_short_run_of_rays_biased_along_track():
+    """Half a second of site B's rays just past overhead moved 4 m along the track (a blob
+    missing a wing on the close pass): over the run that is a time shift, and those epochs
+    carry most of the lag's information. The block-robust fit keeps the group's shift near
+    the truth and the 3D error near the unbiased case; the plain fit is bent by it."""
+    v = np.asarray(APPROACH.v_enu, float)
+    along = lambda X: 4.0 * v / np.linalg.norm(v) + 0.0 * X  # noqa: E731
+    true_b = OFFSETS["B"] - OFFSETS["A"]
+    out = {}
+    for biased in (False, True):
+        shift = along if biased else (lambda X: 0.0 * X)
+        spec, tables, truth, cams = _scene(0, 14.5, 15.0, shift, 1.0)
+        for robust in (False, True):
+            cfg = FuseConfig(lag_block_robust=robust)
+            tracks = []
+            for s, df in tables.items():
+                tracks += tracks_from_table(df, s, cams[s], cfg)
+            names = list(spec.sites_enu)
+            res = fuse_tracks(tracks, names, np.array([spec.sites_enu[n] for n in names]), cfg)
+            a = res.association
+            lag_err = float(a.loc[a.site == "B", "offset_s"].iloc[0]) - true_b
+            ft = res.tracks[0]
+            e = np.linalg.norm(ft.p_enu - truth_at(truth, 0, ft.t_s - OFFSETS["A"]), axis=-1)
+            out[biased, robust] = (lag_err, float(np.sqrt(np.mean(e ** 2))))
+    clean = out[False, True][1]
+    assert abs(out[False, True][0]) < 1e-3       # unbiased: the robust fit changes nothing
+    assert abs(out[False, True][1] - out[False, False][1]) < 0.02
+    assert abs(out[True, False][0]) > 7e-3 and out[True, False][1] > 2.0 * clean   # bent
+    assert abs(out[True, True][0]) < 5e-3 and out[True, True][1] < 1.25 * clean

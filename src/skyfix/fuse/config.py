@@ -77,6 +77,10 @@ class FuseConfig:
     # the sites see, as a time shift), as a fraction of its extent / speed. Measured on the
     # atsugi simulations (2026-12-12, 4 surveys): 2.6-3.6 %
     lag_prior_fraction: float = 0.03
+    # the group (apparent-lag) fit robust to a run of biased rays: the lag each corr_time_s
+    # block of epochs implies on its own is compared with the fit's, and blocks that
+    # disagree beyond their own sigma are down-weighted (Cauchy, iterated; skyfix.fuse.sync)
+    lag_block_robust: bool = True
     # fit the clocks a second time without the ray samples that the triangulation rejects
     # at the first fit's offsets, where they come in runs lasting clock_refit_min_run_s
     # (skyfix.fuse.core._without_misclosed; single outliers the fit's robust loss handles)

@@ -421,6 +421,8 @@ def estimate_group_offsets(members: dict[str, RayTrack], site_names: list[str],
     if not len(prob.t_all):
         return offsets, sigma, status
     x = _fit(prob, offsets, free, config, scan=False)
+    if config.lag_block_robust:
+        x = _block_robust_fit(prob, offsets, free, x, config)
     full = _put(offsets, free, x)
     prob.set_mask(full)
     s = _sigmas(prob, full, free, config)
@@ -471,6 +473,59 @@ def _fit(prob: _Problem, base: np.ndarray, free: list[int], config: FuseConfig,
         prob.set_mask(full(x))
     return _gauss_newton(lambda z: prob.residuals(full(z), weights),
                          lambda z: _weighted(prob.jacobian(full(z), free), weights), x, lim)
+
+
+def _block_robust_fit(prob: _Problem, base: np.ndarray, free: list[int], x: np.ndarray,
+                      config: FuseConfig, c: float = 2.385, iterations: int = 4) -> np.ndarray:
+    """The group fit again with blocks of ``corr_time_s`` down-weighted where the shift
+    they imply on their own disagrees with the fit's beyond their own sigma.
+
+    A blob that misses part of the aircraft for a fraction of a second (a wing cut by
+    detection on a close pass) moves one site's centroid along the track: with two sites
+    that is, over the run, exactly a time shift, so its residuals stay small while its
+    epochs, where the angular rate is highest, carry most of the lag's information. The
+    centroid errors are correlated over ``corr_time_s``: each block of that length is one
+    independent look at the lag, and a block whose own (linearized, Gauss-Newton) shift
+    lies z of its sigmas from the fit's gets weight
+    ``1 / (1 + (z / c)^2)`` (Cauchy, c = 2.385: 95 % efficiency on Gaussian errors),
+    z in units of the blocks' robust scatter (1.4826 x median), iterated. A block's
+    largest z over the free sites decides its weight.
+    """
+    t = prob.t_all
+    E = len(t)
+    L = config.corr_time_s
+    if E < 2 or not L > 0:
+        return x
+    block = np.floor((t - t.min()) / L).astype(int)
+    B = int(block.max()) + 1
+    if B < 3:
+        return x
+    nf = len(free)
+    for _ in range(iterations):
+        full = _put(base, free, x)
+        r = prob.residuals(full).reshape(E, -1)
+        J = prob.jacobian(full, free).reshape(E, -1, nf)
+        g = np.einsum("ek,eki->ei", r, J)
+        info = np.einsum("eki,eki->ei", J, J)
+        Ib = np.stack([np.bincount(block, info[:, i], B) for i in range(nf)], -1)
+        Gb = np.stack([np.bincount(block, g[:, i], B) for i in range(nf)], -1)
+        has = Ib > 0
+        dx = np.where(has, -Gb / np.where(has, Ib, 1.0), 0.0)
+        z = (np.abs(dx) * np.sqrt(Ib)).max(-1)
+        # in units of the blocks' own robust scatter, not of the rays' sigmas: those may
+        # overstate the errors (scaled by the residual variance they would still hide a run)
+        scale = 1.4826 * float(np.median(z[has.any(-1)]))
+        if not scale > 0:
+            break
+        z = z / scale
+        wb = 1.0 / (1.0 + (z / c) ** 2)
+        x_new = _fit(prob, _put(base, free, x), free, config, scan=False,
+                     weights=np.sqrt(wb[block]))
+        if np.all(np.abs(x_new - x) < 2e-5):
+            x = x_new
+            break
+        x = x_new
+    return x
 
 
 def _weighted(J, weights):
