@@ -21,7 +21,9 @@ With ``split_depth > 0`` (6 by default; 0 = off) tracks are then cut where their
 (:func:`split_where_motion_changes`: a bird that took over an aircraft's track at a crossing).
 With ``stop_min_s > 0`` (1 s by default) a moving track whose end (or start) stands still on
 one place is cut there (:func:`cut_where_it_stops`: an aircraft's track left on the treeline
-blob the aircraft descended into).
+blob the aircraft descended into), and with ``ghost_frozen_px > 0`` (0.4 px) a track's end
+frozen to the pixel after it moved, the lag-difference ghost of an aircraft gone behind the
+skyline, is cut the same way.
 
 :func:`nearest_neighbour_tracks` is the simple baseline (greedy nearest neighbour on angular
 distance, no motion model), kept for comparison in tests and benchmarks.
@@ -48,7 +50,8 @@ _EPS6 = 1e-14 * np.eye(6)[None]
 _I1, _I2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 _Z_AXIS, _X_AXIS = np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]])
 # TrackerConfig fields where 0 (off) is allowed
-_ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s", "size_cost_sigma_ln"}
+_ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s", "size_cost_sigma_ln",
+            "ghost_frozen_px", "ghost_min_occluded"}
 
 
 def _expected(name: str) -> str:
@@ -111,6 +114,21 @@ class TrackerConfig:
         an aircraft's (docs/identify.md)
     stop_min_detections, stop_spread_px, stop_window_s, stop_min_rate_px_s,
     stop_rate_ratio : see ``stop_min_s``
+    ghost_frozen_px : the frame-difference ghost at a track's end (0 = off; needs
+        ``stop_min_s > 0``): a tail of at least ``ghost_min_s`` and ``ghost_min_detections``
+        (a ghost lasts about one lag period, so it may be shorter than ``stop_min_s``) of
+        which at least ``ghost_frozen_fraction`` lie within ``ghost_frozen_px`` pixels of
+        the tail's median direction, ``ghost_moved_px`` or more away from where the track was
+        ``ghost_lookback_s`` before the tail began, is cut off as a still piece. In lag mode the
+        reference frame still shows an aircraft that went behind the skyline for one lag
+        period: the changed region stays, the blob measured there is the static structure,
+        fixed to a fraction of a pixel; a slow far aircraft's centroid drifts and wanders by
+        its noise (docs/identify.md)
+    ghost_min_s, ghost_min_detections, ghost_frozen_fraction, ghost_moved_px,
+    ghost_lookback_s : see ``ghost_frozen_px``
+    ghost_min_occluded : the tail's mean ``occluded_frac`` (the fraction of the blob's outer
+        ring that is masked, cut or static structure) must be at least this (where the
+        detections have that column; 0 = no such condition): a ghost sits on the structure
     """
 
     sigma_meas_deg: float = 0.25
@@ -142,6 +160,13 @@ class TrackerConfig:
     stop_window_s: float = 0.5
     stop_min_rate_px_s: float = 10.0
     stop_rate_ratio: float = 0.2
+    ghost_frozen_px: float = 0.4
+    ghost_min_s: float = 0.5
+    ghost_min_detections: int = 12
+    ghost_frozen_fraction: float = 0.9
+    ghost_moved_px: float = 5.0
+    ghost_lookback_s: float = 2.0
+    ghost_min_occluded: float = 0.2
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -149,6 +174,12 @@ class TrackerConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v < 0 or (v == 0 and f.name not in _ZERO_OK):
                 raise ConfigError(None, f"tracker.{f.name}", _expected(f.name), v)
+        if self.ghost_frozen_fraction > 1:
+            raise ConfigError(None, "tracker.ghost_frozen_fraction", "a fraction in (0, 1]",
+                              self.ghost_frozen_fraction)
+        if self.ghost_min_occluded > 1:
+            raise ConfigError(None, "tracker.ghost_min_occluded", "a fraction in [0, 1]",
+                              self.ghost_min_occluded)
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where: str = "tracker") -> "TrackerConfig":
@@ -697,7 +728,9 @@ def track_with_still_pieces(df: pd.DataFrame, config: TrackerConfig | dict | Non
         tid, part = split_where_motion_changes(tid, part, t, rays, config)
     still = np.zeros(len(df), bool)
     if config.stop_min_s > 0:
-        tid, part, still = cut_where_it_stops(tid, part, t, rays, rad_per_px(df), config)
+        occ = df["occluded_frac"].to_numpy(float) if "occluded_frac" in df else None
+        tid, part, still = cut_where_it_stops(tid, part, t, rays, rad_per_px(df), config,
+                                              occluded_frac=occ)
     out["track_id"], out["part_of_track"] = tid, part
     return out, still
 
@@ -837,14 +870,53 @@ def _still_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig) -
     return int(k[np.argmax(ok)])
 
 
+def _ghost_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig,
+                occ: np.ndarray | None = None) -> int | None:
+    """Index where a track's frozen frame-difference ghost starts (primaries sorted by
+    time), or None (see ``TrackerConfig.ghost_frozen_px``).
+
+    Going back from the end, the earliest k of the run of tails rays[k:] (at least
+    ghost_min_s, ghost_min_detections) with a ``ghost_frozen_fraction`` of their rays within
+    ``ghost_frozen_px`` of the tail's median direction (and a mean ``occ`` of at least
+    ``ghost_min_occluded``); the track, ``ghost_lookback_s`` before k, was ``ghost_moved_px`` or
+    more from that direction.
+    """
+    n = len(t)
+    if c.ghost_frozen_px <= 0 or n < c.ghost_min_detections + 5 or t[-1] - t[0] < c.ghost_min_s:
+        return None
+    tol = c.ghost_frozen_px * rad_px
+    ks = np.arange(5, n - c.ghost_min_detections + 1)
+    ks = ks[t[-1] - t[ks] >= c.ghost_min_s]
+    best, med_best = None, None
+    for k in ks[::-1]:
+        tail = r[k:]
+        med = np.median(tail, axis=0)
+        med = med / max(float(np.linalg.norm(med)), 1e-300)
+        if np.mean(np.linalg.norm(tail - med, axis=1) <= tol) < c.ghost_frozen_fraction:
+            break
+        if occ is not None and c.ghost_min_occluded > 0 \
+                and not np.nanmean(occ[k:]) >= c.ghost_min_occluded:
+            break
+        best, med_best = int(k), med
+    if best is None:
+        return None
+    j = int(np.searchsorted(t, t[best] - c.ghost_lookback_s, "left"))
+    if j >= best or np.linalg.norm(r[j] - med_best) < c.ghost_moved_px * rad_px:
+        return None
+    return best
+
+
 def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.ndarray,
-                       rays: np.ndarray, rad_px: float, config: TrackerConfig
+                       rays: np.ndarray, rad_px: float, config: TrackerConfig,
+                       occluded_frac: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cut moving tracks where they come to a dead stop (see ``TrackerConfig.stop_min_s``).
 
     A track whose last (or first) stretch stands still on one place, right after (before)
     moving, is cut there: the still piece becomes its own track. ``rad_px`` is the angular
-    size of a pixel (:func:`rad_per_px`). Returns new ``track_id``, ``part_of_track``
+    size of a pixel (:func:`rad_per_px`). A track's end frozen on one pixel after it moved,
+    the frame-difference ghost (``TrackerConfig.ghost_frozen_px``; ``occluded_frac`` per
+    detection, optional), is cut the same way. Returns new ``track_id``, ``part_of_track``
     (consecutive from 0 in order of first detection; parts follow their track's cut) and a
     bool mask of the detections in still pieces.
     """
@@ -859,6 +931,10 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
             r = r[np.argsort(t[r], kind="stable")]
             if tail:
                 j = _still_tail(t[r], rays[r], rad_px, config)
+                g = _ghost_tail(t[r], rays[r], rad_px, config,
+                                None if occluded_frac is None else occluded_frac[r])
+                if j is None or (g is not None and g < j):
+                    j = g
                 if j is None:
                     continue
                 tc = 0.5 * (t[r[j - 1]] + t[r[j]])
