@@ -63,7 +63,7 @@ def test_two_blobs_of_one_size_are_tracked_as_before():
 
 
 def test_size_cost_settings():
-    assert TrackerConfig().size_cost_sigma_ln == 0.0  # off by default: see docs/identify.md
+    assert TrackerConfig().size_cost_sigma_ln == 1.0  # on by default: see docs/identify.md
     assert TrackerConfig.from_dict({"size_cost_sigma_ln": 0}).size_cost_sigma_ln == 0.0
     with pytest.raises(ConfigError, match="size_cost_sigma_ln"):
         TrackerConfig.from_dict({"size_cost_sigma_ln": -0.5})

@@ -153,7 +153,7 @@ class TrackerConfig:
     split_min_detections: int = 15
     max_size_ratio: float = 30.0
     size_ratio_floor_deg: float = 1.0
-    size_cost_sigma_ln: float = 0.0
+    size_cost_sigma_ln: float = 1.0
     stop_min_s: float = 1.0
     stop_min_detections: int = 20
     stop_spread_px: float = 1.5
