@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -603,8 +604,8 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
         done = [_identify_one(out_dir, site, config, clf) for site in sites]
     for site, p, line in done:
         result[site] = p
-        if progress:
-            log.warning("%s", line)
+        if progress:  # a progress line, as the other stages print theirs (not a warning)
+            print(line, file=sys.stderr, flush=True)
     return result
 
 
