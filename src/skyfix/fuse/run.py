@@ -276,7 +276,10 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
              for site in dict.fromkeys(r.site for r in refinements)]
     for n in notes:
         log.warning("%s", n)
-    return write_outputs(out_dir, survey, result, time.perf_counter() - t0, notes)
+    # the last pass wrote every output: only the summary gains the notes
+    (out_dir / "summary.txt").write_text(
+        _summary(result, traj, survey, time.perf_counter() - t0, notes))
+    return traj
 
 
 def _center_text(cam, applied: list) -> str:
