@@ -870,6 +870,9 @@ def _still_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig) -
     return int(k[np.argmax(ok)])
 
 
+GHOST_MAX_S = 10.0  # longest frozen tail _ghost_tail considers (s)
+
+
 def _ghost_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig,
                 occ: np.ndarray | None = None) -> int | None:
     """Index where a track's frozen frame-difference ghost starts (primaries sorted by
@@ -886,7 +889,10 @@ def _ghost_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig,
         return None
     tol = c.ghost_frozen_px * rad_px
     ks = np.arange(5, n - c.ghost_min_detections + 1)
-    ks = ks[t[-1] - t[ks] >= c.ghost_min_s]
+    # a ghost lasts about one lag period; a longer still end is the stop cut's (stop_min_s),
+    # and scanning every tail of a long still track costs O(n^2) (1 s for 5000 detections)
+    dt = t[-1] - t[ks]
+    ks = ks[(dt >= c.ghost_min_s) & (dt <= GHOST_MAX_S)]
     best, med_best = None, None
     for k in ks[::-1]:
         tail = r[k:]
