@@ -255,3 +255,43 @@ def test_video_rows_in_frame_order_with_crops_of_their_own_frame(tmp_path):
         ref = _crop_png(frames[k], int(r.bbox_x_px), int(r.bbox_y_px), int(r.bbox_w_px),
                         int(r.bbox_h_px), cfg)
         assert r.crop_png == ref and png.shape[0] >= 16
+
+
+def test_blob_of_a_mostly_hidden_aircraft_counts_neither_way():
+    # an aircraft sinking behind the treeline: 15 % of it unhidden (the truth's "not visible",
+    # not required for recall); its visible part's blob is that aircraft, not a false one
+    hidden = dict(_label(0, "aircraft", 60, 50, size=12.0, vf=0.15, box=(55, 48, 12, 4)),
+                  visible=False)
+    gone = dict(_label(1, "aircraft", 60, 50, vf=0.0, box=(0, 0, 0, 0)), visible=False)
+    dets = _dets([(0, 61.0, 50.0, 30.0),    # the visible part's blob: hidden, neither way
+                  (0, 90.0, 50.0, 30.0),    # far from it: false
+                  (0, 58.0, 49.0, 4000.0),  # far larger than the part (a tree): false
+                  (1, 61.0, 50.0, 30.0)])   # nothing of the aircraft unhidden: false
+    _, d = match_detections(dets, pd.DataFrame([hidden, gone]))
+    assert list(d["truth_class"]) == ["aircraft-hidden", "", "", ""]
+    # older labels without visible_fraction: as before, unmatched
+    _, d = match_detections(dets, pd.DataFrame([hidden, gone]).drop(columns="visible_fraction"))
+    assert list(d["truth_class"]) == ["", "", "", ""]
+
+
+def test_identify_evaluation_skips_hidden_aircraft_blobs(tmp_path):
+    from skyfix.identify.evaluate import evaluate_identify
+
+    hidden = dict(_label(1, "aircraft", 60, 50, size=12.0, vf=0.15, box=(55, 48, 12, 4)),
+                  visible=False)
+    labels = pd.DataFrame([_label(0, "aircraft", 40, 50, size=12.0, box=(35, 48, 12, 4)),
+                           hidden])
+    labels["object_id"] = 1
+    (tmp_path / "truth" / "A").mkdir(parents=True)
+    labels.to_parquet(tmp_path / "truth" / "A" / "labels.parquet")
+    dets = _dets([(0, 40.0, 50.0, 30.0), (1, 61.0, 50.0, 30.0), (1, 150.0, 20.0, 30.0)])
+    dets["track_id"] = [0, 0, 1]
+    dets["class"] = ["aircraft", "aircraft", "aircraft"]
+    (tmp_path / "run" / "identify").mkdir(parents=True)
+    dets.to_parquet(tmp_path / "run" / "identify" / "A.parquet")
+    res = evaluate_identify(tmp_path / "run", tmp_path)
+    c = res["detections"]
+    # the hidden part's blob is neither a true nor a false positive; the far blob is false
+    assert (c["tp"], c["fp"], c["n_aircraft"] + c["n_other"]) == (1, 1, 2)
+    assert res["per_site"]["A"]["n_hidden"] == 1
+    assert res["per_site"]["A"]["hidden_labelled_aircraft"] == 1

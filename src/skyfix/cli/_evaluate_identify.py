@@ -3,7 +3,8 @@
 Detection level: every detection of ``OUT/identify/<site>.parquet`` is matched to the
 simulator's labels (the same matcher as ``evaluate detect``) and the aircraft / other
 decision is laid out as the paper's Table 3 (recall, precision, total accuracy); partial
-second detections inside an aircraft's box count neither way. Track level: aircraft passes
+second detections inside an aircraft's box, and blobs of an aircraft that is mostly hidden
+(under 20 % of it unhidden: not required for recall), count neither way. Track level: aircraft passes
 found (an aircraft-class track whose majority object is that aircraft) and false aircraft
 tracks, per site and in all.
 """

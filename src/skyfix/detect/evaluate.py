@@ -22,7 +22,9 @@ swaying part of a large object. Candidates are taken nearest first, one-to-one. 
   = matched to no truth object and not inside any truth object's box, or a second (partial)
   detection inside an aircraft's box. Detections of birds, insects, cars and trees (matched,
   or inside their drawn box) are real moving objects (the identify stage's job), so they
-  count neither way;
+  count neither way; so do blobs of an aircraft that is mostly hidden (under
+  ``VISIBLE_MIN_FRACTION`` of it unhidden: not required for recall) inside its visible part's
+  box ("aircraft-hidden");
 - centroid error: distance from the detection's barycentre to the truth barycentre
   (``centroid_u_px, centroid_v_px`` when the labels have them, else ``u_px, v_px``); the RMS
   is over aircraft spanning >= ``min_size_px``.
@@ -50,9 +52,11 @@ import pandas as pd
 from skyfix.errors import DataError
 
 __all__ = ["DetectionEvaluation", "evaluate_detections", "match_detections", "area_compatible",
-           "label_conditions",
+           "label_conditions", "HIDDEN",
            "DEFAULT_RANGE_BINS_M", "DEFAULT_CONTRAST_BINS"]
 
+#: truth class of a blob of a mostly hidden aircraft (counted neither way)
+HIDDEN = "aircraft-hidden"
 DEFAULT_RANGE_BINS_M = (0.0, 250.0, 500.0, 1000.0, 2000.0, 5000.0, math.inf)
 DEFAULT_CONTRAST_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, math.inf)  # grey levels
 
@@ -81,7 +85,8 @@ class DetectionEvaluation:
         lines += [f"aircraft labels {o['n_truth']}, matched {o['n_matched']}, "
                  f"recall {_pct(o['recall'])}, precision {_pct(o['precision'])} "
                  f"({o['n_false']} false detections of which {o['n_parts']} second parts of an "
-                 f"aircraft; {o['n_other']} of other moving objects)",
+                 f"aircraft; {o['n_other']} of other moving objects; "
+                 f"{o.get('n_hidden', 0)} of mostly hidden aircraft, counted neither way)",
                  f"centroid error (aircraft >= {o['min_size_px']:g} px): RMS "
                  f"{_f(o['centroid_rms_px'])} px, median {_f(o['centroid_median_px'])} px "
                  f"over {o['n_centroid']}", ""]
@@ -218,7 +223,41 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *,
         part = dict(zip(b["det_id"], b["c"]))
         sel = dets["truth_class"] == ""
         dets.loc[sel, "truth_class"] = [part.get(k, "") for k in dets.loc[sel, "det_id"]]
+    hidden = _hidden_aircraft(dets, labels, keys, use_area, aircraft_class,
+                              match_area_factor, match_area_min_px)
+    if hidden:
+        sel = dets["truth_class"] == ""
+        dets.loc[sel, "truth_class"] = [HIDDEN if k in hidden else ""
+                                        for k in dets.loc[sel, "det_id"]]
     return out, dets
+
+
+def _hidden_aircraft(dets: pd.DataFrame, labels: pd.DataFrame, keys: list, use_area: bool,
+                     aircraft_class: str, match_area_factor: float,
+                     match_area_min_px: float) -> set:
+    """det_ids of unmatched blobs inside the visible part of a mostly hidden aircraft.
+
+    An aircraft with under ``VISIBLE_MIN_FRACTION`` of its silhouette unhidden (sinking behind
+    the treeline) is not required for recall, but a blob of its visible part is that aircraft:
+    labelling it aircraft is not a false detection, and labelling it other is no miss. Such
+    blobs (inside the visible part's box + 2 px, area compatible with it) count neither way.
+    """
+    if "visible_fraction" not in labels or "bbox_x_px" not in labels:
+        return set()
+    h = labels[~labels["visible"].astype(bool) & (labels["class"] == aircraft_class)
+               & (labels["visible_fraction"] > 0) & (labels["bbox_w_px"] > 0)]
+    free = dets[dets["truth_class"] == ""]
+    if h.empty or free.empty:
+        return set()
+    b = free[keys + ["det_id", "u_px", "v_px"] + (["area_px"] if use_area else [])].merge(
+        h[keys + ["bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]], on=keys)
+    inside = ((b.u_px >= b.bbox_x_px - 2) & (b.u_px <= b.bbox_x_px + b.bbox_w_px + 2)
+              & (b.v_px >= b.bbox_y_px - 2) & (b.v_px <= b.bbox_y_px + b.bbox_h_px + 2))
+    if use_area:
+        inside &= area_compatible(b["area_px"], b["bbox_w_px"], b["bbox_h_px"],
+                                  match_area_factor=match_area_factor,
+                                  match_area_min_px=match_area_min_px)
+    return set(b.loc[inside, "det_id"].tolist())
 
 
 def label_conditions(labels: pd.DataFrame, aircraft: pd.DataFrame,
@@ -355,13 +394,16 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
     big = hit[hit["size_px"] >= min_size_px]
     n_tp = int((d["truth_class"] == aircraft_class).sum())
     n_fp = int(((d["truth_class"] == "") | (d["truth_class"] == "aircraft-part")).sum())
+    n_hidden = int((d["truth_class"] == HIDDEN).sum())
     overall = {
         "sites": list(sites), "n_truth": len(air), "n_matched": len(hit),
         "recall": len(hit) / len(air) if len(air) else float("nan"),
         "precision": n_tp / (n_tp + n_fp) if n_tp + n_fp else float("nan"),
         "n_detections": len(d), "n_false": n_fp,
         "n_parts": int((d["truth_class"] == "aircraft-part").sum()),
-        "n_other": int((~d["truth_class"].isin(["", aircraft_class, "aircraft-part"])).sum()),
+        "n_hidden": n_hidden,
+        "n_other": int((~d["truth_class"].isin(["", aircraft_class, "aircraft-part", HIDDEN])
+                        ).sum()),
         "min_size_px": min_size_px, "n_centroid": len(big),
         "centroid_rms_px": (float(np.sqrt(np.mean(big["err_px"] ** 2))) if len(big)
                             else float("nan")),

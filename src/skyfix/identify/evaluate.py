@@ -153,8 +153,10 @@ def evaluate_identify(out_dir: str | Path, truth_dir: str | Path, *, sites=None)
 
     Detections are matched to visible truth objects with
     :func:`skyfix.detect.evaluate.match_detections`; unmatched detections count as "other";
-    second, partial detections inside an aircraft's box ("aircraft-part") count neither way
-    (reported as n_parts, parts_labelled_aircraft).
+    second, partial detections inside an aircraft's box ("aircraft-part") and blobs of a mostly
+    hidden aircraft ("aircraft-hidden": under 20 % of it unhidden, so not required for recall)
+    count neither way (reported as n_parts, parts_labelled_aircraft, n_hidden,
+    hidden_labelled_aircraft).
 
     Returns
     -------
@@ -166,7 +168,7 @@ def evaluate_identify(out_dir: str | Path, truth_dir: str | Path, *, sites=None)
     """
     import pandas as pd
 
-    from skyfix.detect.evaluate import match_detections
+    from skyfix.detect.evaluate import HIDDEN, match_detections
 
     out_dir, truth_dir = Path(out_dir), Path(truth_dir)
     if (truth_dir / "truth").is_dir():
@@ -186,10 +188,13 @@ def evaluate_identify(out_dir: str | Path, truth_dir: str | Path, *, sites=None)
         dets["object_id"] = dets["det_id"].map(obj).fillna(-1).astype(np.int64)
         # second, partial detections of an aircraft (inside its box) count neither way
         parts = (dets["truth_class"] == "aircraft-part").to_numpy()
+        # so do blobs of a mostly hidden aircraft (sinking behind the treeline)
+        hidden = (dets["truth_class"] == HIDDEN).to_numpy()
         truth_air = (dets["truth_class"] == "aircraft").to_numpy()
         pred_air = (dets["class"] == "aircraft").to_numpy()
-        all_t.append(truth_air[~parts])
-        all_p.append(pred_air[~parts])
+        keep = ~(parts | hidden)
+        all_t.append(truth_air[keep])
+        all_p.append(pred_air[keep])
         found, false_tracks, n_air_tracks = set(), 0, 0
         tracks = dets[dets.track_id >= 0].groupby("track_id")
         for _, g in tracks:
@@ -203,8 +208,10 @@ def evaluate_identify(out_dir: str | Path, truth_dir: str | Path, *, sites=None)
                 else:
                     false_tracks += 1
         passes = set(dets.loc[truth_air, "object_id"].astype(int))
-        s = {"detections": confusion_table(truth_air[~parts], pred_air[~parts]),
+        s = {"detections": confusion_table(truth_air[keep], pred_air[keep]),
              "n_parts": int(parts.sum()), "parts_labelled_aircraft": int((parts & pred_air).sum()),
+             "n_hidden": int(hidden.sum()),
+             "hidden_labelled_aircraft": int((hidden & pred_air).sum()),
              "n_aircraft_passes": len(passes), "passes_found": len(found & passes),
              "false_aircraft_tracks": false_tracks, "n_tracks": int(tracks.ngroups),
              "n_aircraft_tracks": n_air_tracks}
