@@ -729,8 +729,9 @@ def track_with_still_pieces(df: pd.DataFrame, config: TrackerConfig | dict | Non
     still = np.zeros(len(df), bool)
     if config.stop_min_s > 0:
         occ = df["occluded_frac"].to_numpy(float) if "occluded_frac" in df else None
+        area = df["area_px"].to_numpy(float) if "area_px" in df else None
         tid, part, still = cut_where_it_stops(tid, part, t, rays, rad_per_px(df), config,
-                                              occluded_frac=occ)
+                                              occluded_frac=occ, area_px=area)
     out["track_id"], out["part_of_track"] = tid, part
     return out, still
 
@@ -912,19 +913,113 @@ def _ghost_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig,
     return best
 
 
+STILL_GAP_S = 0.5  # a track lost this long (s) after a still stretch ends its tail there
+
+
+def _still_end(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig
+               ) -> tuple[int, int] | None:
+    """The still tail [j, e) of a track (primaries sorted by ``t``, which may be negated
+    for the track's head), or None: :func:`_still_tail` of the whole track (e = n), else of
+    the track up to a gap of at least ``STILL_GAP_S`` (the latest such end first).
+
+    An aircraft that goes behind a treeline leaves its track on the tree's blob, which stands
+    still; the tracker then coasts, and may take up a later blob (the aircraft seen again
+    between the trees, another object) seconds later and elsewhere. The still stretch is a
+    tail all the same: what follows the gap is a new acquisition, not the still blob moving.
+    """
+    n = len(t)
+    j = _still_tail(t, r, rad_px, c)
+    if j is not None:
+        return j, n
+    m = c.stop_min_detections
+    ends = np.nonzero(np.abs(np.diff(t)) >= STILL_GAP_S)[0] + 1
+    ends = ends[ends >= m + 5]
+    if len(ends) == 0:
+        return None
+    # cheap screen: the last stop_min_detections before the gap stand still
+    cr = np.concatenate([np.zeros((1, 3)), np.cumsum(r, axis=0)])
+    mean = (cr[ends] - cr[ends - m]) / m
+    spread = np.sqrt(np.clip(1.0 - np.sum(mean * mean, axis=1), 0.0, None))
+    for e in ends[spread <= c.stop_spread_px * rad_px][::-1]:
+        j = _still_tail(t[:e], r[:e], rad_px, c)
+        if j is not None:
+            return j, int(e)
+    return None
+
+
+MERGE_AREA_STEP = 2.0  # a merge: the blob's area at least doubles from one detection ...
+MERGE_JUMP_SIZE = 0.5  # ... and its centroid jumps by half the merged blob's size or more
+MERGE_KEEP_AREA = 1.5  # the tail stays merged: its median area this times the area before
+MERGE_SPREAD_SIZE = 0.25  # ... and stands on the structure: RMS spread <= this x its size
+
+
+def _merged_tail(t: np.ndarray, r: np.ndarray, area: np.ndarray, rad_px: float,
+                 c: TrackerConfig) -> int | None:
+    """Index where a track's tail merged with static structure starts (primaries sorted by
+    ``t``), or None.
+
+    The earliest k where the blob's area at least doubles (``MERGE_AREA_STEP``, against the
+    median of the 5 detections before) while its centroid jumps by at least
+    ``MERGE_JUMP_SIZE`` times the merged blob's linear size (sqrt of its area) and five times
+    the track's motion per detection before; the tail rays[k:] (at least ``ghost_min_s`` and
+    ``ghost_min_detections``) stays merged (median area at least ``MERGE_KEEP_AREA`` times
+    the median of the 10 detections before k) and stands still on the structure (RMS spread
+    about its mean direction at most ``MERGE_SPREAD_SIZE`` times its linear size).
+
+    An aircraft that goes behind a treeline or a building leaves its track on the blob of
+    the aircraft merged with the structure: that blob's centroid is the structure's as much
+    as the aircraft's, it stays where the structure is while the aircraft goes on (atsugi
+    seed 1, site A, frames 524-556: the area 174 -> 371 px, the centroid 25 px toward the
+    trees, then still within 2.5 px for 1 s). An object's own image does not grow twofold and
+    move by half its size between two frames.
+    """
+    n = len(t)
+    m = c.ghost_min_detections
+    if n < m + 5 or area is None:
+        return None
+    a = np.asarray(area, float)
+    ks = np.arange(5, n - m + 1)
+    ks = ks[t[-1] - t[ks] >= c.ghost_min_s]
+    if len(ks) == 0:
+        return None
+    # the area steps (vectorized: a long clutter track has thousands of detections; a NaN
+    # area makes no step)
+    before = np.median(np.lib.stride_tricks.sliding_window_view(a, 5)[ks - 5], axis=1)
+    ks = ks[a[ks] >= MERGE_AREA_STEP * before]
+    cr = np.concatenate([np.zeros((1, 3)), np.cumsum(r, axis=0)])
+    for k in ks.tolist():
+        jump = float(np.linalg.norm(r[k] - r[k - 1]))
+        step = float(np.median(np.linalg.norm(np.diff(r[k - 5:k], axis=0), axis=1)))
+        size = math.sqrt(a[k]) * rad_px
+        if jump < MERGE_JUMP_SIZE * size or jump < 5 * step:
+            continue
+        tail = a[k:]
+        if not np.nanmedian(tail) >= MERGE_KEEP_AREA * np.nanmedian(a[max(0, k - 10):k]):
+            continue
+        mean = (cr[-1] - cr[k]) / (n - k)
+        spread = math.sqrt(max(0.0, 1.0 - float(mean @ mean)))
+        if spread <= MERGE_SPREAD_SIZE * math.sqrt(np.nanmedian(tail)) * rad_px:
+            return k
+    return None
+
+
 def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.ndarray,
                        rays: np.ndarray, rad_px: float, config: TrackerConfig,
-                       occluded_frac: np.ndarray | None = None
+                       occluded_frac: np.ndarray | None = None,
+                       area_px: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cut moving tracks where they come to a dead stop (see ``TrackerConfig.stop_min_s``).
 
     A track whose last (or first) stretch stands still on one place, right after (before)
     moving, is cut there: the still piece becomes its own track. ``rad_px`` is the angular
-    size of a pixel (:func:`rad_per_px`). A track's end frozen on one pixel after it moved,
-    the frame-difference ghost (``TrackerConfig.ghost_frozen_px``; ``occluded_frac`` per
-    detection, optional), is cut the same way. Returns new ``track_id``, ``part_of_track``
-    (consecutive from 0 in order of first detection; parts follow their track's cut) and a
-    bool mask of the detections in still pieces.
+    size of a pixel (:func:`rad_per_px`). A still stretch that ends where the track was lost
+    for ``STILL_GAP_S`` or more is cut the same way, and what the tracker took up after the
+    gap stays (:func:`_still_end`). A track's end frozen on one pixel after it moved, the
+    frame-difference ghost (``TrackerConfig.ghost_frozen_px``; ``occluded_frac`` per
+    detection, optional), is cut the same way, and so is a tail merged with static structure
+    (:func:`_merged_tail`; ``area_px`` per detection, optional). Returns new ``track_id``,
+    ``part_of_track`` (consecutive from 0 in order of first detection; parts follow their
+    track's cut) and a bool mask of the detections in still pieces.
     """
     tid, part = np.asarray(track_id).copy(), np.asarray(part_of_track).copy()
     still = np.zeros(len(tid), bool)
@@ -936,22 +1031,32 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
             r = np.nonzero(tid == k)[0]
             r = r[np.argsort(t[r], kind="stable")]
             if tail:
-                j = _still_tail(t[r], rays[r], rad_px, config)
+                je = _still_end(t[r], rays[r], rad_px, config)
+                j, e = je if je is not None else (None, len(r))
                 g = _ghost_tail(t[r], rays[r], rad_px, config,
                                 None if occluded_frac is None else occluded_frac[r])
                 if j is None or (g is not None and g < j):
-                    j = g
+                    j, e = g, len(r)
+                if area_px is not None:
+                    g = _merged_tail(t[r], rays[r], area_px[r], rad_px, config)
+                    if g is not None and (j is None or g < j):
+                        j, e = g, len(r)
                 if j is None:
                     continue
                 tc = 0.5 * (t[r[j - 1]] + t[r[j]])
                 side = t > tc
+                if e < len(r):  # a still stretch up to a gap: what follows stays
+                    side &= t < 0.5 * (t[r[e - 1]] + t[r[e]])
             else:
                 rr = r[::-1]
-                j = _still_tail(-t[rr], rays[rr], rad_px, config)
-                if j is None:
+                je = _still_end(-t[rr], rays[rr], rad_px, config)
+                if je is None:
                     continue
+                j, e = je
                 tc = 0.5 * (t[rr[j - 1]] + t[rr[j]])
                 side = t < tc
+                if e < len(rr):
+                    side &= t > 0.5 * (t[rr[e - 1]] + t[rr[e]])
             m_tid, m_part = (tid == k) & side, (part == k) & side
             tid[m_tid] = nxt
             part[m_part] = nxt
