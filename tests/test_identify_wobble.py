@@ -122,7 +122,7 @@ def test_wobble_term_value_fades_with_blob_size_and_costs_nothing_within_toleran
     c = DecisionConfig()
     base = list(_TRACKS[0])
     rows = []
-    for k, (px, wob) in enumerate([(2.0, 0.5), (2.0, 1.5), (6.0, 1.5), (8.0, 5.0), (12.0, 9.0)]):
+    for k, (px, wob) in enumerate([(2.0, 0.35), (2.0, 1.5), (6.0, 1.5), (8.0, 5.0), (12.0, 9.0)]):
         r = list(base)
         r[0], r[14], r[16] = str(k), px, wob
         rows.append(tuple(r))
@@ -130,7 +130,7 @@ def test_wobble_term_value_fades_with_blob_size_and_costs_nothing_within_toleran
     _, d0 = _decide(IdentifyConfig(decision=DecisionConfig(w_wobble=0)), rows)
     pen = (d0.score - d.score).to_numpy()
     tol = lambda px: c.wobble_tolerance_px + c.wobble_size_fraction * px  # noqa: E731
-    assert pen[0] == pytest.approx(0.0, abs=1e-12)           # 0.5 px <= tol(2 px) = 0.6
+    assert pen[0] == pytest.approx(0.0, abs=1e-12)           # 0.35 px <= tol(2 px) = 0.4
     assert pen[1] == pytest.approx(c.w_wobble * (1 - 2 / 8) * (1.5 - tol(2)) / tol(2))
     assert pen[2] == pytest.approx(c.w_wobble * (1 - 6 / 8) * (1.5 - tol(6)) / tol(6))
     assert pen[3] == pytest.approx(0.0, abs=1e-12) and pen[4] == pytest.approx(0.0, abs=1e-12)

@@ -123,6 +123,25 @@ class DecisionConfig:
     (an aircraft's image grows as 1 / range^2, a few times over 1.5 s even on a close pass;
     a merge adds a tree's or a cloud edge's area at once). ``merged_area_ratio = 0``: off.
 
+    Merged with structure (``structure_*``; ``run.structure_merges``): a detection labelled
+    aircraft whose area exceeds ``structure_area_ratio`` (2) times the lower quartile of an
+    aircraft track's own areas within ``merged_window_s``, whose direction lies off that
+    track's path (fitted over ``structure_fit_s`` on its not-enlarged detections) by more
+    than ``structure_offset_fraction`` (0.35) of its blob size plus ``structure_offset_px``,
+    yet holds the aircraft, and that begins (or ends) with such a jump in area against the
+    track's nearest own blob within ``structure_step_s`` (a close pass grows smoothly), is
+    the aircraft merged with a tree or a building: it leaves the track as "other". Another
+    aircraft track inside the track's span that moved less than ``structure_anchor_ratio``
+    of it (anchored to the structure) is tested the same way; a track at least half of
+    whose detections are such merges goes whole. ``structure_area_ratio = 0``: off.
+
+    Lag ghosts (``ghost_*``; ``run.lag_ghosts``): an aircraft track lasting at most
+    ``ghost_duration_ratio`` of another's whose detections (at least
+    ``ghost_path_fraction_min`` of them) lie within ``ghost_path_fraction`` of the other's
+    blob size of where it was ``ghost_min_delay_s`` to ``ghost_max_delay_s`` before is the
+    frame-difference ghost of that aircraft (the object in detect's reference frame): class
+    other. ``ghost_max_delay_s = 0``: off.
+
     A still piece cut off a moving track (``[tracker] stop_min_s``; ``still_piece`` in the
     track features) scores ``w_still`` less (0 = off): it is the static clutter the
     aircraft merged into, whose crops may still show part of the aircraft.
@@ -176,12 +195,23 @@ class DecisionConfig:
     extend_max_size_ratio: float = 30.0
     extend_size_floor_deg: float = 1.0
     w_still: float = 8.0
-    wobble_tolerance_px: float = 0.3
-    wobble_size_fraction: float = 0.15
+    wobble_tolerance_px: float = 0.2
+    wobble_size_fraction: float = 0.1
     w_wobble: float = 2.0
     wobble_cap: float = 4.0
     merged_area_ratio: float = 16.0
     merged_window_s: float = 1.5
+    structure_area_ratio: float = 2.0
+    structure_offset_fraction: float = 0.35
+    structure_offset_px: float = 2.0
+    structure_fit_s: float = 1.0
+    structure_anchor_ratio: float = 0.75
+    structure_step_s: float = 0.25
+    ghost_max_delay_s: float = 3.5
+    ghost_min_delay_s: float = 0.2
+    ghost_path_fraction: float = 0.35
+    ghost_path_fraction_min: float = 0.8
+    ghost_duration_ratio: float = 0.5
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where="decision") -> "DecisionConfig":

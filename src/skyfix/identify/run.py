@@ -10,6 +10,7 @@ track: features, CNN votes, class, confidence).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -21,13 +22,13 @@ from skyfix.errors import ConfigError, DataError
 from skyfix.identify.classify import Classifier
 from skyfix.identify.config import IdentifyConfig, load_identify_config
 from skyfix.identify.screen import hue_histograms, hue_screen
-from skyfix.identify.track import (blob_size_rad, rays_of, track_features,
+from skyfix.identify.track import (blob_size_rad, rad_per_px, rays_of, track_features,
                                    track_with_still_pieces)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["identify_site", "identify_run", "decide_tracks", "gated_path", "merged_blobs",
-           "REQUIRED_COLUMNS"]
+           "structure_merges", "lag_ghosts", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("t_unix_s", "ray_e", "ray_n", "ray_u")
 
@@ -354,6 +355,234 @@ def merged_blobs(t_unix_s: np.ndarray, area_px: np.ndarray, track_id: np.ndarray
     return out
 
 
+def structure_merges(t_unix_s: np.ndarray, rays: np.ndarray, area_px: np.ndarray,
+                     size_rad: np.ndarray, track_id: np.ndarray, part_of_track: np.ndarray,
+                     tracks, aircraft: np.ndarray, rad_px: float, config) -> np.ndarray:
+    """Blobs of an aircraft merged with static structure, whose centroid is off its path.
+
+    Parameters
+    ----------
+    t_unix_s : (N,) detection times (s)
+    rays : (N, 3) unit ENU rays
+    area_px : (N,) blob areas (pixels)
+    size_rad : (N,) blob angular sizes (rad, :func:`~skyfix.identify.track.blob_size_rad`)
+    track_id, part_of_track : (N,) after the gated path
+    tracks : ids of the aircraft tracks
+    aircraft : (N,) bool, the detections labelled aircraft so far
+    rad_px : angular size of a pixel (rad, :func:`~skyfix.identify.track.rad_per_px`)
+    config : DecisionConfig (``structure_*`` fields)
+
+    Returns
+    -------
+    (N,) bool mask of the detections labelled aircraft that are the aircraft merged with
+    something that does not move with it (a tree, the treeline, a building): for an aircraft
+    track ``k``, a detection labelled aircraft (``k``'s own, one of its parts, or one of
+    another aircraft track) at time t is such a merge when
+
+    * its area exceeds ``structure_area_ratio`` times the lower quartile of the areas of
+      ``k``'s own detections within ``merged_window_s`` of t (merges only add area; an
+      aircraft's own image grows smoothly, as 1 / range^2), and
+    * its direction lies off ``k``'s path at t by more than ``structure_offset_fraction``
+      times ``k``'s blob size there plus ``structure_offset_px`` pixels (centroid noise),
+      yet within its own half size plus ``k``'s size (it holds the aircraft): the structure
+      pulls the centroid toward itself, by a fraction of the merged blob's extent.
+
+    A merge begins (or ends) with a jump in area: such a detection is taken only where the
+    nearest of ``k``'s own detections that is no such candidate, within ``structure_step_s``
+    before it (or after it), is ``structure_area_ratio`` times smaller, or where it
+    continues a run of taken ones (no gap over ``structure_step_s``) that stays that many
+    times larger than that blob. A close pass grows smoothly, however large it gets, and its
+    path, extrapolated over a second, is outrun by its turn: it has no such jump.
+
+    Another aircraft track's detections are candidates when it lies within ``k``'s span and,
+    over ``structure_fit_s`` either side of the detection, moved less than
+    ``structure_anchor_ratio`` times ``k``'s own motion over the same stretch (the
+    merged blob is anchored to the structure: the tracker may follow it as a track of its
+    own while the aircraft's track goes on beside it).
+
+    ``k``'s path and size at t come from its own detections within ``structure_fit_s`` of t
+    that are not themselves too large (the same area test, or grown from such a one by less
+    than sqrt(``structure_area_ratio``) per ``structure_step_s``: an approach), a line in
+    time (a quadratic when they lie on both sides of t and there are at least 6), without
+    the detection itself. Such a blob is no image of the aircraft alone, and its centroid is not the
+    aircraft's direction (fusion would take it for that). An aircraft track at least half of
+    whose detections are such merges is the merge, followed as a track: all of it is taken.
+    """
+    c = config
+    t = np.asarray(t_unix_s, float)
+    a = np.asarray(area_px, float)
+    out = np.zeros(len(t), bool)
+    ratio, frac = c.structure_area_ratio, c.structure_offset_fraction
+    if ratio <= 0 or len(t) == 0:
+        return out
+    w_a, w_p = c.merged_window_s, c.structure_fit_s
+    noise = c.structure_offset_px * rad_px
+    aircraft = np.asarray(aircraft, bool)
+    for k in [int(v) for v in tracks]:
+        own = np.nonzero(track_id == k)[0]
+        if len(own) < 8:
+            continue
+        own = own[np.argsort(t[own], kind="stable")]
+        to, ao, ro, so = t[own], a[own], rays[own], size_rad[own]
+        lo = np.searchsorted(to, to - w_a, "left")
+        hi = np.searchsorted(to, to + w_a, "right")
+        q_own = np.array([np.nanquantile(ao[x:y], 0.25) for x, y in zip(lo, hi)])
+        clean = ao <= ratio * q_own
+        # an approach grows smoothly: a blob that grew from a clean one by less than
+        # sqrt(ratio) within structure_step_s is clean too (forward, then backward)
+        step = math.sqrt(ratio)
+        for seq in (range(1, len(to)), range(len(to) - 2, -1, -1)):
+            for i in seq:
+                p = i - 1 if seq.step == 1 else i + 1
+                if not clean[i] and clean[p] and abs(to[i] - to[p]) <= c.structure_step_s \
+                        and ao[i] <= step * ao[p]:
+                    clean[i] = True
+        # candidates: labelled aircraft within k's span: k's own, its parts, and the
+        # detections of other tracks that lie inside k's span and move slower than k there
+        # (a merge is anchored to the structure; a track that carries the aircraft on
+        # after k stopped on the structure is not)
+        mine = aircraft & (t >= to[0]) & (t <= to[-1]) & ((track_id == k) | (part_of_track == k))
+        for j in np.unique(track_id[aircraft & (track_id >= 0) & (track_id != k)]):
+            rj = np.nonzero(track_id == j)[0]
+            tj = t[rj]
+            if tj.min() <= to[0] or tj.max() >= to[-1]:
+                continue
+            rj = rj[np.argsort(tj, kind="stable")]
+            tj = t[rj]
+            # j's motion and k's over the same stretch, around each of j's detections
+            a0 = np.searchsorted(tj, tj - w_p, "left")
+            a1 = np.searchsorted(tj, tj + w_p, "right") - 1
+            ends = np.concatenate([tj[a0], tj[a1]])
+            pk = _unit(np.column_stack([np.interp(ends, to, ro[:, i]) for i in range(3)]))
+            moved_k = _angle(pk[:len(rj)], pk[len(rj):])
+            moved_j = _angle(rays[rj[a0]], rays[rj[a1]])
+            slow = (a1 > a0) & (moved_j < c.structure_anchor_ratio * moved_k)
+            mine[rj[slow & aircraft[rj]]] = True
+        cand = np.nonzero(mine)[0]
+        if not len(cand):
+            continue
+        cand = cand[np.argsort(t[cand], kind="stable")]
+        x0 = np.searchsorted(to, t[cand] - w_a, "left")
+        x1 = np.searchsorted(to, t[cand] + w_a, "right")
+        elig = np.zeros(len(cand), bool)
+        for i, (r, xa, xb) in enumerate(zip(cand, x0, x1)):
+            if xb - xa < 5 or not np.isfinite(a[r]):
+                continue
+            q = float(np.nanquantile(ao[xa:xb], 0.25))
+            if not (q > 0 and a[r] > ratio * q):
+                continue
+            m = clean & (np.abs(to - t[r]) <= w_p) & (own != r)
+            if m.sum() < 4:
+                continue
+            dt = to[m] - t[r]
+            quad = m.sum() >= 6 and dt.min() < 0 < dt.max()
+            A = np.column_stack([np.ones(len(dt)), dt] + ([dt * dt] if quad else []))
+            coef = np.linalg.lstsq(A, ro[m], rcond=None)[0]
+            pred = coef[0] / max(float(np.linalg.norm(coef[0])), 1e-300)
+            off = float(_angle(rays[r], pred))
+            s_ref = float(np.median(so[m]))
+            elig[i] = off > frac * s_ref + noise and off <= 0.5 * size_rad[r] + s_ref
+        if not elig.any():
+            continue
+        # a merge begins (ends) with a jump in area: against a blob of k that is not one
+        # within structure_step_s before (after) it, and stays that many times larger
+        # while it lasts (a close pass grows smoothly: no jump, however large it gets)
+        base_rows = own[~np.isin(own, cand[elig])]
+        tb, ab = t[base_rows], a[base_rows]
+        ce, te = cand[elig], t[cand[elig]]
+        for sgn in (1, -1):
+            seq = range(len(ce)) if sgn == 1 else range(len(ce) - 1, -1, -1)
+            chain, last = None, None
+            for i in seq:
+                r, tr_ = ce[i], te[i]
+                lo_t, hi_t = (tr_ - c.structure_step_s, tr_) if sgn == 1 else \
+                    (tr_, tr_ + c.structure_step_s)
+                w = np.nonzero((tb >= lo_t) & (tb <= hi_t) & np.isfinite(ab))[0]
+                if len(w):
+                    base = float(ab[w[np.argmin(np.abs(tb[w] - tr_))]])  # the nearest
+                    chain = base if a[r] >= ratio * base else None
+                elif chain is not None and (last is None
+                                            or abs(tr_ - last) > c.structure_step_s
+                                            or a[r] < ratio * chain):
+                    chain = None
+                if chain is not None:
+                    out[r] = True
+                    last = tr_
+    # a track most of whose blobs are such merges is the merge itself: all of it goes
+    for j in [int(v) for v in tracks]:
+        rj = np.nonzero(track_id == j)[0]
+        if len(rj) and out[rj].sum() >= 0.5 * len(rj):
+            out[rj[aircraft[rj]]] = True
+            out[np.nonzero((part_of_track == j) & aircraft)[0]] = True
+    return out
+
+
+def lag_ghosts(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
+               track_id: np.ndarray, tracks, rad_px: float, config) -> list[int]:
+    """Aircraft tracks that retrace another aircraft track's path a moment later: the
+    frame-difference ghost of that aircraft.
+
+    Parameters
+    ----------
+    t_unix_s : (N,) detection times (s)
+    rays : (N, 3) unit ENU rays
+    size_rad : (N,) blob angular sizes (rad)
+    track_id : (N,) track of each detection (-1: none)
+    tracks : ids of the aircraft tracks
+    rad_px : angular size of a pixel (rad)
+    config : DecisionConfig (``ghost_*`` fields)
+
+    Returns
+    -------
+    Ids of the tracks ``j`` (of ``tracks``) that are ghosts of another, ``k``: a detector
+    that differences against a frame some time back (detect's lag mode, 1 s and 3 s by
+    default) sees the object also where it was then, in the reference frame, a blob that
+    follows the object's path at that delay. ``j`` lasts at most ``ghost_duration_ratio``
+    times ``k``'s duration, and at least ``ghost_path_fraction_min`` of its detections lie
+    within ``ghost_path_fraction`` of ``k``'s blob size (plus ``structure_offset_px``
+    pixels) of where ``k`` was ``ghost_min_delay_s`` to ``ghost_max_delay_s`` before.
+    Another aircraft on the same path behind it would have to keep inside that fraction of
+    the first one's size all along.
+    """
+    c = config
+    t = np.asarray(t_unix_s, float)
+    tracks = [int(v) for v in tracks]
+    if c.ghost_max_delay_s <= 0 or len(tracks) < 2:
+        return []
+    noise = c.structure_offset_px * rad_px
+    own = {}
+    for k in tracks:
+        r = np.nonzero(track_id == k)[0]
+        own[k] = r[np.argsort(t[r], kind="stable")]
+    ghosts = []
+    for j in tracks:
+        rj = own[j]
+        if len(rj) < 3:
+            continue
+        dj = t[rj[-1]] - t[rj[0]]
+        for k in tracks:
+            rk = own[k]
+            if k == j or len(rk) < 3 or dj > c.ghost_duration_ratio * (t[rk[-1]] - t[rk[0]]):
+                continue
+            tk = t[rk]
+            if t[rj[0]] < tk[0] + c.ghost_min_delay_s or t[rj[-1]] > tk[-1] + c.ghost_max_delay_s:
+                continue
+            near = 0
+            for r in rj:
+                a = np.searchsorted(tk, t[r] - c.ghost_max_delay_s, "left")
+                b = np.searchsorted(tk, t[r] - c.ghost_min_delay_s, "right")
+                if b <= a:
+                    continue
+                d = _angle(rays[rk[a:b]], rays[r][None, :])
+                i = int(np.argmin(d))
+                if d[i] <= c.ghost_path_fraction * size_rad[rk[a + i]] + noise:
+                    near += 1
+            if near >= c.ghost_path_fraction_min * len(rj):
+                ghosts.append(j)
+                break
+    return ghosts
+
+
 def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                   classifier: Classifier | None = None, *, site: str | None = None,
                   file=None) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -477,6 +706,20 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
         air = (pu >= config.decision.untracked_min_prob) & (config.decision.untracked_min_prob < 1)
         cls[np.nonzero(u)[0][air]] = "aircraft"
         conf[u] = np.where(air, pu, np.where(np.isfinite(prob_all[u]), 1 - pu, 0.5))
+        # an aircraft track that retraces another's path a moment later is its
+        # frame-difference ghost (the object in the reference frame)
+        air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
+        ghosts = lag_ghosts(t, rays, blob_size_rad(tr), tid, air_k, rad_per_px(tr),
+                            config.decision)
+        if ghosts:
+            g = np.isin(tid, ghosts) | np.isin(part, ghosts)
+            cls[g] = "other"
+            conf[g] = 0.5
+            for k in ghosts:
+                tc[k] = "other"
+            gm = feats["track_id"].isin(ghosts).to_numpy()
+            feats.loc[gm, "class"] = "other"
+            feats.loc[gm, "confidence"] = 0.5
         # the aircraft's gated path: blobs of other tracks (a tree it passes over, the other
         # half of a split close pass) or none that contain its direction become its parts
         air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
@@ -507,6 +750,21 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                 part[merged] = -1
                 cls[merged] = "other"
                 conf[merged] = 0.5
+                tr = tr.copy()
+                tr["track_id"] = tid
+                tr["part_of_track"] = part
+        # the aircraft merged with a tree or a building: a larger blob off its path
+        if "area_px" in tr and dc.structure_area_ratio > 0 and air_k:
+            struct = structure_merges(t, rays, tr["area_px"].to_numpy(float),
+                                      blob_size_rad(tr), tid, part, air_k, cls == "aircraft",
+                                      rad_per_px(tr), dc)
+            if struct.any():
+                tid = tid.copy()
+                part = part.copy()
+                tid[struct] = -1
+                part[struct] = -1
+                cls[struct] = "other"
+                conf[struct] = 0.5
                 tr = tr.copy()
                 tr["track_id"] = tid
                 tr["part_of_track"] = part
