@@ -87,7 +87,9 @@ class TrackerConfig:
         a track is cut in two where two great circles fit its rays far better than one
         (RMS residual >= ``split_gc_min_deg`` and both pieces together <= ``split_gc_ratio``
         of it), or where it turns back (the chords before and after the cut point more than
-        ``split_reversal_deg`` apart, each > 2 deg); pieces are at least ``split_min_s`` and
+        ``split_reversal_deg`` apart, each > 2 deg; 120: a straight path's chords, on one
+        great circle, are at most half its arc apart, < 100 deg even for a 200 deg fish-eye);
+        pieces are at least ``split_min_s`` and
         ``split_min_detections`` long. Undoes identity switches where a bird crosses an
         aircraft (a track that is a bird, then the aircraft). On by default since the
         decision's climb term rejects the straight bird pieces it frees (docs/identify.md)
@@ -148,7 +150,7 @@ class TrackerConfig:
     split_depth: int = 6
     split_gc_min_deg: float = 1.5
     split_gc_ratio: float = 0.3
-    split_reversal_deg: float = 135.0
+    split_reversal_deg: float = 120.0
     split_min_s: float = 3.0
     split_min_detections: int = 15
     max_size_ratio: float = 30.0
