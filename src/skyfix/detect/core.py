@@ -59,6 +59,11 @@ _K5 = np.ones((2 * OCC_RING_PX + 1, 2 * OCC_RING_PX + 1), np.uint8)
 # tree, measured on its own) where its cell changed in less than a fifth of the frames that
 # make a cell clutter (< 10 % of the frames with clutter_fraction 0.5)
 CLEAN_FRACTION = 0.2
+# a changed region of the (short-lag) difference whose box is flat in the current frame (no
+# work pixel GHOST_FRACTION * T or more from the median of the box's border, GHOST_BORDER_PX
+# outside it) is a lag ghost, not measured (FrameDetector._flat_now); 0 turns the test off
+GHOST_FRACTION = 0.5
+GHOST_BORDER_PX = 2
 
 
 class ReferenceModel:
@@ -265,6 +270,18 @@ def _median(x: np.ndarray) -> float:
     return float((p[k - 1] + p[k]) / 2.0)
 
 
+def _median_inplace(p: np.ndarray) -> float:
+    """:func:`_median` of ``p`` partitioned in place (no copy): for arrays whose order the
+    caller no longer needs (the same partition, hence the same value to the bit)."""
+    n = p.size
+    k = n >> 1
+    if n & 1:
+        p.partition(k)
+        return float(p[k])
+    p.partition((k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
+
+
 _BAND_PX = 2
 _ARANGE_F32 = np.arange(2048, dtype=np.float32)  # ROI coordinates (larger ROIs: np.arange)
 _BAND_CACHE: dict[tuple[int, int], tuple] = {}
@@ -313,7 +330,11 @@ def _coverage_weights(a: np.ndarray) -> np.ndarray:
     quartile of the pixels above half the peak), so that each covered pixel counts once (the
     silhouette's area centroid) and edge pixels count by their partial coverage.
     """
-    peak = float(a.max()) if a.size else 0.0
+    return _coverage_weights_peak(a, float(a.max()) if a.size else 0.0)
+
+
+def _coverage_weights_peak(a: np.ndarray, peak: float) -> np.ndarray:
+    """:func:`_coverage_weights` with ``peak = a.max()`` given (the caller needs it too)."""
     core = a[a > 0.5 * peak]
     if core.size < COVERAGE_MIN_PX:
         return a
@@ -480,6 +501,7 @@ class FrameDetector:
         self.skipped_frames = 0
         self.frames_processed = 0
         self.clutter_regions = 0  # changed regions not measured as static clutter
+        self.ghost_regions = 0  # changed regions not measured: flat in the current frame
         self._regions = None
         # hold state: (blob, age, hits, anchor u, anchor v, frames within static_px of it)
         self._held: list[tuple] = []
@@ -803,7 +825,11 @@ class FrameDetector:
                         # joined the tree's region) are measured as regions of their own
                         todo += [b + (-1,) for b in self._clean_parts(k)[::-1]]
                         continue
-                blob = self._measure(gray, d, int(x0), int(y0), int(x1), int(y1), T, s)
+                x0, y0, x1, y1 = int(x0), int(y0), int(x1), int(y1)
+                if self._flat_now(gray, small, x0, y0, x1, y1, T):
+                    self.ghost_regions += 1  # a lag ghost: nothing there in this frame
+                    continue
+                blob = self._measure(gray, d, x0, y0, x1, y1, T, s)
                 if blob is not None and not any(_same(blob, o) for o in out):
                     out.append(blob)
         if self._ref_long is not None:
@@ -981,6 +1007,45 @@ class FrameDetector:
                     state.append((b, age + 1, nhit, b.u_px, b.v_px, 0))
         self._held = state
         return found
+
+    def _flat_now(self, gray, small, x0, y0, x1, y1, T) -> bool:
+        """Whether the region of interest of the changed work box [x0, x1) x [y0, y1) (the
+        box grown as :meth:`_measure` grows it) is flat in the current frame: none of its
+        work pixels differs from the mean of its border (``GHOST_BORDER_PX`` wide) by
+        ``GHOST_FRACTION * T`` or more, nor any full-resolution pixel of the box by
+        ``0.75 * min_threshold`` (1.5 x the lowest threshold of :meth:`_object`'s peak test).
+
+        A lag ghost (the object's position ``lag_frames`` ago, plain sky now) changed the
+        difference by at least ``T`` there, all of it in the reference; an object in the
+        current frame that changed it, or that reaches into the box, differs from the sky
+        around it by about ``T`` or more. Rejected here a ghost costs a few us instead of the
+        sky-plane fit of :meth:`_object` that rejects it otherwise.
+        """
+        frac = GHOST_FRACTION
+        if frac <= 0:
+            return False
+        s = self.s
+        h, w = small.shape
+        g = -(-_grow_px(x0 * s, y0 * s, x1 * s, y1 * s) // s)
+        X0, Y0, X1, Y1 = max(0, x0 - g), max(0, y0 - g), min(w, x1 + g), min(h, y1 + g)
+        b = GHOST_BORDER_PX
+        if Y1 - Y0 <= 2 * b or X1 - X0 <= 2 * b:
+            return False
+        n_in = (Y1 - Y0 - 2 * b) * (X1 - X0 - 2 * b)
+        roi = small[Y0:Y1, X0:X1]
+        # the border's mean: the ROI's sum less its inner part's (sums of integers: exact)
+        s_all = cv2.sumElems(roi)[0]
+        s_in = cv2.sumElems(roi[b:-b, b:-b])[0]
+        sky = (s_all - s_in) / (roi.size - n_in)
+        mn, mx, _, _ = cv2.minMaxLoc(roi)
+        lim = frac * T
+        if mx - sky >= lim or sky - mn >= lim:
+            return False
+        # nor at full resolution in the changed box (a 1-3 px object can fall apart between
+        # work pixels and look faint at work scale)
+        mn, mx, _, _ = cv2.minMaxLoc(gray[y0 * s:y1 * s, x0 * s:x1 * s])
+        lim = 0.75 * self.config.min_threshold
+        return mx - sky < lim and sky - mn < lim
 
     @staticmethod
     def _long_present(small, ref, x0, y0, x1, y1, T) -> bool:
@@ -1206,23 +1271,29 @@ class FrameDetector:
         # object pixels in row-major order, as np.nonzero gives them (~5x faster)
         pts = cv2.findNonZero(obj.view(np.uint8)).reshape(-1, 2)
         xs, ys = pts[:, 0], pts[:, 1]
-        a_obj = a[ys, xs]
-        wgt = _coverage_weights(a_obj)
+        # a[ys, xs] as one look-up of flat indices (``a`` is a contiguous ROI image)
+        a_obj = a.ravel().take(ys * a.shape[1] + xs)
+        a_peak = float(a_obj.max())
+        wgt = _coverage_weights_peak(a_obj, a_peak)
         sw = float(wgt.sum())
         u = X0 + float((xs * wgt).sum()) / sw
         v = Y0 + float((ys * wgt).sum()) / sw
-        bx0, bx1 = int(xs.min()), int(xs.max())
-        by0, by1 = int(ys.min()), int(ys.max())
+        # the object pixels' bounding box (the same ints as their min / max)
+        bx0, by0, bw, bh = cv2.boundingRect(pts)
+        bx1, by1 = bx0 + bw - 1, by0 + bh - 1
         dd = d[wy0:wy1, wx0:wx1]
-        sel = dd >= np.ceil(T)
-        if sel.any():  # the mean of the changed levels (np.mean's exact float64 sum / count)
-            dsel = dd[sel]
-            contrast = float(dsel.sum(dtype=np.float64)) / dsel.size
+        # the mean of the changed levels (d >= ceil(T) >= 1): their sum (exact: integers, in
+        # float64 as np.mean's) over their count, from the levels kept by THRESH_TOZERO
+        Tc = math.ceil(T)
+        kept = cv2.threshold(dd, Tc - 1, 0, cv2.THRESH_TOZERO)[1]
+        nsel = cv2.countNonZero(kept)
+        if nsel:
+            contrast = cv2.sumElems(kept)[0] / nsel
         else:
             contrast = float(dd.max())
         occ = self._occlusion(obj, allowed, d, X0, Y0, T, s, bx0, by0, bx1, by1)
-        return Blob(u, v, X0 + bx0, Y0 + by0, bx1 - bx0 + 1, by1 - by0 + 1, float(area), contrast,
-                    float(sky_sigma), float(a_obj.max()), occ)
+        return Blob(u, v, X0 + bx0, Y0 + by0, bw, bh, float(area), contrast,
+                    float(sky_sigma), a_peak, occ)
 
     def _object(self, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
         cfg = self.config
@@ -1258,7 +1329,9 @@ class FrameDetector:
             A, vals = A[ok], vals[ok]
             coef = _plane(A, vals)
             r = vals - A @ coef
-            sigma = max(0.5, 1.4826 * _median(np.abs(r - _median(r))))
+            # medians of multisets: r and |r - m| partitioned in place (no copies)
+            m = _median_inplace(r)
+            sigma = max(0.5, 1.4826 * _median_inplace(np.abs(r - m)))
         # the plane in float64 (row + column terms, as (c0 + c1 x) + c2 y), rounded once to
         # float32 on output; then |cur - sky| in one OpenCV pass (same float32 arithmetic)
         xr = _ARANGE_F32[:ww] if ww <= _ARANGE_F32.size else np.arange(ww, dtype=np.float32)
@@ -1392,8 +1465,11 @@ class FrameDetector:
             ch = (d[wy0:wy1, wx0:wx1] >= np.ceil(T)).view(np.uint8)
             if rw > 0:
                 ch = cv2.dilate(ch, _square(2 * rw + 1))
-            w = (pts.reshape(-1, 2) + (FX0, FY0)) // s - (wx0, wy0)
-            k += len(w) - int(np.count_nonzero(ch[w[:, 1], w[:, 0]]))
+            w = (pts.reshape(-1, 2) + (FX0, FY0)) // s
+            w -= (wx0, wy0)
+            # ch[w[:, 1], w[:, 0]] as one look-up of flat indices (ch is contiguous)
+            ch = np.ascontiguousarray(ch)
+            k += len(w) - int(np.count_nonzero(ch.ravel().take(w[:, 1] * ch.shape[1] + w[:, 0])))
         return min(1.0, (k + cut) / (n + cut))
 
     @staticmethod

@@ -117,6 +117,9 @@ def _png_params(config: DetectConfig) -> list[int]:
     return p
 
 
+_PNG_PARAMS: dict[int, list[int]] = {}  # png_compression -> _png_params (what it depends on)
+
+
 def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> bytes:
     """PNG bytes of the BGR crop: bbox grown by crop_margin per side, >= crop_min_px a side."""
     m = config.crop_margin
@@ -136,7 +139,10 @@ def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> by
         while crop.shape[0] >= 2 * size[1] and crop.shape[1] >= 2 * size[0]:
             crop = cv2.pyrDown(crop)
         crop = cv2.resize(crop, size, interpolation=cv2.INTER_LINEAR)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop), _png_params(config))
+    params = _PNG_PARAMS.get(config.png_compression)
+    if params is None:
+        params = _PNG_PARAMS[config.png_compression] = _png_params(config)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop), params)
     return buf.tobytes() if ok else b""
 
 
