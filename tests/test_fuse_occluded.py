@@ -40,7 +40,10 @@ def _window_error(res, truth, w0=16.0, w1=18.0):
 @pytest.mark.parametrize("sigma_fraction", [1.0, 0.0])
 def test_flagged_rays_with_a_biased_centroid_do_not_bias_the_result(sigma_fraction):
     spec, tables, truth, cams = _hidden_scene()
-    off, _, _ = _window_error(_fuse(spec, tables, cams, occluded_frac_max=1.0), truth)
+    # followed without the flag by a smoother of one process noise, not robust (the default
+    # robust, windowed one follows them less: 2.3 m, 2026-12-12)
+    off, _, _ = _window_error(_fuse(spec, tables, cams, occluded_frac_max=1.0,
+                                    process_noise_window_s=0.0, smoother_robust=False), truth)
     assert off.max() > 10.0  # followed: the biased rays meet A's
     res = _fuse(spec, tables, cams, occluded_sigma_fraction=sigma_fraction)
     inside, outside, mask = _window_error(res, truth)

@@ -102,7 +102,10 @@ def test_oversized_blob_with_its_centroid_off_in_the_plane_of_the_rays_is_down_w
     spec, tables, truth, cams = _scene(0, 16.0, 18.0, _along_a, 2.0)
     errs = {}
     for frac in (0.0, 0.5):
-        res = _fuse(spec, tables, cams, extent_excess_fraction=frac)
+        # a smoother of one process noise, not robust: the windowed, robust default
+        # follows the wrong points less (2.3 m without the extent term, 2026-12-12)
+        res = _fuse(spec, tables, cams, extent_excess_fraction=frac,
+                    process_noise_window_s=0.0, smoother_robust=False)
         ft = res.tracks[0]
         e = np.linalg.norm(ft.p_enu - truth_at(truth, 0, ft.t_s - OFFSETS["A"]), axis=1)
         tw = ft.t_s - T0_UNIX_S - OFFSETS["A"]
@@ -169,7 +172,12 @@ def test_group_lag_fit_resists_a_short_run_of_rays_biased_along_track():
         shift = along if biased else (lambda X: 0.0 * X)
         spec, tables, truth, cams = _scene(0, 14.5, 15.0, shift, 1.0)
         for robust in (False, True):
-            cfg = FuseConfig(lag_block_robust=robust)
+            # the 3D check is of the lag fit: with the smoother of one process noise per
+            # track it was set on (the windowed default smooths the clean case to 0.04 m,
+            # 5 x less, while the biased one stays 0.12-0.14 m, 2026-12-12)
+            cfg = FuseConfig(lag_block_robust=robust, process_noise_window_s=0.0,
+                             smoother_robust=False,
+                             process_noise_grid=(0.003, 0.03, 0.3, 3.0, 30.0))
             tracks = []
             for s, df in tables.items():
                 tracks += tracks_from_table(df, s, cams[s], cfg)

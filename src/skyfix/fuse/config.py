@@ -138,7 +138,21 @@ class FuseConfig:
     refine_center_sigma_px: float = 3.0
     # smoothing
     smoother: str = "rts"
-    process_noise_grid: tuple = (0.003, 0.03, 0.3, 3.0, 30.0)
+    # process-noise densities (m^2/s^3) whose innovation likelihoods are compared (a
+    # parabola in log q through the best three refines the choice). Half-decade steps
+    # from 0.001 (the simulated approaches sat at the old floor, 0.003; 3e-4 gained little
+    # more and smoothed a biased lag further along the track)
+    process_noise_grid: tuple = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+    # the process noise chosen per epoch by maximum likelihood over the innovations within
+    # this window (s) around it, so that a stretch of worse rays (a close pass) does not
+    # set the smoothing of the whole track (0: one value per track, on the grid). Measured
+    # (2026-12-12, atsugi / three_sites / crossing runs, grid from 3e-4): 6-10 s a plateau,
+    # 3 s noisy (demo 0.57 -> 0.74 m within 500 m), 20 s and one per track let seed 1's
+    # close pass lower the far smoothing (0.88 -> 1.01 m)
+    process_noise_window_s: float = 8.0
+    # with that window: epochs whose innovation lies beyond the chi-square(3) 0.999 gate are
+    # down-weighted to it (outliers the triangulation's test let through)
+    smoother_robust: bool = True
     split_gap_s: float = 5.0
     min_fused_epochs: int = 10
 

@@ -36,7 +36,7 @@ from scipy.stats import chi2 as chi2_dist
 
 from skyfix.fuse.associate import associate
 from skyfix.fuse.config import FuseConfig
-from skyfix.fuse.smooth import rts_smooth
+from skyfix.fuse.smooth import local_process_noise, rts_smooth
 from skyfix.fuse.sync import (_aspect_sigma, estimate_clock_offsets,
                               estimate_group_offsets, group_epochs, sample_group)
 from skyfix.fuse.tracks import RayTrack, merge_tracks
@@ -551,9 +551,18 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
             k_corr = max(1.0, cfg.corr_time_s / step)
             Cm = C + (k_corr - 1.0) * Ccorr
             for a, b in _segments(tk, cfg.split_gap_s):
-                grid = _ml_process_noise(tk[a:b], X[a:b], C[a:b] + Ccorr[a:b], k_corr,
-                                         cfg.process_noise_grid)
-                sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], grid)
+                if cfg.process_noise_window_s > 0:
+                    # per epoch, from the innovations within the window around it
+                    stride = int(round(k_corr))
+                    Rl = C[a:b] + Ccorr[a:b] if stride > 1 and (b - a) // stride >= 8 else Cm[a:b]
+                    qe = local_process_noise(tk[a:b], X[a:b], Rl, cfg.process_noise_grid,
+                                             cfg.process_noise_window_s, stride)
+                    sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], q_epoch=qe,
+                                    robust=cfg.smoother_robust)
+                else:
+                    grid = _ml_process_noise(tk[a:b], X[a:b], C[a:b] + Ccorr[a:b], k_corr,
+                                             cfg.process_noise_grid)
+                    sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], grid)
                 pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
                 q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
             # the correlated part: in the smoother's measurements (corr_time_s > 0), else
