@@ -128,3 +128,35 @@ def test_track_with_still_pieces_reads_the_occluded_frac_column():
     assert still[n_move + 6:].all() and not still[:n_move - 6].any()
     out, still = track_with_still_pieces(df.assign(occluded_frac=0.0), ON)
     assert not still.any() and out.track_id.nunique() == 1
+
+
+def _gap_then_ghost(v_px_s, fps=10.0, move_s=4.0, gap_s=2.1, ghost_n=7, seed=0):
+    """A track moving at v_px_s, lost for gap_s (the aircraft behind the skyline), then the
+    ghost: ghost_n frozen rays where it was before the gap (survey10: 10 frames/s, 7-9 rays)."""
+    rng = np.random.default_rng(seed)
+    tm = np.arange(int(move_s * fps)) / fps
+    moving = np.stack([v_px_s * tm, 0.6 * v_px_s * tm], -1) + rng.normal(0, 0.2, (len(tm), 2))
+    ghost = moving[-3] + rng.normal(0, 0.02, (ghost_n, 2))
+    tg = tm[-1] + gap_s + np.arange(ghost_n) / fps
+    return np.concatenate([tm, tg]), np.concatenate([moving, ghost]), len(tm)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_frozen_tail_after_a_gap_is_cut_when_the_track_was_moving(seed):
+    # the lookback lands in the gap (on the ghosted place itself): the rate before the gap says
+    # the track moved; 7 rays at 10 frames/s are enough
+    t, path, n_move = _gap_then_ghost(4.0, seed=seed)
+    n = len(t)
+    tid, _, still = cut_where_it_stops(np.zeros(n, np.int64), np.full(n, -1, np.int64),
+                                       1.7e9 + t, _rays(path), RAD_PX, ON)
+    assert still[n_move:].all() and not still[:n_move].any()
+    # the same tail after a slow far aircraft (0.6 px/s) is kept
+    t, path, _ = _gap_then_ghost(0.6, seed=seed)
+    tid, _, still = cut_where_it_stops(np.zeros(n, np.int64), np.full(n, -1, np.int64),
+                                       1.7e9 + t, _rays(path), RAD_PX, ON)
+    assert not still.any()
+    # without the gap the lookback itself finds the motion (the rule as before)
+    t, path, _ = _gap_then_ghost(4.0, gap_s=0.1, seed=seed)
+    tid, _, still = cut_where_it_stops(np.zeros(n, np.int64), np.full(n, -1, np.int64),
+                                       1.7e9 + t, _rays(path), RAD_PX, ON)
+    assert still[n_move:].all()

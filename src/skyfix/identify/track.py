@@ -121,7 +121,9 @@ class TrackerConfig:
         (a ghost lasts about one lag period, so it may be shorter than ``stop_min_s``) of
         which at least ``ghost_frozen_fraction`` lie within ``ghost_frozen_px`` pixels of
         the tail's median direction, ``ghost_moved_px`` or more away from where the track was
-        ``ghost_lookback_s`` before the tail began, is cut off as a still piece. In lag mode the
+        ``ghost_lookback_s`` before the tail began (or, where the track was lost for
+        ``GHOST_GAP_S`` just before the tail, moving at ``ghost_moved_px / ghost_lookback_s``
+        over its last detections before the gap), is cut off as a still piece. In lag mode the
         reference frame still shows an aircraft that went behind the skyline for one lag
         period: the changed region stays, the blob measured there is the static structure,
         fixed to a fraction of a pixel; a slow far aircraft's centroid drifts and wanders by
@@ -164,7 +166,7 @@ class TrackerConfig:
     stop_rate_ratio: float = 0.2
     ghost_frozen_px: float = 0.4
     ghost_min_s: float = 0.5
-    ghost_min_detections: int = 12
+    ghost_min_detections: int = 6
     ghost_frozen_fraction: float = 0.9
     ghost_moved_px: float = 5.0
     ghost_lookback_s: float = 2.0
@@ -874,6 +876,7 @@ def _still_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig) -
 
 
 GHOST_MAX_S = 10.0  # longest frozen tail _ghost_tail considers (s)
+GHOST_GAP_S = 0.5  # a gap this long (s) before a frozen tail: the rate before it counts
 
 
 def _ghost_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig,
@@ -910,9 +913,19 @@ def _ghost_tail(t: np.ndarray, r: np.ndarray, rad_px: float, c: TrackerConfig,
     if best is None:
         return None
     j = int(np.searchsorted(t, t[best] - c.ghost_lookback_s, "left"))
-    if j >= best or np.linalg.norm(r[j] - med_best) < c.ghost_moved_px * rad_px:
-        return None
-    return best
+    if j < best and np.linalg.norm(r[j] - med_best) >= c.ghost_moved_px * rad_px:
+        return best
+    # the track lost for GHOST_GAP_S before the frozen tail (the aircraft behind the skyline,
+    # then its ghost, which sits where the aircraft was one lag period before, the place the
+    # lookback lands on): it moved if it was moving at ghost_moved_px / ghost_lookback_s or
+    # faster over its last detections before the gap
+    if best >= 5 and t[best] - t[best - 1] >= GHOST_GAP_S:
+        p0 = max(0, best - 6)
+        dt = t[best - 1] - t[p0]
+        if dt >= 0.3 and np.linalg.norm(r[best - 1] - r[p0]) >= \
+                c.ghost_moved_px / c.ghost_lookback_s * dt * rad_px:
+            return best
+    return None
 
 
 STILL_GAP_S = 0.5  # a track lost this long (s) after a still stretch ends its tail there
