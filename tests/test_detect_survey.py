@@ -141,3 +141,28 @@ def test_site_without_lens_rim_fails_clearly_and_other_sites_run(tmp_path):
     assert [f["site"] for f in res.failed] == ["B"]
     assert "lens circle" in res.failed[0]["error"] and "center_px" in res.failed[0]["error"]
     assert parquet_complete(tmp_path / "out" / "detect" / "A" / "seg-0000.parquet")
+
+
+def test_survey_detect_table_is_used_and_checked(survey, tmp_path, capsys):
+    from skyfix.detect.survey_run import survey_detect_config
+    from skyfix.errors import ConfigError
+    from skyfix.survey import load_survey
+
+    base = survey.read_text()
+    assert survey_detect_config(load_survey(survey)) == DetectConfig()
+    p = survey.parent / "survey_with_detect.toml"
+    p.write_text(base + "\n[detect]\nk_sigma = 9.0\nmin_threshold = 20\n")
+    cfg = survey_detect_config(load_survey(p))
+    assert (cfg.k_sigma, cfg.min_threshold) == (9.0, 20)
+    # skyfix detect (and locate, through detect_survey) read it: a bad value is an error that
+    # names survey.toml and the key, exit 2, no traceback
+    p.write_text(base + "\n[detect]\nk_sigma = -3\n")
+    assert main(["detect", str(p), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "survey_with_detect.toml" in err and "k_sigma" in err and "Traceback" not in err
+    p.write_text(base + "\n[detect]\nk_sigmaa = 5\n")
+    with pytest.raises(ConfigError, match="k_sigmaa"):
+        detect_survey(p, tmp_path / "o2", workers=1, progress=False)
+    p.write_text("detect = 3\n" + base)
+    with pytest.raises(ConfigError, match="detect"):
+        survey_detect_config(load_survey(p))

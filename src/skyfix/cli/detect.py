@@ -36,7 +36,8 @@ def run(args) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError(None, "--workers", "a positive integer", args.workers)
-    config = DetectConfig.from_toml(args.config) if args.config else DetectConfig()
+    # without --config, the survey's [detect] table (or the defaults)
+    config = DetectConfig.from_toml(args.config) if args.config else None
     survey = load_survey(args.survey)
     res = detect_survey(survey, args.out, sites=args.sites, config=config,
                         workers=args.workers, dask_address=args.dask,

@@ -203,6 +203,20 @@ def _write_mask(site_dir: Path, camera: Camera, config: DetectConfig, site: str,
     os.replace(tmp, site_dir / MASK_NAME)
 
 
+def survey_detect_config(survey: Survey) -> DetectConfig:
+    """The survey's ``[detect]`` table (the keys of a detect.toml) as a :class:`DetectConfig`,
+    or the defaults when it has none; errors name survey.toml and the key."""
+    from skyfix.errors import ConfigError
+
+    d = (getattr(survey, "extra", {}) or {}).get("detect")
+    if d is None:
+        return DetectConfig()
+    if not isinstance(d, dict):
+        raise ConfigError(survey.path, "detect", "a table of detection settings "
+                          "([detect] with the keys of a detect.toml)", d)
+    return DetectConfig.from_dict(d, survey.path)
+
+
 def detect_survey(survey: Survey | str | Path, out_dir: str | Path, *, sites=None,
                   config: DetectConfig | None = None, workers: int | None = None,
                   dask_address: str | None = None, progress: bool = True,
@@ -214,7 +228,7 @@ def detect_survey(survey: Survey | str | Path, out_dir: str | Path, *, sites=Non
     survey : a loaded :class:`~skyfix.survey.Survey` or the path of its survey.toml
     out_dir : the run folder OUT; writes OUT/detect/<site>/...
     sites : site names to run (default all)
-    config : :class:`DetectConfig` (defaults if None)
+    config : :class:`DetectConfig` (None: the survey's ``[detect]`` table, else the defaults)
     workers : local processes (default: CPU count, at most the number of videos; 1 runs
         in this process)
     dask_address : run on a Dask distributed scheduler instead (``tcp://host:port``)
@@ -230,7 +244,8 @@ def detect_survey(survey: Survey | str | Path, out_dir: str | Path, *, sites=Non
 
     if not isinstance(survey, Survey):
         survey = load_survey(survey)
-    config = config or DetectConfig()
+    if config is None:
+        config = survey_detect_config(survey)
     out_dir = Path(out_dir)
     names = [s.name for s in survey.sites] if sites is None else list(sites)
     for n in names:
