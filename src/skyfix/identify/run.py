@@ -583,6 +583,21 @@ def lag_ghosts(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
     return ghosts
 
 
+def _leave_tracks(mask: np.ndarray, tid: np.ndarray, part: np.ndarray, cls: np.ndarray,
+                  conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The detections in ``mask`` leave their tracks and are other (confidence 0.5; ``cls``
+    and ``conf`` are set in place). Returns new ``track_id``, ``part_of_track`` (the same
+    arrays when ``mask`` is empty)."""
+    if not mask.any():
+        return tid, part
+    tid, part = tid.copy(), part.copy()
+    tid[mask] = -1
+    part[mask] = -1
+    cls[mask] = "other"
+    conf[mask] = 0.5
+    return tid, part
+
+
 def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                   classifier: Classifier | None = None, *, site: str | None = None,
                   file=None) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -709,8 +724,8 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
         # an aircraft track that retraces another's path a moment later is its
         # frame-difference ghost (the object in the reference frame)
         air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
-        ghosts = lag_ghosts(t, rays, blob_size_rad(tr), tid, air_k, rad_per_px(tr),
-                            config.decision)
+        size_rad, rad_px = blob_size_rad(tr), rad_per_px(tr)  # the steps below change ids only
+        ghosts = lag_ghosts(t, rays, size_rad, tid, air_k, rad_px, config.decision)
         if ghosts:
             g = np.isin(tid, ghosts) | np.isin(part, ghosts)
             cls[g] = "other"
@@ -723,10 +738,11 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
         # the aircraft's gated path: blobs of other tracks (a tree it passes over, the other
         # half of a split close pass) or none that contain its direction become its parts
         air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
-        owner = gated_path(t, rays, blob_size_rad(tr), tid, air_k, config.decision)
+        owner = gated_path(t, rays, size_rad, tid, air_k, config.decision)
         take = (owner >= 0) & (tid >= 0) & np.isin(tid, air_k, invert=True)
         take |= (owner >= 0) & (tid < 0) & ((part < 0) | np.isin(part, air_k, invert=True))
         take &= ~still  # the clutter an aircraft track stopped on is not the aircraft
+        tid0, part0 = tid, part
         if take.any():
             tid = tid.copy()
             part = part.copy()
@@ -734,40 +750,24 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
             part[take] = owner[take]
             cls[take] = "aircraft"
             conf[take] = [tconf[k] for k in owner[take]]
+        dc = config.decision
+        if "area_px" in tr and air_k:
+            area = tr["area_px"].to_numpy(float)
+            # the aircraft merged with clutter: out of the track (fuse would take its
+            # centroid for the aircraft's direction), and not an image of the aircraft
+            if dc.merged_area_ratio > 0:
+                tid, part = _leave_tracks(
+                    merged_blobs(t, area, tid, part, air_k, dc.merged_area_ratio,
+                                 dc.merged_window_s), tid, part, cls, conf)
+            # the aircraft merged with a tree or a building: a larger blob off its path
+            if dc.structure_area_ratio > 0:
+                tid, part = _leave_tracks(
+                    structure_merges(t, rays, area, size_rad, tid, part, air_k,
+                                     cls == "aircraft", rad_px, dc), tid, part, cls, conf)
+        if tid is not tid0 or part is not part0:
             tr = tr.copy()
             tr["track_id"] = tid
             tr["part_of_track"] = part
-        # the aircraft merged with clutter: out of the track (fuse would take its centroid
-        # for the aircraft's direction), and not an image of the aircraft
-        dc = config.decision
-        if "area_px" in tr and dc.merged_area_ratio > 0 and air_k:
-            merged = merged_blobs(t, tr["area_px"].to_numpy(float), tid, part, air_k,
-                                  dc.merged_area_ratio, dc.merged_window_s)
-            if merged.any():
-                tid = tid.copy()
-                part = part.copy()
-                tid[merged] = -1
-                part[merged] = -1
-                cls[merged] = "other"
-                conf[merged] = 0.5
-                tr = tr.copy()
-                tr["track_id"] = tid
-                tr["part_of_track"] = part
-        # the aircraft merged with a tree or a building: a larger blob off its path
-        if "area_px" in tr and dc.structure_area_ratio > 0 and air_k:
-            struct = structure_merges(t, rays, tr["area_px"].to_numpy(float),
-                                      blob_size_rad(tr), tid, part, air_k, cls == "aircraft",
-                                      rad_per_px(tr), dc)
-            if struct.any():
-                tid = tid.copy()
-                part = part.copy()
-                tid[struct] = -1
-                part[struct] = -1
-                cls[struct] = "other"
-                conf[struct] = 0.5
-                tr = tr.copy()
-                tr["track_id"] = tid
-                tr["part_of_track"] = part
     out = tr.copy()
     out["class"] = pd.Series(cls, index=out.index, dtype="string")
     out["confidence"] = np.clip(conf, 0, 1)
