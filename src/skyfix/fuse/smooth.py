@@ -108,6 +108,12 @@ def _filter(t, z, R, q, v_sigma0, d2_cap: float = np.inf, robust: bool = False):
     return xs_p, Ps_p, xs_f, Ps_f, ll
 
 
+def _inputs(t_s, z_enu, R_enu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times (E,), points (E, 3) and their covariances (E, 3, 3), symmetrized, as float."""
+    R = np.asarray(R_enu, float)
+    return np.asarray(t_s, float), np.asarray(z_enu, float), 0.5 * (R + R.transpose(0, 2, 1))
+
+
 def _peak_log(grid: np.ndarray, ll: np.ndarray) -> np.ndarray:
     """The maximum of ``ll`` (..., K) over the grid, refined by a parabola in log(q) through
     the best point and its neighbours (clipped to the grid's ends). Returns q (...)."""
@@ -147,10 +153,7 @@ def local_process_noise(t_s, z_enu, R_enu, grid, window_s: float, stride: int = 
     cannot buy a large q for its window (a manoeuvre raises many epochs' innovations and
     still does).
     """
-    t = np.asarray(t_s, float)
-    z = np.asarray(z_enu, float)
-    R = np.asarray(R_enu, float)
-    R = 0.5 * (R + R.transpose(0, 2, 1))
+    t, z, R = _inputs(t_s, z_enu, R_enu)
     g = np.asarray(grid, float)
     E = len(t)
     if E < 2 or len(g) < 2:
@@ -193,10 +196,7 @@ def rts_smooth(t_s, z_enu, R_enu, q_grid=(0.003, 0.03, 0.3, 3.0, 30.0),
     (its covariance scaled up), a few outliers the triangulation let through then pull the
     track less. Returns positions, velocities and covariances at ``t_s``.
     """
-    t = np.asarray(t_s, float)
-    z = np.asarray(z_enu, float)
-    R = np.asarray(R_enu, float)
-    R = 0.5 * (R + R.transpose(0, 2, 1))
+    t, z, R = _inputs(t_s, z_enu, R_enu)
     q = np.asarray(q_grid, float)
     E = len(t)
     if E < 2:
@@ -215,7 +215,6 @@ def rts_smooth(t_s, z_enu, R_enu, q_grid=(0.003, 0.03, 0.3, 3.0, 30.0),
         qe = np.asarray(q_epoch, float).reshape(E, 1)
         if not np.all(np.isfinite(qe)) or np.any(qe <= 0):
             raise ValueError("q_epoch must be positive and finite")
-        ll = np.zeros(len(q))
     xp, Pp, xf, Pf, ll1 = _filter(t, z, R, qe, v_sigma0_mps, D2_CAP if robust else np.inf,
                                   robust)
     if q_epoch is not None:
