@@ -60,7 +60,7 @@ _K5 = np.ones((2 * OCC_RING_PX + 1, 2 * OCC_RING_PX + 1), np.uint8)
 # make a cell clutter (< 10 % of the frames with clutter_fraction 0.5)
 CLEAN_FRACTION = 0.2
 # a changed region of the (short-lag) difference whose box is flat in the current frame (no
-# work pixel GHOST_FRACTION * T or more from the median of the box's border, GHOST_BORDER_PX
+# work pixel GHOST_FRACTION * T or more from the mean of the box's border, GHOST_BORDER_PX
 # outside it) is a lag ghost, not measured (FrameDetector._flat_now); 0 turns the test off
 GHOST_FRACTION = 0.5
 GHOST_BORDER_PX = 2
@@ -319,7 +319,7 @@ def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
 COVERAGE_MIN_PX = 25
 
 
-def _coverage_weights(a: np.ndarray) -> np.ndarray:
+def _coverage_weights(a: np.ndarray, peak: float | None = None) -> np.ndarray:
     """Barycentre weights of an object's pixels from their contrast ``a`` (grey levels).
 
     A small object (a blurred dot) is weighted by its contrast: that is the sub-pixel
@@ -328,13 +328,11 @@ def _coverage_weights(a: np.ndarray) -> np.ndarray:
     follows the paint and the shading (a dark fuselage and engines, lighter wings), not the
     geometry: the weights are capped at the contrast of its faintest covered parts (the lower
     quartile of the pixels above half the peak), so that each covered pixel counts once (the
-    silhouette's area centroid) and edge pixels count by their partial coverage.
+    silhouette's area centroid) and edge pixels count by their partial coverage. ``peak``:
+    ``a.max()`` where the caller has it already.
     """
-    return _coverage_weights_peak(a, float(a.max()) if a.size else 0.0)
-
-
-def _coverage_weights_peak(a: np.ndarray, peak: float) -> np.ndarray:
-    """:func:`_coverage_weights` with ``peak = a.max()`` given (the caller needs it too)."""
+    if peak is None:
+        peak = float(a.max()) if a.size else 0.0
     core = a[a > 0.5 * peak]
     if core.size < COVERAGE_MIN_PX:
         return a
@@ -1274,7 +1272,7 @@ class FrameDetector:
         # a[ys, xs] as one look-up of flat indices (``a`` is a contiguous ROI image)
         a_obj = a.ravel().take(ys * a.shape[1] + xs)
         a_peak = float(a_obj.max())
-        wgt = _coverage_weights_peak(a_obj, a_peak)
+        wgt = _coverage_weights(a_obj, a_peak)
         sw = float(wgt.sum())
         u = X0 + float((xs * wgt).sum()) / sw
         v = Y0 + float((ys * wgt).sum()) / sw

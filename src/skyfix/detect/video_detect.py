@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import logging
 import math
 from dataclasses import asdict, dataclass, field
@@ -105,19 +107,17 @@ def build_mask(camera: Camera, config: DetectConfig, site: str,
     return mask
 
 
-def _png_params(config: DetectConfig) -> list[int]:
+@functools.lru_cache(maxsize=None)
+def _png_params(png_compression: int) -> tuple[int, ...]:
     """imencode parameters of the crops: zlib level ``png_compression`` with the PNG "sub"
     filter and zlib's run-length strategy (lossless; 0.64x the time of OpenCV's default
-    adaptive filter at 1.1x the bytes, BENCHMARKS.md "## detect")."""
-    p = [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression]
-    if config.png_compression > 0:
+    adaptive filter at 1.1x the bytes, BENCHMARKS.md "## detect"); cached per level."""
+    p = [cv2.IMWRITE_PNG_COMPRESSION, png_compression]
+    if png_compression > 0:
         p += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
         if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
             p += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-    return p
-
-
-_PNG_PARAMS: dict[int, list[int]] = {}  # png_compression -> _png_params (what it depends on)
+    return tuple(p)
 
 
 def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> bytes:
@@ -139,10 +139,8 @@ def _crop_png(frame, x: int, y: int, w: int, h: int, config: DetectConfig) -> by
         while crop.shape[0] >= 2 * size[1] and crop.shape[1] >= 2 * size[0]:
             crop = cv2.pyrDown(crop)
         crop = cv2.resize(crop, size, interpolation=cv2.INTER_LINEAR)
-    params = _PNG_PARAMS.get(config.png_compression)
-    if params is None:
-        params = _PNG_PARAMS[config.png_compression] = _png_params(config)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop), params)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop),
+                           _png_params(config.png_compression))
     return buf.tobytes() if ok else b""
 
 
