@@ -209,55 +209,44 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *,
     # detection of one aircraft: counted as false in the precision)
     free = dets[dets["truth_class"] == ""]
     if len(free) and {"bbox_x_px", "bbox_w_px"} <= set(lab.columns):
-        b = free[keys + ["det_id", "u_px", "v_px"] + (["area_px"] if use_area else [])].merge(
-            lab[keys + ["class", "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]], on=keys)
-        inside = ((b.u_px >= b.bbox_x_px - 2) & (b.u_px <= b.bbox_x_px + b.bbox_w_px + 2)
-                  & (b.v_px >= b.bbox_y_px - 2) & (b.v_px <= b.bbox_y_px + b.bbox_h_px + 2))
-        if use_area:  # a blob far larger than the aircraft is not a part of it
-            inside &= (b["class"] != aircraft_class).to_numpy() | area_compatible(
-                b["area_px"], b["bbox_w_px"], b["bbox_h_px"],
-                match_area_factor=match_area_factor, match_area_min_px=match_area_min_px)
-        b = b[inside].copy()
+        b = _in_boxes(free, lab, keys, use_area, aircraft_class, match_area_factor,
+                      match_area_min_px)
         b["c"] = np.where(b["class"] == aircraft_class, "aircraft-part", b["class"])
         b = b.sort_values("c").drop_duplicates("det_id")  # "aircraft-part" sorts first
         part = dict(zip(b["det_id"], b["c"]))
         sel = dets["truth_class"] == ""
         dets.loc[sel, "truth_class"] = [part.get(k, "") for k in dets.loc[sel, "det_id"]]
-    hidden = _hidden_aircraft(dets, labels, keys, use_area, aircraft_class,
-                              match_area_factor, match_area_min_px)
-    if hidden:
-        sel = dets["truth_class"] == ""
-        dets.loc[sel, "truth_class"] = [HIDDEN if k in hidden else ""
-                                        for k in dets.loc[sel, "det_id"]]
+    # blobs inside the visible part of an aircraft under VISIBLE_MIN_FRACTION unhidden (sinking
+    # behind the treeline): not required for recall, but such a blob is that aircraft, so
+    # labelling it aircraft is no false detection and labelling it other no miss: neither way
+    if {"visible_fraction", "bbox_x_px"} <= set(labels.columns):
+        h = labels[~labels["visible"].astype(bool) & (labels["class"] == aircraft_class)
+                   & (labels["visible_fraction"] > 0) & (labels["bbox_w_px"] > 0)]
+        free = dets[dets["truth_class"] == ""]
+        if len(h) and len(free):
+            hidden = set(_in_boxes(free, h, keys, use_area, aircraft_class, match_area_factor,
+                                   match_area_min_px)["det_id"].tolist())
+            sel = dets["truth_class"] == ""
+            dets.loc[sel, "truth_class"] = [HIDDEN if k in hidden else ""
+                                            for k in dets.loc[sel, "det_id"]]
     return out, dets
 
 
-def _hidden_aircraft(dets: pd.DataFrame, labels: pd.DataFrame, keys: list, use_area: bool,
-                     aircraft_class: str, match_area_factor: float,
-                     match_area_min_px: float) -> set:
-    """det_ids of unmatched blobs inside the visible part of a mostly hidden aircraft.
-
-    An aircraft with under ``VISIBLE_MIN_FRACTION`` of its silhouette unhidden (sinking behind
-    the treeline) is not required for recall, but a blob of its visible part is that aircraft:
-    labelling it aircraft is not a false detection, and labelling it other is no miss. Such
-    blobs (inside the visible part's box + 2 px, area compatible with it) count neither way.
-    """
-    if "visible_fraction" not in labels or "bbox_x_px" not in labels:
-        return set()
-    h = labels[~labels["visible"].astype(bool) & (labels["class"] == aircraft_class)
-               & (labels["visible_fraction"] > 0) & (labels["bbox_w_px"] > 0)]
-    free = dets[dets["truth_class"] == ""]
-    if h.empty or free.empty:
-        return set()
+def _in_boxes(free: pd.DataFrame, boxes: pd.DataFrame, keys: list, use_area: bool,
+              aircraft_class: str, match_area_factor: float,
+              match_area_min_px: float) -> pd.DataFrame:
+    """Pairs (detection, label of the same frame) whose centroid lies inside the label's
+    box + 2 px; for aircraft labels (with ``use_area``) the blob's area must also be
+    compatible with the box (a blob far larger than the aircraft is not a part of it)."""
     b = free[keys + ["det_id", "u_px", "v_px"] + (["area_px"] if use_area else [])].merge(
-        h[keys + ["bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]], on=keys)
+        boxes[keys + ["class", "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px"]], on=keys)
     inside = ((b.u_px >= b.bbox_x_px - 2) & (b.u_px <= b.bbox_x_px + b.bbox_w_px + 2)
               & (b.v_px >= b.bbox_y_px - 2) & (b.v_px <= b.bbox_y_px + b.bbox_h_px + 2))
     if use_area:
-        inside &= area_compatible(b["area_px"], b["bbox_w_px"], b["bbox_h_px"],
-                                  match_area_factor=match_area_factor,
-                                  match_area_min_px=match_area_min_px)
-    return set(b.loc[inside, "det_id"].tolist())
+        inside &= (b["class"] != aircraft_class).to_numpy() | area_compatible(
+            b["area_px"], b["bbox_w_px"], b["bbox_h_px"],
+            match_area_factor=match_area_factor, match_area_min_px=match_area_min_px)
+    return b[inside].copy()
 
 
 def label_conditions(labels: pd.DataFrame, aircraft: pd.DataFrame,
