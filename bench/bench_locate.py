@@ -3,6 +3,7 @@
     python bench/bench_locate.py [--out DIR] [--scenarios atsugi crossing three_sites]
                                  [--speed-seconds 60] [--no-speed]
     python bench/bench_locate.py --fuse-only DEMO_DIR [DEMO_DIR ...] [--true-camera C]
+                                 [--fuse-set KEY=VALUE ...]
 
 Accuracy: for each scenario, simulate (seed 0), run locate, and report RMS errors (vertical,
 horizontal, 3D) by the aircraft's largest distance to the sites, next to the paper's
@@ -16,7 +17,8 @@ measured apart from detect and identify (which change independently): clock offs
 truth (estimated, sigma = statistical (+) aspect), the objects' apparent lags, 3D RMS by
 range, mean NEES (3D) and along the mean line of sight. ``--true-camera C`` re-projects site
 C's detections through its true camera (truth/sites.toml), to measure fusion apart from a
-deliberately wrong camera.toml.
+deliberately wrong camera.toml. ``--fuse-set aspect_model='"none"'`` overrides a ``[fuse]``
+key (a TOML value) on top of the survey's table, to compare settings on the same tables.
 
 Speed: a 2-site atsugi survey lengthened to ``--speed-seconds`` s at 960x960; wall time of
 locate (detect + identify + fuse) against the wall time of only decoding its videos
@@ -239,7 +241,7 @@ def speed(root: Path, seconds: float, workers: int | None) -> dict:
             "ratio": t_locate / t_decode, "timings": res.timings_s, "processes": n_proc}
 
 
-def fuse_only(root: Path, true_cameras=()) -> dict:
+def fuse_only(root: Path, true_cameras=(), overrides: dict | None = None) -> dict:
     """Fusion alone on a finished demo folder's identify tables, against its truth."""
     import tomllib
 
@@ -253,6 +255,9 @@ def fuse_only(root: Path, true_cameras=()) -> dict:
     root = Path(root)
     survey = load_survey(root / "survey" / "survey.toml")
     cfg: FuseConfig = resolve_config(survey, None)
+    if overrides:
+        cfg = FuseConfig.from_dict({**survey.extra.get("fuse", {}), **overrides},
+                                   "--fuse-set")
     st = tomllib.loads((root / "survey" / "truth" / "sites.toml").read_text())
     tracks = []
     for site in survey.sites:
@@ -342,11 +347,19 @@ def main(argv=None) -> int:
                     help="only re-run fusion on finished `skyfix demo -o DIR` folders")
     ap.add_argument("--true-camera", nargs="*", default=[], metavar="SITE",
                     help="with --fuse-only: re-project these sites through their true camera")
+    ap.add_argument("--fuse-set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="with --fuse-only: [fuse] keys (TOML values) over the survey's")
     args = ap.parse_args(argv)
     if args.fuse_only:
-        lines = []
+        import tomllib
+
+        over = {}
+        for kv in args.fuse_set:
+            key, _, value = kv.partition("=")
+            over[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        lines = [f"fuse settings over the surveys': {over}"] if over else []
         for d in args.fuse_only:
-            lines += _fuse_only_lines(fuse_only(Path(d), tuple(args.true_camera)),
+            lines += _fuse_only_lines(fuse_only(Path(d), tuple(args.true_camera), over),
                                       args.true_camera)
         print("\n".join(lines))
         return 0

@@ -138,7 +138,9 @@ def test_demo_on_tiny_reports_both_methods(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert rc == 0 and "scenario 'tiny'" in printed
     doc = json.loads(js.read_text())
-    assert np.isclose(doc["errors"][-1]["rms_3d_m"], res.errors.iloc[-1].rms_3d_m)
+    # from trajectory.csv, which keeps 0.1 mm
+    assert np.isclose(doc["errors"][-1]["rms_3d_m"], res.errors.iloc[-1].rms_3d_m, rtol=0,
+                      atol=1e-4)
     assert np.isclose(doc["clock"][1]["error_ms"], b.error_ms)
     ji = tmp_path / "ident.json"
     rc = main(["evaluate", "identify", str(tmp_path / "demo" / "run"),

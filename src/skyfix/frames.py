@@ -23,7 +23,7 @@ __all__ = [
     "Geodetic", "Runway",
     "geodetic_to_ecef", "ecef_to_geodetic", "geodetic_to_enu", "enu_to_geodetic",
     "ecef_to_enu", "enu_to_ecef", "az_el_to_unit_enu", "unit_enu_to_az_el",
-    "enu_to_runway", "runway_to_enu", "as_vectors",
+    "enu_to_runway", "runway_to_enu", "as_vectors", "body_axes",
 ]
 
 
@@ -147,3 +147,24 @@ def runway_to_enu(p_runway, runway: Runway) -> np.ndarray:
     """Points (..., 3) from the runway frame to ENU, metres."""
     p = as_vectors(p_runway, "p_runway")
     return p @ runway.R_enu_runway.T + np.asarray(runway.origin_enu, float)
+
+
+def body_axes(vel_enu: np.ndarray, fallback_heading_deg: float = 0.0,
+              min_speed_mps: float = 0.5) -> np.ndarray:
+    """Body axes (T, 3, 3) of an aircraft: columns forward, left, up (ENU), for velocities (T, 3).
+
+    Forward follows the velocity (with its climb angle); no bank. Below ``min_speed_mps``
+    the horizontal heading ``fallback_heading_deg`` is used.
+    """
+    v = np.asarray(vel_enu, float).reshape(-1, 3)
+    h = float(np.radians(fallback_heading_deg))
+    fb = np.array([np.sin(h), np.cos(h), 0.0])
+    speed = np.linalg.norm(v, axis=1)
+    hs = np.hypot(v[:, 0], v[:, 1])
+    fwd = np.where((speed > min_speed_mps)[:, None] & (hs > 1e-3)[:, None],
+                   v / np.maximum(speed, 1e-9)[:, None], fb)
+    up0 = np.array([0.0, 0.0, 1.0])
+    left = np.cross(up0, fwd)
+    left /= np.maximum(np.linalg.norm(left, axis=1), 1e-9)[:, None]
+    up = np.cross(fwd, left)
+    return np.stack([fwd, left, up], axis=-1)

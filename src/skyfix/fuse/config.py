@@ -155,6 +155,12 @@ class FuseConfig:
     smoother_robust: bool = True
     split_gap_s: float = 5.0
     min_fused_epochs: int = 10
+    # aspect correction (skyfix.fuse.aspect): the generic silhouette whose seen centroid
+    # offsets each ray is corrected for, "jet", "prop", "helicopter", or "none" (off).
+    # Measured (2026-12-12, BENCHMARKS.md "Aspect correction"): "jet" took five atsugi
+    # seeds from 0.49-2.45 to 0.20-1.71 m within 500 m and changed the crossing's prop
+    # (-0.1 m) and the three-site helicopter (+0.06 m) little; "prop" on a jet was 6x worse
+    aspect_model: str = "jet"
 
     @classmethod
     def from_dict(cls, d: dict, file: str | Path | None = None, where: str = "fuse"
@@ -189,6 +195,9 @@ class FuseConfig:
             elif key == "smoother":
                 if value not in ("rts", "none"):
                     raise ConfigError(file, full, "'rts' or 'none'", value)
+            elif key == "aspect_model":
+                if value not in ("jet", "prop", "helicopter", "none"):
+                    raise ConfigError(file, full, "'jet', 'prop', 'helicopter' or 'none'", value)
             elif isinstance(ref, bool):
                 if not isinstance(value, bool):
                     raise ConfigError(file, full, "true or false", value)

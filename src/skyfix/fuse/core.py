@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import chi2 as chi2_dist
 
+from skyfix.fuse.aspect import aspect_corrected_rays
 from skyfix.fuse.associate import associate
 from skyfix.fuse.config import FuseConfig
 from skyfix.fuse.smooth import local_process_noise, rts_smooth
@@ -68,6 +69,8 @@ class FusedTrack:
     q: float
     n_outlier_rays: int
     n_outlier_epochs: int
+    aspect_model: str = "none"              # the aspect correction's silhouette ...
+    aspect_length_m: float = float("nan")   # ... and its length fitted to the blobs (m)
 
 
 @dataclass
@@ -292,7 +295,8 @@ def extent_consistency(members: dict[str, RayTrack], site_names: list[str], site
         out[name] = RayTrack(tr.site, tr.track_id, tr.t_s[keep], tr.rays_enu[keep],
                              np.hypot(tr.sigma_rad, s_ext)[keep], tr.sigma_corr_rad[keep],
                              tr.extent_rad[keep], tr.px_rad[keep],
-                             np.hypot(tr.sigma_extent_rad, s_ext)[keep])
+                             np.hypot(tr.sigma_extent_rad, s_ext)[keep], tr.area_px[keep],
+                             tr.camera)
         log.debug("site %s track %s: %d of %d rays' blobs larger than the other sites "
                   "imply (sigma raised by up to %.2f deg), %d dropped", name, tr.track_id,
                   int((s_ext > 0).sum()), len(t), np.degrees(s_ext.max()),
@@ -344,7 +348,7 @@ def _model_copy(tr: RayTrack) -> RayTrack:
     white = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_corr_rad ** 2
                             - tr.sigma_extent_rad ** 2, 0, None))
     return RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, np.maximum(white, 1e-9),
-                    np.zeros_like(white), tr.extent_rad, tr.px_rad)
+                    np.zeros_like(white), tr.extent_rad, tr.px_rad, area_px=tr.area_px, camera=tr.camera)
 
 
 def _epoch_triangulation(m, site_names, o, offsets, cfg):
@@ -432,10 +436,7 @@ def _without_misclosed(m, site_names, o, offsets, cfg):
         if not drop.any() or (~drop).sum() < 2:
             continue
         keep = ~drop
-        out[name] = RayTrack(tr.site, tr.track_id, tr.t_s[keep], tr.rays_enu[keep],
-                             tr.sigma_rad[keep], tr.sigma_corr_rad[keep],
-                             tr.extent_rad[keep], tr.px_rad[keep],
-                             tr.sigma_extent_rad[keep])
+        out[name] = tr.subset(keep)
         n_removed += int(drop.sum())
     return out, n_removed
 
@@ -459,6 +460,10 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                 config: FuseConfig | None = None) -> FuseResult:
     """Associate, synchronize, triangulate and smooth per-site ray tracks.
 
+    With ``config.aspect_model`` set, a second pass moves every ray of a located object from
+    its seen centroid onto the reference point (:mod:`skyfix.fuse.aspect`, from the first
+    pass's positions and velocities) and fits clocks, triangulates and smooths again.
+
     Parameters
     ----------
     tracks : ray tracks of all sites (site clock stamps)
@@ -478,6 +483,74 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                         for s, p in by_site.items()})
     members, dropped = _drop_ground_objects(members, site_names, o, cfg)
     members = [extent_consistency(m, site_names, o, cfg) for m in members]
+    located, offsets_df = _fuse_members(members, site_names, o, cfg)
+    if cfg.aspect_model != "none":
+        # one pass: the located track only sets the views; measured on five atsugi seeds, a
+        # second iteration moved the result by about its scatter, not towards the truth
+        fixed = [(m, float("nan")) if f is None else
+                 _aspect_corrected(m, f[0], site_names, o, f[1], cfg)
+                 for m, f in zip(members, located)]
+        members = [m for m, _ in fixed]
+        located, offsets_df = _fuse_members(members, site_names, o, cfg)
+        for (_, length_m), f in zip(fixed, located):
+            if f is not None and np.isfinite(length_m):
+                f[0].aspect_model, f[0].aspect_length_m = cfg.aspect_model, length_m
+    clock_offsets = offsets_df["offset_s"].to_numpy(float)
+    fused: list[FusedTrack] = []
+    assoc_rows = []
+    for m, f in zip(members, located):
+        if f is None:
+            continue
+        ft, offsets = f
+        ft.track_id = tid = len(fused) + 1
+        fused.append(ft)
+        for s, tr in m.items():
+            ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)
+            for i in ids:
+                k = site_names.index(s)
+                assoc_rows.append({"track_id": tid, "site": s, "site_track_id": int(i),
+                                   "t_start_unix_s": tr.t_start_s, "t_end_unix_s": tr.t_end_s,
+                                   "n_detections": len(tr), "offset_s": offsets[k],
+                                   "apparent_lag_s": offsets[k] - clock_offsets[k]})
+    assoc = pd.DataFrame(assoc_rows, columns=["track_id", "site", "site_track_id",
+                                              "t_start_unix_s", "t_end_unix_s", "n_detections",
+                                              "offset_s", "apparent_lag_s"])
+    counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
+    return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts)
+
+
+def _aspect_corrected(m, ft: FusedTrack, site_names, o, offsets, cfg
+                      ) -> tuple[dict[str, RayTrack], float]:
+    """The group's tracks with their rays moved onto the reference point (see
+    :mod:`skyfix.fuse.aspect`), from the located track ``ft``, and the aircraft length
+    measured (NaN: not corrected). Samples more than ``max_gap_s`` outside the located
+    epochs keep their rays."""
+    t, P, V = ft.t_s, ft.p_enu, ft.v_enu
+    ok = np.isfinite(P).all(-1) & np.isfinite(V).all(-1)
+    if ok.sum() < 2:
+        return m, float("nan")
+    t, P, V = t[ok], P[ok], V[ok]
+    names = list(m)
+    at = []
+    for name in names:
+        tq = m[name].t_s - offsets[site_names.index(name)]      # reference clock
+        tc = np.clip(tq, t[0], t[-1])
+        Vq = np.stack([np.interp(tc, t, V[:, c]) for c in range(3)], -1)
+        Pq = np.stack([np.interp(tc, t, P[:, c]) for c in range(3)], -1) + Vq * (tq - tc)[:, None]
+        at.append((Pq, Vq, (tq >= t[0] - cfg.max_gap_s) & (tq <= t[-1] + cfg.max_gap_s)))
+    rays, length_m = aspect_corrected_rays(
+        cfg.aspect_model, [m[n] for n in names], [o[site_names.index(n)] for n in names],
+        [a[0] for a in at], [a[1] for a in at], [a[2] for a in at])
+    if not np.isfinite(length_m):
+        return m, length_m
+    log.debug("aspect correction (%s model): length %.1f m from the blobs", cfg.aspect_model,
+              length_m)
+    return {n: m[n].with_rays(r) for n, r in zip(names, rays)}, length_m
+
+
+def _fuse_members(members, site_names, o, cfg):
+    """Clock offsets, then each group triangulated and smoothed. Returns ([(FusedTrack,
+    offsets (N,)) or None per group], offsets table)."""
     offsets_df = estimate_clock_offsets(members, site_names, o, cfg)
     n_groups = np.array([sum(1 for m in members if n in m and len(m) >= 2)
                          for n in site_names])
@@ -493,97 +566,87 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         if removed:
             log.info("clock fit again without %d misclosed ray samples", removed)
             offsets_df = estimate_clock_offsets(clean, site_names, o, cfg)
-    clock_offsets = offsets_df["offset_s"].to_numpy(float)
+    located = [_fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups)
+               for m, cm in zip(members, clean)]
+    return located, offsets_df
 
-    fused: list[FusedTrack] = []
-    assoc_rows = []
-    for m, cm in zip(members, clean):
-        # the shift that closes this object's rays: clock + its apparent (aspect) lag
-        offsets, off_sigma, off_status = estimate_group_offsets(cm, site_names, o, cfg,
-                                                                offsets_df, n_groups)
-        ep = _epoch_triangulation(m, site_names, o, offsets, cfg)
-        if ep is None:
-            log.warning("a matched group of tracks (sites %s) has no common epochs: not "
-                        "located", "+".join(sorted(m)))
-            continue
-        t, step, rays, sig, valid, diff, tri, vout, total, ok, F = ep
-        n_out_rays = int((valid & ~vout).sum())
-        tri_valid = vout
-        n_out_epochs = int((~ok).sum())
-        keep = ok
-        if keep.sum() < cfg.min_fused_epochs:
-            with np.errstate(invalid="ignore"):
-                conv = float(np.nanmedian(np.where(np.isfinite(tri.convergence_deg),
-                                                   tri.convergence_deg, np.nan)))
-            log.warning("a matched group of tracks (sites %s) triangulates at %d of %d epochs "
-                        "(fewer than min_fused_epochs %d; median ray convergence %.2f deg, "
-                        "min_convergence_deg %.2f: too far for the sites' baselines?): not "
-                        "located", "+".join(sorted(m)), int(keep.sum()), len(t),
-                        cfg.min_fused_epochs, conv, cfg.min_convergence_deg)
-            continue
-        tk = t[keep]
-        X = tri.point_enu[keep]
-        C = tri.cov_enu[keep]
-        if cfg.wander_common:
-            Cc = _common_cov(o, m, site_names, tk, offsets, vout[keep], X,
-                             cfg.sigma_size_fraction)
-            Ccorr = _ray_part_cov(o, rays[keep], vout[keep], diff[keep] * np.sqrt(F)) + Cc
-            # misclosure beyond the rays' model (F > 1: per-site centroid or calibration
-            # errors) is taken as slowly varying too, like the wander
-            Ccorr = Ccorr + (1.0 - 1.0 / F) * C
-            C = C + Cc
-        else:
-            Ccorr = _correlated_cov(o, m, site_names, tk, offsets, vout[keep], rays[keep],
-                                    np.sqrt(F), cfg)
-        Cclk = _clock_cov(o, m, site_names, tk, offsets, off_sigma, off_status, sig[keep],
-                          vout[keep], X, cfg)
-        res = tri.residuals_rad[keep]
-        nr = tri_valid[keep].sum(-1)
-        rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
-        P = np.empty((len(tk), 6, 6))
-        pos, vel = X.copy(), np.full_like(X, np.nan)
-        q_used = float("nan")
-        if cfg.smoother == "rts":
-            # the smoother takes its measurements as independent: the time-correlated part
-            # of their error (centroid wander) enters with its variance times the number of
-            # epochs it spans (``corr_time_s / step``), so that a run of epochs sharing one
-            # error counts as one measurement of it, not as many
-            k_corr = max(1.0, cfg.corr_time_s / step)
-            Cm = C + (k_corr - 1.0) * Ccorr
-            for a, b in _segments(tk, cfg.split_gap_s):
-                if cfg.process_noise_window_s > 0:
-                    # per epoch, from the innovations within the window around it
-                    stride = int(round(k_corr))
-                    Rl = C[a:b] + Ccorr[a:b] if stride > 1 and (b - a) // stride >= 8 else Cm[a:b]
-                    qe = local_process_noise(tk[a:b], X[a:b], Rl, cfg.process_noise_grid,
-                                             cfg.process_noise_window_s, stride)
-                    sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], q_epoch=qe,
-                                    robust=cfg.smoother_robust)
-                else:
-                    grid = _ml_process_noise(tk[a:b], X[a:b], C[a:b] + Ccorr[a:b], k_corr,
-                                             cfg.process_noise_grid)
-                    sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], grid)
-                pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
-                q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
-            # the correlated part: in the smoother's measurements (corr_time_s > 0), else
-            # added in full (as if one error were shared by the whole track)
-            P[:, :3, :3] += Cclk + (Ccorr if k_corr <= 1.0 else 0.0)
-        else:
-            P[:] = np.nan
-            P[:, :3, :3] = C + Cclk
-        tid = len(fused) + 1
-        fused.append(FusedTrack(tid, m, tk, X, C + Cclk, nr, rms, tri.convergence_deg[keep], pos, vel,
-                                P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs))
-        for s, tr in m.items():
-            ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)
-            for i in ids:
-                k = site_names.index(s)
-                assoc_rows.append({"track_id": tid, "site": s, "site_track_id": int(i),
-                                   "t_start_unix_s": tr.t_start_s, "t_end_unix_s": tr.t_end_s,
-                                   "n_detections": len(tr), "offset_s": offsets[k],
-                                   "apparent_lag_s": offsets[k] - clock_offsets[k]})
-    assoc = pd.DataFrame(assoc_rows, columns=["track_id", "site", "site_track_id",
-                                              "t_start_unix_s", "t_end_unix_s", "n_detections",
-                                              "offset_s", "apparent_lag_s"])
-    counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
-    return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts)
+
+def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups):
+    """One group: its offsets, epochs, triangulation and smoothing. Returns (FusedTrack with
+    track_id 0, offsets (N,)), or None when it cannot be located."""
+    # the shift that closes this object's rays: clock + its apparent (aspect) lag
+    offsets, off_sigma, off_status = estimate_group_offsets(cm, site_names, o, cfg,
+                                                            offsets_df, n_groups)
+    ep = _epoch_triangulation(m, site_names, o, offsets, cfg)
+    if ep is None:
+        log.warning("a matched group of tracks (sites %s) has no common epochs: not "
+                    "located", "+".join(sorted(m)))
+        return None
+    t, step, rays, sig, valid, diff, tri, vout, total, ok, F = ep
+    n_out_rays = int((valid & ~vout).sum())
+    tri_valid = vout
+    n_out_epochs = int((~ok).sum())
+    keep = ok
+    if keep.sum() < cfg.min_fused_epochs:
+        with np.errstate(invalid="ignore"):
+            conv = float(np.nanmedian(np.where(np.isfinite(tri.convergence_deg),
+                                               tri.convergence_deg, np.nan)))
+        log.warning("a matched group of tracks (sites %s) triangulates at %d of %d epochs "
+                    "(fewer than min_fused_epochs %d; median ray convergence %.2f deg, "
+                    "min_convergence_deg %.2f: too far for the sites' baselines?): not "
+                    "located", "+".join(sorted(m)), int(keep.sum()), len(t),
+                    cfg.min_fused_epochs, conv, cfg.min_convergence_deg)
+        return None
+    tk = t[keep]
+    X = tri.point_enu[keep]
+    C = tri.cov_enu[keep]
+    if cfg.wander_common:
+        Cc = _common_cov(o, m, site_names, tk, offsets, vout[keep], X,
+                         cfg.sigma_size_fraction)
+        Ccorr = _ray_part_cov(o, rays[keep], vout[keep], diff[keep] * np.sqrt(F)) + Cc
+        # misclosure beyond the rays' model (F > 1: per-site centroid or calibration
+        # errors) is taken as slowly varying too, like the wander
+        Ccorr = Ccorr + (1.0 - 1.0 / F) * C
+        C = C + Cc
+    else:
+        Ccorr = _correlated_cov(o, m, site_names, tk, offsets, vout[keep], rays[keep],
+                                np.sqrt(F), cfg)
+    Cclk = _clock_cov(o, m, site_names, tk, offsets, off_sigma, off_status, sig[keep],
+                      vout[keep], X, cfg)
+    res = tri.residuals_rad[keep]
+    nr = tri_valid[keep].sum(-1)
+    rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
+    P = np.empty((len(tk), 6, 6))
+    pos, vel = X.copy(), np.full_like(X, np.nan)
+    q_used = float("nan")
+    if cfg.smoother == "rts":
+        # the smoother takes its measurements as independent: the time-correlated part
+        # of their error (centroid wander) enters with its variance times the number of
+        # epochs it spans (``corr_time_s / step``), so that a run of epochs sharing one
+        # error counts as one measurement of it, not as many
+        k_corr = max(1.0, cfg.corr_time_s / step)
+        Cm = C + (k_corr - 1.0) * Ccorr
+        for a, b in _segments(tk, cfg.split_gap_s):
+            if cfg.process_noise_window_s > 0:
+                # per epoch, from the innovations within the window around it
+                stride = int(round(k_corr))
+                Rl = C[a:b] + Ccorr[a:b] if stride > 1 and (b - a) // stride >= 8 else Cm[a:b]
+                qe = local_process_noise(tk[a:b], X[a:b], Rl, cfg.process_noise_grid,
+                                         cfg.process_noise_window_s, stride)
+                sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], q_epoch=qe,
+                                robust=cfg.smoother_robust)
+            else:
+                grid = _ml_process_noise(tk[a:b], X[a:b], C[a:b] + Ccorr[a:b], k_corr,
+                                         cfg.process_noise_grid)
+                sm = rts_smooth(tk[a:b], X[a:b], Cm[a:b], grid)
+            pos[a:b], vel[a:b], P[a:b] = sm.p_enu, sm.v_enu, sm.cov
+            q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
+        # the correlated part: in the smoother's measurements (corr_time_s > 0), else
+        # added in full (as if one error were shared by the whole track)
+        P[:, :3, :3] += Cclk + (Ccorr if k_corr <= 1.0 else 0.0)
+    else:
+        P[:] = np.nan
+        P[:, :3, :3] = C + Cclk
+    ft = FusedTrack(0, m, tk, X, C + Cclk, nr, rms, tri.convergence_deg[keep], pos, vel,
+                    P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs)
+    return ft, offsets

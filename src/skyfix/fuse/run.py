@@ -197,7 +197,9 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
             f"ground speed {sp:.1f} m/s, sigma_m median {g.sigma_m.median():.2f} m "
             f"(max {g.sigma_m.max():.2f}), ray residual RMS {np.sqrt(np.mean(g.residual_deg ** 2)):.3f} deg, "
             f"variance factor {ft.variance_factor:.2f}, outliers {ft.n_outlier_rays} rays / "
-            f"{ft.n_outlier_epochs} epochs")
+            f"{ft.n_outlier_epochs} epochs"
+            + (f", aspect-corrected as a {ft.aspect_model} {ft.aspect_length_m:.0f} m long"
+               if np.isfinite(ft.aspect_length_m) else ""))
     lines += _unlocated_lines(result)
     lines.append(f"\nfuse time: {elapsed_s:.1f} s")
     return "\n".join(lines) + "\n"

@@ -235,7 +235,7 @@ def _white_copy(tr: RayTrack) -> RayTrack:
     """The track with only the white (frame-to-frame) part of its ray sigmas."""
     white = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_corr_rad ** 2, 0, None))
     return RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, np.maximum(white, 1e-9),
-                    np.zeros_like(white), tr.extent_rad)
+                    np.zeros_like(white), tr.extent_rad, area_px=tr.area_px, camera=tr.camera)
 
 
 def _aspect_sigma(members, site_names, t_ref_s, offsets_s, rays, valid, fraction):

@@ -198,7 +198,6 @@ def make_scene(spec: SceneSpec, seed: int = 0):
                 u[bad] += rng.choice([-1, 1], bad.sum()) * rng.uniform(8, 20, bad.sum())
             ray = cam.pixel_to_ray_enu(u, v)
             az, el = unit_enu_to_az_el(ray)
-            area = np.maximum(size_px ** 2 * 0.3, 2.0)
             rows.append(pd.DataFrame({
                 "site": name, "video": "synthetic.mp4", "frame_index": idx.astype(np.int64),
                 "t_unix_s": T0_UNIX_S + stamps[idx], "u_px": u, "v_px": v,
@@ -206,7 +205,9 @@ def make_scene(spec: SceneSpec, seed: int = 0):
                 "bbox_y_px": (v - size_px / 2).astype(np.int32),
                 "bbox_w_px": np.ceil(size_px).astype(np.int32),
                 "bbox_h_px": np.ceil(size_px).astype(np.int32),
-                "area_px": area, "contrast": 40.0,
+                # no area_px: these blobs are points (or flat plates), not the silhouettes
+                # fuse's aspect correction renders, which it sizes from the blob areas
+                "contrast": 40.0,
                 "azimuth_deg": np.degrees(az), "elevation_deg": np.degrees(el),
                 "ray_e": ray[:, 0], "ray_n": ray[:, 1], "ray_u": ray[:, 2],
                 "track_id": np.int64(next_tid), "class": "aircraft",

@@ -49,6 +49,9 @@ class RayTrack:
         (:func:`skyfix.fuse.core.extent_consistency`): a blob larger than the object it
         should be (merged with something, smeared) has its centroid off by up to half the
         excess; correlated in time like the centroid wander
+    area_px : (n,) the blob's area in pixels, 0 when unknown; ``camera`` the site's camera
+        (None when unknown). The aspect correction (:mod:`skyfix.fuse.aspect`) renders the
+        aircraft's silhouette through the camera and sizes it from the areas
     """
 
     site: str
@@ -60,6 +63,8 @@ class RayTrack:
     extent_rad: np.ndarray | None = None
     px_rad: np.ndarray | None = None
     sigma_extent_rad: np.ndarray | None = None
+    area_px: np.ndarray | None = None
+    camera: Camera | None = None
 
     def __post_init__(self) -> None:
         order = np.argsort(self.t_s, kind="stable")
@@ -81,6 +86,8 @@ class RayTrack:
         se = 0.0 if self.sigma_extent_rad is None else self.sigma_extent_rad
         self.sigma_extent_rad = np.broadcast_to(np.asarray(se, float),
                                                 (len(order),))[order][keep].copy()
+        ar = 0.0 if self.area_px is None else self.area_px
+        self.area_px = np.broadcast_to(np.asarray(ar, float), (len(order),))[order][keep].copy()
         self._segments = None
         self._seg_gap = None
 
@@ -94,6 +101,19 @@ class RayTrack:
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+    def subset(self, keep: np.ndarray) -> "RayTrack":
+        """The track at the samples where ``keep`` (n,) is True."""
+        return RayTrack(self.site, self.track_id, self.t_s[keep], self.rays_enu[keep],
+                        self.sigma_rad[keep], self.sigma_corr_rad[keep], self.extent_rad[keep],
+                        self.px_rad[keep], self.sigma_extent_rad[keep], self.area_px[keep],
+                        self.camera)
+
+    def with_rays(self, rays_enu: np.ndarray) -> "RayTrack":
+        """The same track with other rays (n, 3) at its samples."""
+        return RayTrack(self.site, self.track_id, self.t_s, rays_enu, self.sigma_rad,
+                        self.sigma_corr_rad, self.extent_rad, self.px_rad,
+                        self.sigma_extent_rad, self.area_px, self.camera)
 
     def _build(self, max_gap_s: float):
         if self._segments is not None and self._seg_gap == max_gap_s:
@@ -309,10 +329,11 @@ def tracks_from_table(df: pd.DataFrame, site: str, camera: Camera | None,
             # runs (kept as the slowly varying extent term, as extent_consistency does)
             occ_px = np.where(g["_occluded"].to_numpy(float) > 0,
                               config.occluded_sigma_fraction * size, 0.0)
+        area = g["area_px"].to_numpy(float) if "area_px" in g.columns else 0.0
         out.append(RayTrack(site, int(tid), t, rays, px_rad * np.hypot(np.hypot(spx, corr_px),
                                                                         occ_px),
                             px_rad * corr_px, px_rad * (size if size is not None else 0.0),
-                            px_rad, px_rad * occ_px))
+                            px_rad, px_rad * occ_px, area, camera))
     return out
 
 
@@ -374,4 +395,5 @@ def merge_tracks(parts: list[RayTrack]) -> RayTrack:
                     np.concatenate([p.sigma_corr_rad for p in parts]),
                     np.concatenate([p.extent_rad for p in parts]),
                     np.concatenate([p.px_rad for p in parts]),
-                    np.concatenate([p.sigma_extent_rad for p in parts]))
+                    np.concatenate([p.sigma_extent_rad for p in parts]),
+                    np.concatenate([p.area_px for p in parts]), parts[0].camera)

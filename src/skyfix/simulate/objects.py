@@ -24,7 +24,7 @@ import numpy as np
 
 from skyfix.camera import Camera
 from skyfix.simulate.paths import AircraftPath, body_axes
-from skyfix.simulate.shapes import aircraft_silhouette, bird_points
+from skyfix.simulate.shapes import aircraft_silhouette, bird_points, coverage_raster
 
 __all__ = ["Canvas", "Layer", "AircraftObject", "BirdObject", "InsectObject", "GroundObject",
            "TreeObject", "make_distractors", "render_objects", "VISIBLE_MIN_FRACTION",
@@ -387,29 +387,9 @@ class AircraftObject(_Projected):
         if patch is None or size > 2 * max(W, H):
             return _hidden_label(_label(self, k, u, v, size, no, False, rng_m)), None
         x0, y0, x1, y1 = patch
-        w, h = x1 - x0, y1 - y0
-        s = 4 if max(w, h) <= 160 else 2 if max(w, h) <= 480 else 1
         origin = np.array([x0, y0], float)
         polys = np.split(pts, self.splits)
-        m1 = np.zeros((h * s, w * s), np.uint8)
-        m2 = None
-        for poly, a in zip(polys, self.alphas):
-            q = np.rint(((poly - origin + 0.5) * s - 0.5) * _ONE).astype(np.int32)
-            if a >= 1.0:
-                cv2.fillPoly(m1, [q], 255, cv2.LINE_8, _SHIFT)
-            else:
-                if m2 is None:
-                    m2 = np.zeros_like(m1)
-                tmp = np.zeros_like(m1)
-                cv2.fillPoly(tmp, [q], int(round(255 * a)), cv2.LINE_8, _SHIFT)
-                cv2.max(m2, tmp, dst=m2)
-        if m2 is not None:
-            cv2.max(m1, m2, dst=m1)
-        if s > 1:
-            alpha = cv2.resize(m1.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-        else:
-            alpha = m1.astype(np.float32)
-        alpha *= 1.0 / 255.0
+        alpha = coverage_raster(polys, self.alphas, x0, y0, x1 - x0, y1 - y0)
         tot = float(alpha.sum())
         if tot <= 1e-6:
             return _hidden_label(_label(self, k, u, v, size, no, False, rng_m)), None

@@ -17,7 +17,7 @@ import pandas as pd
 from scipy.interpolate import PchipInterpolator
 
 from skyfix.errors import DataError
-from skyfix.frames import Geodetic, geodetic_to_enu
+from skyfix.frames import Geodetic, body_axes, geodetic_to_enu
 
 __all__ = ["AircraftPath", "make_path", "TRAJECTORY_READERS", "read_trajectory_table",
            "body_axes"]
@@ -104,27 +104,6 @@ def read_trajectory_table(path: str | Path, fmt: str = "auto", select: str = "",
         raise DataError(path, "needs at least two valid rows"
                               + (f" for {select!r}" if select else ""))
     return res.reset_index(drop=True)
-
-
-def body_axes(vel_enu: np.ndarray, fallback_heading_deg: float = 0.0,
-              min_speed_mps: float = 0.5) -> np.ndarray:
-    """Body axes (T, 3, 3): columns forward, left, up (ENU) for velocities (T, 3).
-
-    Forward follows the velocity (with its climb angle); no bank. Below ``min_speed_mps``
-    the horizontal heading ``fallback_heading_deg`` is used.
-    """
-    v = np.asarray(vel_enu, float).reshape(-1, 3)
-    h = math.radians(fallback_heading_deg)
-    fb = np.array([math.sin(h), math.cos(h), 0.0])
-    speed = np.linalg.norm(v, axis=1)
-    hs = np.hypot(v[:, 0], v[:, 1])
-    fwd = np.where((speed > min_speed_mps)[:, None] & (hs > 1e-3)[:, None],
-                   v / np.maximum(speed, 1e-9)[:, None], fb)
-    up0 = np.array([0.0, 0.0, 1.0])
-    left = np.cross(up0, fwd)
-    left /= np.maximum(np.linalg.norm(left, axis=1), 1e-9)[:, None]
-    up = np.cross(fwd, left)
-    return np.stack([fwd, left, up], axis=-1)
 
 
 class AircraftPath:

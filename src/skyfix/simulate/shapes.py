@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["Silhouette", "aircraft_silhouette", "subdivide", "bird_points",
-           "planform_centroid"]
+           "planform_centroid", "coverage_raster"]
 
 
 @dataclass(frozen=True)
@@ -158,16 +158,19 @@ def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhou
     return Silhouette(polys, tuple(alphas), tuple(shades))
 
 
-def _weighted_view(polys, alphas, shades, axes, n_px: int = 512):
+def _weighted_view(polys, alphas, shades, axes, n_px: int = 512, shaded: bool = True):
     """Contrast weight (alpha x shade) of the union of the polygons projected on two body axes.
 
-    Composed as the renderer composes a silhouette (opaque parts: union; translucent parts:
-    maximum; shades painted non-1 first, then the opaque parts of shade 1). Returns the
-    weight raster and the (2,) origin and pixel size (m) of its grid.
+    ``axes``: two body-axis indices, or a (3, 2) matrix whose columns are the (orthonormal)
+    axes of a view plane. Composed as the renderer composes a silhouette (opaque parts:
+    union; translucent parts: maximum; shades painted non-1 first, then the opaque parts of
+    shade 1); ``shaded=False`` gives the opacity alone. Returns the weight raster and the
+    (2,) origin and pixel size (m) of its grid.
     """
     import cv2
 
-    pts2 = [np.asarray(p)[:, axes] for p in polys]
+    E = np.eye(3)[:, list(axes)] if np.ndim(axes) == 1 else np.asarray(axes, float)
+    pts2 = [np.asarray(p) @ E for p in polys]
     allp = np.concatenate(pts2)
     lo = allp.min(0)
     step = float(np.ptp(allp, axis=0).max()) / (n_px - 8)
@@ -183,12 +186,49 @@ def _weighted_view(polys, alphas, shades, axes, n_px: int = 512):
             cv2.fillPoly(tmp, [qi[:, ::-1]], float(a), cv2.LINE_8, 4)
             np.maximum(alpha, tmp, out=alpha)
     alpha[opaque > 0] = 1.0
+    if not shaded:
+        return alpha, lo, step
     shade = np.ones((n_px, n_px), np.float32)
     order = [j for j, sh in enumerate(shades) if sh != 1.0] + [
         j for j, sh in enumerate(shades) if sh == 1.0 and alphas[j] >= 1]
     for j in order:
         cv2.fillPoly(shade, [q[j][:, ::-1]], float(shades[j]), cv2.LINE_8, 4)
     return alpha * shade, lo, step
+
+
+def coverage_raster(polys_px, alphas, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+    """Coverage (h, w) float32 in [0, 1] of pixel polygons in the patch at (x0, y0).
+
+    ``polys_px``: (n_i, 2) arrays of (u, v) pixel coordinates (pixel centres at integers);
+    opaque parts (alpha 1) are a union, translucent ones the maximum of their alphas.
+    Supersampled 4x (2x above 160 px, 1x above 480 px) and averaged: exact coverage, except
+    that a part seen edge-on (zero area) still covers a line a quarter of a pixel wide.
+    """
+    import cv2
+
+    shift = 4
+    s = 4 if max(w, h) <= 160 else 2 if max(w, h) <= 480 else 1
+    origin = np.array([x0, y0], float)
+    m1 = np.zeros((h * s, w * s), np.uint8)
+    m2 = None
+    for poly, a in zip(polys_px, alphas):
+        q = np.rint(((poly - origin + 0.5) * s - 0.5) * (1 << shift)).astype(np.int32)
+        if a >= 1.0:
+            cv2.fillPoly(m1, [q], 255, cv2.LINE_8, shift)
+        else:
+            if m2 is None:
+                m2 = np.zeros_like(m1)
+            tmp = np.zeros_like(m1)
+            cv2.fillPoly(tmp, [q], int(round(255 * a)), cv2.LINE_8, shift)
+            cv2.max(m2, tmp, dst=m2)
+    if m2 is not None:
+        cv2.max(m1, m2, dst=m1)
+    if s > 1:
+        alpha = cv2.resize(m1.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    else:
+        alpha = m1.astype(np.float32)
+    alpha *= 1.0 / 255.0
+    return alpha
 
 
 def planform_centroid(polys, alphas, shades) -> np.ndarray:
