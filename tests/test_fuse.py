@@ -411,7 +411,9 @@ def test_three_sites_better_than_two():
 def test_nees_of_smoothed_positions_is_consistent(wander, size_fraction):
     # white pixel noise only, or also an extended object's wandering visual centroid
     nees = []
-    cfg = FuseConfig(sigma_size_fraction=size_fraction)
+    # 0.02: the clock fit's aspect term for rays without the aspect correction (these
+    # synthetic tables have no blob areas, so none is made)
+    cfg = FuseConfig(sigma_size_fraction=size_fraction, clock_aspect_fraction=0.02)
     for seed in range(3):
         spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, false_tracks_per_site=0,
                          clock_offsets_s={"A": 0.02, "B": -0.02}, max_range_m=1500,

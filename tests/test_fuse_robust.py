@@ -176,7 +176,7 @@ def test_group_lag_fit_resists_a_short_run_of_rays_biased_along_track():
             # track it was set on (the windowed default smooths the clean case to 0.04 m,
             # 5 x less, while the biased one stays 0.12-0.14 m, 2026-12-12)
             cfg = FuseConfig(lag_block_robust=robust, process_noise_window_s=0.0,
-                             smoother_robust=False,
+                             smoother_robust=False, clock_aspect_fraction=0.02,
                              process_noise_grid=(0.003, 0.03, 0.3, 3.0, 30.0))
             tracks = []
             for s, df in tables.items():

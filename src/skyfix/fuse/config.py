@@ -71,8 +71,12 @@ class FuseConfig:
     clock_prior_sigma_s: float = 0.02
     # aspect-difference error of the clock fit, as a fraction of the blob's extent times
     # sin(angle between the sites' lines of sight), correlated over corr_time_s. Measured
-    # on simulator truth (2026-12-12, atsugi): 0.016-0.024 (see skyfix.fuse.sync)
-    clock_aspect_fraction: float = 0.02
+    # on simulator truth (2026-12-12, atsugi): 0.016-0.024 (see skyfix.fuse.sync) before
+    # the aspect correction; what that correction leaves is 30-45 % of it (its rendered
+    # offsets against the labels', seed 1): 0.01. With aspect_model = "none" use 0.02.
+    # Five atsugi seeds, 0.02 -> 0.01: mean |clock error| 3.06 -> 2.01 ms, 3D within 500 m
+    # 0.81 -> 0.78 m (0.005: 0.80 m, clock 4.4 ms)
+    clock_aspect_fraction: float = 0.01
     # prior scale of an object's apparent lag (the along-track offset between the centroids
     # the sites see, as a time shift), as a fraction of its extent / speed. Measured on the
     # atsugi simulations (2026-12-12, 4 surveys): 2.6-3.6 %
