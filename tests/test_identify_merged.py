@@ -11,7 +11,8 @@ import pandas as pd
 import pytest
 
 from skyfix.identify.config import DecisionConfig
-from skyfix.identify.run import merged_blobs
+from skyfix.identify.run import merged_blobs, shape_features
+from skyfix.identify.track import track_features
 
 C = DecisionConfig()
 
@@ -89,3 +90,34 @@ def test_identify_site_takes_the_merged_blobs_out_of_the_aircraft_track():
     assert (dets.loc[merged, "part_of_track"] < 0).all()
     assert (dets.loc[~merged, "class"] == "aircraft").all()
     assert (dets.loc[~merged, "track_id"] >= 0).all()
+
+
+def test_shape_features_leave_out_the_blobs_merged_with_a_tree():
+    """A straight 8 s track (25 px blobs, 30 px/s) whose blobs merge with a tree 50 px off its
+    path for a frame now and then (3000 px, the tree's centroid): each merge is a jump to the
+    tree and back, which halves the straightness of all detections; without them the track
+    is straight again. A track with no such blobs has the same features either way."""
+    fps, n = 30.0, 240
+    t = 1.7e9 + np.arange(n) / fps
+    u = 100.0 + 30.0 * np.arange(n) / fps
+    v = np.full(n, 300.0)
+    area = np.full(n, 25.0)
+    for k in range(20, n, 24):       # ten single-frame merges
+        v[k] += 50.0
+        area[k] = 3000.0
+    az = np.radians(120.0) + (u - 100.0) / 275.0
+    el = np.radians(20.0) + (v - 300.0) / 275.0
+    df = pd.DataFrame({"t_unix_s": t, "ray_e": np.cos(el) * np.sin(az),
+                       "ray_n": np.cos(el) * np.cos(az), "ray_u": np.sin(el), "u_px": u,
+                       "v_px": v, "area_px": area, "track_id": np.zeros(n, np.int64),
+                       "part_of_track": np.full(n, -1)})
+    plain = track_features(df).iloc[0]
+    clean = shape_features(df, C).iloc[0]
+    assert plain.straightness < 0.5
+    assert clean.straightness > 0.98
+    assert clean.n_detections == n - 10
+    same = df.assign(area_px=25.0, v_px=300.0)
+    same[["ray_e", "ray_n", "ray_u"]] = np.column_stack(
+        [np.cos(np.radians(20.0)) * np.sin(az), np.cos(np.radians(20.0)) * np.cos(az),
+         np.full(n, np.sin(np.radians(20.0)))])
+    pd.testing.assert_frame_equal(shape_features(same, C), track_features(same))

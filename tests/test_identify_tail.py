@@ -149,3 +149,19 @@ def test_no_merge_cut_without_all_of_step_jump_and_standing(kw):
     t, path, area, _ = _merged(**kw)
     _, _, still = _cut_area(t, path, area)
     assert not still.any()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_head_on_a_structure_blob_the_aircraft_emerged_from_is_cut(seed):
+    """The same merge run backwards: the track starts on the blob of a tree with the aircraft
+    in it, then follows the aircraft out of it (three_sites seed 1, site A: a 3600 px tree
+    blob for 2 s, then the 30 px helicopter 50 px away)."""
+    t, path, area, k = _merged(seed=seed)
+    n = len(t)
+    tr = 2 * t[0] - t[::-1] + (t[-1] - t[0])
+    tid, _, still = cut_where_it_stops(np.zeros(n, np.int64), np.full(n, -1, np.int64), tr,
+                                       _rays(path[::-1], seed, 0.1), RAD_PX, ON,
+                                       area_px=area[::-1])
+    head = n - k
+    assert still[:head].all() and not still[head:].any()
+    assert tid[0] != tid[-1]

@@ -28,7 +28,7 @@ from skyfix.identify.track import (blob_size_rad, rad_per_px, rays_of, track_fea
 log = logging.getLogger(__name__)
 
 __all__ = ["identify_site", "identify_run", "decide_tracks", "gated_path", "merged_blobs",
-           "structure_merges", "lag_ghosts", "REQUIRED_COLUMNS"]
+           "shape_features", "structure_merges", "lag_ghosts", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("t_unix_s", "ray_e", "ray_n", "ray_u")
 
@@ -583,6 +583,27 @@ def lag_ghosts(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
     return ghosts
 
 
+def shape_features(tr: pd.DataFrame, decision) -> pd.DataFrame:
+    """:func:`skyfix.identify.track.track_features` of the tracks of ``tr`` without their
+    blobs merged with clutter (:func:`merged_blobs` with the decision's
+    ``merged_area_ratio`` and ``merged_window_s``, on every track).
+
+    Such a blob (a tree the object passed, tens of times its area) has the clutter's
+    centroid: a few of them, each a jump to the tree and back, halve a track's straightness
+    and raise its wobble. Measured (2026-12-12, BENCHMARKS.md identify "shape features"):
+    three_sites seeds 1, 3, 4 lost a helicopter or a jet pass at one site that way
+    (recall 75 / 94.5 / 91.8 %, with these features 96.7 / 98.2 / 98.9 %).
+    """
+    tid = tr["track_id"].to_numpy()
+    if "area_px" in tr and decision.merged_area_ratio > 0 and (tid >= 0).any():
+        mb = merged_blobs(tr["t_unix_s"].to_numpy(float), tr["area_px"].to_numpy(float), tid,
+                          np.full(len(tid), -1), np.unique(tid[tid >= 0]),
+                          decision.merged_area_ratio, decision.merged_window_s)
+        if mb.any():
+            return track_features(tr.assign(track_id=np.where(mb, -1, tid)))
+    return track_features(tr)
+
+
 def _leave_tracks(mask: np.ndarray, tid: np.ndarray, part: np.ndarray, cls: np.ndarray,
                   conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The detections in ``mask`` leave their tracks and are other (confidence 0.5; ``cls``
@@ -643,7 +664,7 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
             log.warning("%s: detections have no crop_png column: the CNN cannot vote and "
                         "every track will be 'other'", file or site)
     in_band = band.contains(rays) if band is not None else np.ones(len(df), bool)
-    feats = track_features(tr)
+    feats = shape_features(tr, config.decision)
     # still pieces cut off moving tracks (cut_where_it_stops): static clutter
     still_ids = set(np.unique(tid[still & (tid >= 0)]).tolist())
     feats["still_piece"] = feats["track_id"].isin(still_ids).to_numpy(bool)

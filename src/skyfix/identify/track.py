@@ -1031,8 +1031,8 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
     for ``STILL_GAP_S`` or more is cut the same way, and what the tracker took up after the
     gap stays (:func:`_still_end`). A track's end frozen on one pixel after it moved, the
     frame-difference ghost (``TrackerConfig.ghost_frozen_px``; ``occluded_frac`` per
-    detection, optional), is cut the same way, and so is a tail merged with static structure
-    (:func:`_merged_tail`; ``area_px`` per detection, optional). Returns new ``track_id``,
+    detection, optional), is cut the same way, and so is a tail (or head) merged with static
+    structure (:func:`_merged_tail`; ``area_px`` per detection, optional). Returns new ``track_id``,
     ``part_of_track`` (consecutive from 0 in order of first detection; parts follow their
     track's cut) and a bool mask of the detections in still pieces.
     """
@@ -1063,11 +1063,18 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
                 if e < len(r):  # a still stretch up to a gap: what follows stays
                     side &= t < 0.5 * (t[r[e - 1]] + t[r[e]])
             else:
+                # the head, as a tail of the reversed track: a still start, or a start on a
+                # structure blob the aircraft emerged from (a tree it flew behind, seen
+                # before the aircraft itself)
                 rr = r[::-1]
                 je = _still_end(-t[rr], rays[rr], rad_px, config)
-                if je is None:
+                j, e = je if je is not None else (None, len(rr))
+                if area_px is not None:
+                    g = _merged_tail(-t[rr], rays[rr], area_px[rr], rad_px, config)
+                    if g is not None and (j is None or g < j):
+                        j, e = g, len(rr)
+                if j is None:
                     continue
-                j, e = je
                 tc = 0.5 * (t[rr[j - 1]] + t[rr[j]])
                 side = t < tc
                 if e < len(rr):
