@@ -165,3 +165,32 @@ def test_a_head_on_a_structure_blob_the_aircraft_emerged_from_is_cut(seed):
     head = n - k
     assert still[:head].all() and not still[head:].any()
     assert tid[0] != tid[-1]
+
+
+def _across_gap(occluded: float, seed: int = 0):
+    """Six detections of tree blobs (1500 px, 30 px of wander, ring occluded_frac
+    ``occluded``) over 1.5 s, 2.5 s without detection, then 3.5 s of a departing jet
+    (115 -> 40 px, 15 px/s): three_sites seed 3, site A, frames 332-555."""
+    rng = np.random.default_rng(seed)
+    t_head = np.linspace(0.0, 1.5, 6)
+    head = np.array([[0.0, 0.0]]) + rng.normal(0, 15.0, (6, 2))
+    tj = 4.0 + np.arange(int(3.5 * FPS)) / FPS
+    jet = np.stack([70.0 + 15.0 * (tj - 4.0), 100.0 + 5.0 * (tj - 4.0)], -1)
+    t = 1.7e9 + np.concatenate([t_head, tj])
+    path = np.concatenate([head, jet])
+    area = np.concatenate([rng.uniform(700, 2000, 6), np.linspace(115, 40, len(tj))])
+    occ = np.concatenate([np.full(6, occluded), np.zeros(len(tj))])
+    return t, path, area, occ
+
+
+@pytest.mark.parametrize("occluded, cut", [(0.6, True), (0.0, False)])
+def test_a_head_of_structure_blobs_across_a_gap_is_cut(occluded, cut):
+    """The head on the trees is cut; the same sizes on open sky (a receding aircraft seen
+    again after a gap, fourfold smaller) are not."""
+    t, path, area, occ = _across_gap(occluded)
+    n = len(t)
+    tid, _, still = cut_where_it_stops(np.zeros(n, np.int64), np.full(n, -1, np.int64), t,
+                                       _rays(path, 0, 0.1), RAD_PX, ON, occluded_frac=occ,
+                                       area_px=area)
+    assert still[:6].all() == cut and not still[6:].any()
+    assert (tid[0] != tid[-1]) == cut

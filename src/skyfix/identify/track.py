@@ -1018,6 +1018,42 @@ def _merged_tail(t: np.ndarray, r: np.ndarray, area: np.ndarray, rad_px: float,
     return None
 
 
+GAP_AREA_RATIO = 4.0  # a piece across a gap whose blobs are this many times larger ...
+GAP_OCCLUDED = 0.25   # ... and on static structure (median occluded_frac) is clutter
+
+
+def _structure_across_gap(t: np.ndarray, area: np.ndarray, occluded: np.ndarray | None,
+                          c: TrackerConfig) -> int | None:
+    """Index where a track's tail beyond its last gap of at least ``STILL_GAP_S`` starts,
+    when that tail's blobs are ``GAP_AREA_RATIO`` times larger than the ones before the gap
+    and stand on static structure (median ``occluded_frac`` at least ``GAP_OCCLUDED``),
+    primaries sorted by ``t`` (which may be negated for the head); else None.
+
+    The tracker bridges a gap of a few seconds. A track can so start on blobs of trees
+    stirred by the wind and go on with an aircraft seen after the gap (three_sites seed 3,
+    site A, frames 332-376: 700-2000 px tree blobs, occluded_frac 0.5-0.66, 2.5 s without
+    detection, then the 115 px departing jet). Size alone is no test: a receding aircraft
+    shrinks fourfold across a 2.4 s gap (three_sites seed 1, site C: 216 -> 40 px, on open
+    sky, occluded_frac 0.01). The tail has ``ghost_min_detections`` at least and is shorter
+    than what precedes it.
+    """
+    n = len(t)
+    if area is None or occluded is None:
+        return None
+    gaps = np.nonzero(np.abs(np.diff(t)) >= STILL_GAP_S)[0] + 1
+    if not len(gaps):
+        return None
+    j = int(gaps[-1])
+    if n - j < c.ghost_min_detections or n - j >= j:
+        return None
+    a, o = np.asarray(area, float), np.asarray(occluded, float)
+    after, before = np.nanmedian(a[j:]), np.nanmedian(a[max(0, j - 10):j])
+    if (np.isfinite(after) and np.isfinite(before) and after >= GAP_AREA_RATIO * before
+            and np.nanmedian(o[j:]) >= GAP_OCCLUDED):
+        return j
+    return None
+
+
 def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.ndarray,
                        rays: np.ndarray, rad_px: float, config: TrackerConfig,
                        occluded_frac: np.ndarray | None = None,
@@ -1053,9 +1089,11 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
                 if j is None or (g is not None and g < j):
                     j, e = g, len(r)
                 if area_px is not None:
-                    g = _merged_tail(t[r], rays[r], area_px[r], rad_px, config)
-                    if g is not None and (j is None or g < j):
-                        j, e = g, len(r)
+                    occ = None if occluded_frac is None else occluded_frac[r]
+                    for g in (_merged_tail(t[r], rays[r], area_px[r], rad_px, config),
+                              _structure_across_gap(t[r], area_px[r], occ, config)):
+                        if g is not None and (j is None or g < j):
+                            j, e = g, len(r)
                 if j is None:
                     continue
                 tc = 0.5 * (t[r[j - 1]] + t[r[j]])
@@ -1070,9 +1108,11 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
                 je = _still_end(-t[rr], rays[rr], rad_px, config)
                 j, e = je if je is not None else (None, len(rr))
                 if area_px is not None:
-                    g = _merged_tail(-t[rr], rays[rr], area_px[rr], rad_px, config)
-                    if g is not None and (j is None or g < j):
-                        j, e = g, len(rr)
+                    occ = None if occluded_frac is None else occluded_frac[rr]
+                    for g in (_merged_tail(-t[rr], rays[rr], area_px[rr], rad_px, config),
+                              _structure_across_gap(-t[rr], area_px[rr], occ, config)):
+                        if g is not None and (j is None or g < j):
+                            j, e = g, len(rr)
                 if j is None:
                     continue
                 tc = 0.5 * (t[rr[j - 1]] + t[rr[j]])
