@@ -144,3 +144,27 @@ def test_aspect_model_config_errors_name_the_key():
     assert FuseConfig.from_dict({"aspect_model": "none"}).aspect_model == "none"
     with pytest.raises(ConfigError, match=r"fuse\.aspect_model.*'jet', 'prop'"):
         FuseConfig.from_dict({"aspect_model": "glider"}, "survey.toml")
+
+
+def test_no_correction_when_hovering_or_for_an_implausible_length():
+    """A hovering aircraft has no known nose direction, and a length the blobs imply outside
+    3-90 m is not one aircraft's: the rays are left as they are."""
+    cam = _cam()
+    sites = [np.zeros(3), np.array([41.0, 33.0, 0.0])]
+    t = np.arange(0, 3, 1 / 30)
+    tracks, P = _pass(sites, t, np.array([200.0, 400.0, 80.0]), np.array([-12.0, -69.0, -3.7]),
+                      cam, 38.0, 0.0, np.random.default_rng(0))
+    slow = np.tile([0.5, 2.0, 0.0], (len(t), 1))
+    rays, length_m = aspect_corrected_rays("jet", tracks, sites, [P, P], [slow, slow],
+                                           [np.ones(len(t), bool)] * 2)
+    assert np.isfinite(length_m)
+    for r, tr in zip(rays, tracks):
+        assert np.array_equal(r, tr.rays_enu)
+    V = np.tile([-12.0, -69.0, -3.7], (len(t), 1))
+    huge = [RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, tr.sigma_rad,
+                     area_px=tr.area_px * 20.0, camera=cam) for tr in tracks]
+    rays, length_m = aspect_corrected_rays("jet", huge, sites, [P, P], [V, V],
+                                           [np.ones(len(t), bool)] * 2)
+    assert np.isnan(length_m)
+    for r, tr in zip(rays, huge):
+        assert np.array_equal(r, tr.rays_enu)

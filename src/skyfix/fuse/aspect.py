@@ -35,6 +35,8 @@ ASPECT_MODELS = {"jet": (34.0, 35.7), "prop": (20.0, 15.0), "helicopter": (14.0,
 SMOOTH_SAMPLES = 9          # running median of the offsets along a track
 MIN_AREA_PX = 4.0           # blobs smaller than this are not used to size the aircraft
 SIZE_STRIDE = 4             # every 4th sample is rendered to measure the length
+MIN_SPEED_MPS = 10.0        # slower (hovering): the nose direction is unknown, no correction
+LENGTH_RANGE_M = (3.0, 90.0)  # a measured length outside: blobs not of one aircraft, none
 
 
 @functools.lru_cache(maxsize=4)
@@ -121,8 +123,10 @@ def aspect_corrected_rays(kind: str, tracks: list, sites_enu: list, points_enu: 
 
     Returns
     -------
-    rays : list of (n_k, 3) unit ENU rays (unchanged where not corrected)
-    length_m : the aircraft's length measured from the blobs' areas (NaN: nothing corrected)
+    rays : list of (n_k, 3) unit ENU rays (unchanged where not corrected: samples slower
+        than ``MIN_SPEED_MPS``, whose nose direction is unknown)
+    length_m : the aircraft's length measured from the blobs' areas (NaN: nothing corrected,
+        also when it lies outside ``LENGTH_RANGE_M``)
     """
     # size: every SIZE_STRIDE-th sample rendered at the nominal length, then at the length
     # that implies; a render's edge pixels make its area grow slower than the length
@@ -150,6 +154,8 @@ def aspect_corrected_rays(kind: str, tracks: list, sites_enu: list, points_enu: 
         alpha = np.log(A1[ok] / A0[ok]) / np.log(L1 / L0) if abs(np.log(L1 / L0)) > 1e-3 else 2.0
         alpha = np.clip(alpha, 1.0, 2.5)
     length_m = float(np.median(L1 * (meas[ok] / A1[ok]) ** (1.0 / alpha)))
+    if not LENGTH_RANGE_M[0] <= length_m <= LENGTH_RANGE_M[1]:
+        return [tr.rays_enu for tr in tracks], float("nan")
     out = []
     for tr, s, P, V, ins in zip(tracks, sites_enu, points_enu, vel_enu, inside):
         rays = tr.rays_enu.copy()
@@ -158,7 +164,8 @@ def aspect_corrected_rays(kind: str, tracks: list, sites_enu: list, points_enu: 
                                                       length_m)
             du = _running_median(du, SMOOTH_SAMPLES)
             dv = _running_median(dv, SMOOTH_SAMPLES)
-            good = np.isfinite(du) & np.isfinite(dv)
+            good = (np.isfinite(du) & np.isfinite(dv)
+                    & (np.linalg.norm(V[ins], axis=-1) >= MIN_SPEED_MPS))
             # the ray's shift: from the rendered centroid's direction to the reference's
             c = tr.camera
             shift = (c.pixel_to_ray_enu(ref[:, 0], ref[:, 1])
