@@ -6,9 +6,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from skyfix.errors import GeometryError
-from skyfix.frames import (Geodetic, Runway, az_el_to_unit_enu, ecef_to_enu, ecef_to_geodetic,
-                           enu_to_ecef, enu_to_geodetic, enu_to_runway, geodetic_to_ecef,
-                           geodetic_to_enu, runway_to_enu, unit_enu_to_az_el)
+from skyfix.frames import (Geodetic, Runway, az_el_to_unit_enu, body_axes, ecef_to_enu,
+                           ecef_to_geodetic, enu_to_ecef, enu_to_geodetic, enu_to_runway,
+                           geodetic_to_ecef, geodetic_to_enu, runway_to_enu, unit_enu_to_az_el)
 
 MM = 1e-3
 
@@ -68,3 +68,16 @@ def test_bad_inputs_are_refused():
         Geodetic(91.0, 0.0, 0.0)
     with pytest.raises(GeometryError, match=r"\(\.\.\., 3\)"):
         enu_to_runway(np.zeros((4, 2)), Runway((0, 0, 0), 0))
+
+
+@given(st.floats(0, 359.99), st.floats(-60, 60), st.floats(1, 300))
+def test_body_axes_are_a_level_rotation_along_the_velocity(heading_deg, climb_deg, speed_mps):
+    """Forward is the velocity's direction, left is horizontal (no bank), the axes are a
+    right-handed rotation; and body up has a positive up component."""
+    h, g = np.radians(heading_deg), np.radians(climb_deg)
+    v = speed_mps * np.array([np.cos(g) * np.sin(h), np.cos(g) * np.cos(h), np.sin(g)])
+    (R,) = body_axes(v[None])
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    assert np.allclose(R[:, 0], v / speed_mps, atol=1e-12)
+    assert abs(R[2, 1]) < 1e-12 and R[2, 2] > 0
