@@ -355,8 +355,14 @@ def main(argv=None) -> int:
 
         over = {}
         for kv in args.fuse_set:
-            key, _, value = kv.partition("=")
-            over[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+            key, eq, value = kv.partition("=")
+            try:
+                over[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+            except tomllib.TOMLDecodeError:
+                eq = ""
+            if not eq or not key.strip():
+                ap.error(f"--fuse-set {kv!r}: expected KEY=VALUE with a TOML value "
+                         "(strings quoted: aspect_model='\"none\"')")
         lines = [f"fuse settings over the surveys': {over}"] if over else []
         for d in args.fuse_only:
             lines += _fuse_only_lines(fuse_only(Path(d), tuple(args.true_camera), over),

@@ -587,14 +587,17 @@ def test_summary_names_site_tracks_whose_rays_miss(tmp_path):
     assert "site A track" in bad and "site B track" in bad
 
 
-def test_summary_names_matched_tracks_that_do_not_triangulate(tmp_path):
+def test_summary_names_matched_tracks_that_do_not_triangulate(tmp_path, caplog):
     # the pair is matched, but no epoch reaches min_convergence_deg (as for an aircraft
     # 5 km away seen from sites 50 m apart): the summary says so instead of nothing
     far = Aircraft(p0_enu=(-3000.0, 2500.0, 3000.0), v_enu=(200.0, 0.0, 0.0), t_end_s=10.0)
     spec = SceneSpec(ATSUGI_SITES, [far], duration_s=10, false_tracks_per_site=0,
                      max_range_m=8000.0)
     survey, _ = _write_run(tmp_path, spec, runway=190.0)
-    fuse_run(tmp_path, survey)
+    with caplog.at_level("WARNING", logger="skyfix.fuse"):
+        fuse_run(tmp_path, survey)
     text = (tmp_path / "summary.txt").read_text()
     assert "located tracks: 0" in text
     assert "matched across sites but not located (2)" in text and "A 0, B 0" in text
+    # warned once, not once per fuse pass (the aspect correction's second pass)
+    assert sum("triangulates at" in r.getMessage() for r in caplog.records) == 1

@@ -84,7 +84,7 @@ def _pass(sites, t, p0, v, cam, length_m, sigma_px, rng):
         u = ref[:, 0] + du + rng.normal(0, sigma_px, len(t))
         w = ref[:, 1] + dv + rng.normal(0, sigma_px, len(t))
         rays = cam.pixel_to_ray_enu(u, w)
-        px = 1.0 / math.degrees(1.0) / 4.807
+        px = math.radians(1.0 / 4.807)           # rad per pixel of the 4.807 px/deg lens
         tracks.append(RayTrack(chr(65 + k), k, t, rays, px * max(sigma_px, 0.1), 0.0, 0.0, px,
                                area_px=area, camera=cam))
     return tracks, truth
@@ -108,8 +108,9 @@ def test_corrected_rays_round_trip_and_length():
         # flicker where a part is seen edge-on (~0.2 px) is left, being smoothed over
         k = 30
         n = len(t) // k * k
-        bias0 = np.degrees(np.linalg.norm((tr.rays_enu - want)[:n].reshape(-1, k, 3).mean(1), axis=-1))
-        bias1 = np.degrees(np.linalg.norm((r - want)[:n].reshape(-1, k, 3).mean(1), axis=-1))
+        def bias_deg(rays):
+            return np.degrees(np.linalg.norm((rays - want)[:n].reshape(-1, k, 3).mean(1), axis=-1))
+        bias0, bias1 = bias_deg(tr.rays_enu), bias_deg(r)
         assert np.median(bias0) > 0.03
         assert np.median(bias1) < 0.15 * np.median(bias0)
 

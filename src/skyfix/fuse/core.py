@@ -348,7 +348,8 @@ def _model_copy(tr: RayTrack) -> RayTrack:
     white = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_corr_rad ** 2
                             - tr.sigma_extent_rad ** 2, 0, None))
     return RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, np.maximum(white, 1e-9),
-                    np.zeros_like(white), tr.extent_rad, tr.px_rad, area_px=tr.area_px, camera=tr.camera)
+                    np.zeros_like(white), tr.extent_rad, tr.px_rad, area_px=tr.area_px,
+                    camera=tr.camera)
 
 
 def _epoch_triangulation(m, site_names, o, offsets, cfg):
@@ -483,7 +484,9 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                         for s, p in by_site.items()})
     members, dropped = _drop_ground_objects(members, site_names, o, cfg)
     members = [extent_consistency(m, site_names, o, cfg) for m in members]
-    located, offsets_df = _fuse_members(members, site_names, o, cfg)
+    # a second (aspect) pass repeats the first's messages about groups it cannot locate
+    located, offsets_df = _fuse_members(members, site_names, o, cfg,
+                                        quiet=cfg.aspect_model != "none")
     if cfg.aspect_model != "none":
         # one pass: the located track only sets the views; measured on five atsugi seeds, a
         # second iteration moved the result by about its scatter, not towards the truth
@@ -548,9 +551,10 @@ def _aspect_corrected(m, ft: FusedTrack, site_names, o, offsets, cfg
     return {n: m[n].with_rays(r) for n, r in zip(names, rays)}, length_m
 
 
-def _fuse_members(members, site_names, o, cfg):
+def _fuse_members(members, site_names, o, cfg, quiet: bool = False):
     """Clock offsets, then each group triangulated and smoothed. Returns ([(FusedTrack,
-    offsets (N,)) or None per group], offsets table)."""
+    offsets (N,)) or None per group], offsets table). ``quiet``: messages at debug level."""
+    say = log.debug if quiet else log.info
     offsets_df = estimate_clock_offsets(members, site_names, o, cfg)
     n_groups = np.array([sum(1 for m in members if n in m and len(m) >= 2)
                          for n in site_names])
@@ -564,23 +568,25 @@ def _fuse_members(members, site_names, o, cfg):
             clean.append(cm)
             removed += nr
         if removed:
-            log.info("clock fit again without %d misclosed ray samples", removed)
+            say("clock fit again without %d misclosed ray samples", removed)
             offsets_df = estimate_clock_offsets(clean, site_names, o, cfg)
-    located = [_fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups)
+    located = [_fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, quiet)
                for m, cm in zip(members, clean)]
     return located, offsets_df
 
 
-def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups):
+def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, quiet: bool = False):
     """One group: its offsets, epochs, triangulation and smoothing. Returns (FusedTrack with
-    track_id 0, offsets (N,)), or None when it cannot be located."""
+    track_id 0, offsets (N,)), or None when it cannot be located (a warning, at debug level
+    when ``quiet``)."""
+    warn = log.debug if quiet else log.warning
     # the shift that closes this object's rays: clock + its apparent (aspect) lag
     offsets, off_sigma, off_status = estimate_group_offsets(cm, site_names, o, cfg,
                                                             offsets_df, n_groups)
     ep = _epoch_triangulation(m, site_names, o, offsets, cfg)
     if ep is None:
-        log.warning("a matched group of tracks (sites %s) has no common epochs: not "
-                    "located", "+".join(sorted(m)))
+        warn("a matched group of tracks (sites %s) has no common epochs: not located",
+             "+".join(sorted(m)))
         return None
     t, step, rays, sig, valid, diff, tri, vout, total, ok, F = ep
     n_out_rays = int((valid & ~vout).sum())
@@ -591,11 +597,11 @@ def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups):
         with np.errstate(invalid="ignore"):
             conv = float(np.nanmedian(np.where(np.isfinite(tri.convergence_deg),
                                                tri.convergence_deg, np.nan)))
-        log.warning("a matched group of tracks (sites %s) triangulates at %d of %d epochs "
-                    "(fewer than min_fused_epochs %d; median ray convergence %.2f deg, "
-                    "min_convergence_deg %.2f: too far for the sites' baselines?): not "
-                    "located", "+".join(sorted(m)), int(keep.sum()), len(t),
-                    cfg.min_fused_epochs, conv, cfg.min_convergence_deg)
+        warn("a matched group of tracks (sites %s) triangulates at %d of %d epochs "
+             "(fewer than min_fused_epochs %d; median ray convergence %.2f deg, "
+             "min_convergence_deg %.2f: too far for the sites' baselines?): not "
+             "located", "+".join(sorted(m)), int(keep.sum()), len(t),
+             cfg.min_fused_epochs, conv, cfg.min_convergence_deg)
         return None
     tk = t[keep]
     X = tri.point_enu[keep]
