@@ -96,6 +96,16 @@ class DetectConfig:
         pass it then keeps is placed with an along-track bias by fusion (demo 3D within
         500 m 0.85 -> 1.71 m; BENCHMARKS.md `## locate`, "Wing over a building"). 2 is the
         measured value to use where buildings stand in the sky mask.
+    structure_cut : ``lag`` mode with ``long_lag_frames``: an object larger than
+        ``hold_max_area_px`` outside static clutter loses the static structure joined to it
+        (a tree block or roof the aircraft passes): its work pixels that look the same in the
+        current frame and both lag references (within the object threshold) while those
+        differ from the sky plane, in pieces that reach the ROI's border or the mask. On the
+        demo (atsugi seed 0) the clear aircraft's centroid RMS within 250 m 4.54 -> 2.95 px
+        and 3D 0.35 -> 0.24 m within 500 m; seed 1's recall within 250-500 m 95 -> 100 %.
+        False, the default for now: identification and fusion react to the changed blobs
+        on other surveys (atsugi seed 4 recall 96.3 -> 89.1 %, three_sites seed 1 3D within
+        1000 m 3.4 -> 13.3 m; BENCHMARKS.md, "Structure cut").
     clutter_frames : static-clutter map: per ``join_px`` cell of the image, a count of the
         frames in which the difference changed there, decaying with this time constant
         (frames; 0: off). A cell that changed in more than ``clutter_fraction`` of the
@@ -141,6 +151,7 @@ class DetectConfig:
     static_px: float = 0.5
     static_frames: int = 30
     static_gap_px: float = 0.0
+    structure_cut: bool = False
     clutter_frames: int = 300
     clutter_fraction: float = 0.5
     clutter_suppress: bool = True
@@ -181,6 +192,8 @@ class DetectConfig:
         num("long_lag_max_blobs", 1, 10**4, integer=True)
         if not isinstance(self.warmup_backfill, bool):
             raise ConfigError(file, "warmup_backfill", "true or false", self.warmup_backfill)
+        if not isinstance(self.structure_cut, bool):
+            raise ConfigError(file, "structure_cut", "true or false", self.structure_cut)
         if not isinstance(self.clutter_suppress, bool):
             raise ConfigError(file, "clutter_suppress", "true or false", self.clutter_suppress)
         num("background_alpha", 0.0, 1.0, lo_open=True)

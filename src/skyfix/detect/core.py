@@ -513,6 +513,9 @@ class FrameDetector:
         if self._long_ring is not None:  # the short lag reads the long ring: no second copy
             self.ref = LagView(self._long_ring, config.lag_frames)
         self._ref_long: np.ndarray | None = None  # set just before _detect
+        # (current work frame, its short and long lag references) while _detect measures a
+        # frame with a full long ring, for _static_cut; None otherwise
+        self._static_refs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._d2 = np.zeros((h, w), np.uint8) if self._long else None
         self.long_lag_found = 0  # objects found by the long lag only
         self._sigma2: float | None = None  # noise sigma of the long difference
@@ -769,6 +772,11 @@ class FrameDetector:
         # the current frame's exposure-grid samples: taken once for both lags of this frame
         # (``small`` is a reused buffer: never kept beyond this call)
         self._gain_cur = None
+        ring = self._long_ring
+        self._static_refs = None
+        if (cfg.structure_cut and ring is not None and not self._in_early
+                and self._ref_long is not None and len(ring) == self._long):
+            self._static_refs = (small, ref, self._ref_long)
         ref = self._exposure_match(small, ref)
         r = self._roi
         dr = d[r]
@@ -793,6 +801,7 @@ class FrameDetector:
             if len(bx0) > cfg.max_blobs_per_frame:
                 self.skipped_frames += 1
                 self._held = []
+                self._static_refs = None
                 return []
             # large changed regions first: the smaller pieces of one object (the swaying
             # branches of a tree) then fall inside its box and are not measured again (a
@@ -830,6 +839,7 @@ class FrameDetector:
                 blob = self._measure(gray, d, x0, y0, x1, y1, T, s)
                 if blob is not None and not any(_same(blob, o) for o in out):
                     out.append(blob)
+        self._static_refs = None
         if self._ref_long is not None:
             self._long_lag(gray, small, T, out)
         return self._hold(gray, d, T, out)
@@ -1244,7 +1254,7 @@ class FrameDetector:
             res = self._object(gray, X0, Y0, X1, Y1, x0, y0, x1, y1)
             if res is None:
                 return None
-            obj, a, touches, sky_sigma, allowed = res
+            obj, a, touches, sky_sigma, allowed, sky, thr = res
             if not touches or g >= WIDE_GROW_PX:
                 break
             # what the ROI border cut off is a tree or the skyline (static clutter): looking
@@ -1257,6 +1267,11 @@ class FrameDetector:
                 break
             g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
         area = int(np.count_nonzero(obj))
+        if (self._static_refs is not None and area > cfg.hold_max_area_px
+                and (touches or not self._unmasked(X0, Y0, X1, Y1))
+                and not self._box_clutter(wx0, wy0, wx1, wy1)):
+            obj = self._static_cut(obj, sky, thr, X0, Y0, max(2, cfg.min_area_px))
+            area = int(np.count_nonzero(obj))
         if cfg.static_gap_px > 0 and cfg.hold_max_area_px < area <= cfg.max_area_px:
             # an extended object joined to static structure (a wing over a building's edge):
             # only the part near this frame's changed pixels is the object (the size limit
@@ -1401,7 +1416,7 @@ class FrameDetector:
         touches = bool((X0 > 0 and sel[:, 0].any()) or (Y0 > 0 and sel[0].any())
                        or (X1 < self.shape[1] and sel[:, -1].any())
                        or (Y1 < self.shape[0] and sel[-1].any()))
-        return sel, a, touches, sigma, allowed
+        return sel, a, touches, sigma, allowed, sky, thr
 
     def _occlusion(self, obj, allowed, d, X0, Y0, T, s, bx0, by0, bx1, by1) -> float:
         """Fraction of the ``OCC_RING_PX`` outer ring of object ``obj`` (bool ROI at
@@ -1469,6 +1484,66 @@ class FrameDetector:
             ch = np.ascontiguousarray(ch)
             k += len(w) - int(np.count_nonzero(ch.ravel().take(w[:, 1] * ch.shape[1] + w[:, 0])))
         return min(1.0, (k + cut) / (n + cut))
+
+    def _static_cut(self, obj, sky, thr, X0, Y0, min_px):
+        """Object ``obj`` (bool ROI at full-resolution X0, Y0; ``sky`` its sky plane, float32;
+        ``thr`` the object threshold) without the static structure joined to it
+        (``DetectConfig.structure_cut``).
+
+        A tree, a roof or a treeline that the aircraft passes differs from the sky plane as
+        much as the aircraft does, so the object test takes it in, and its pixels drag the
+        centroid (14-18 px at 200 m on atsugi site B). Unlike the aircraft it looks the same
+        in the lag references: a work pixel is static where the current work frame differs
+        from both the short and the long lag reference by at most ``thr`` and both differ
+        from the sky plane by more than ``thr`` (a moving object's place held sky then).
+        Static pieces of ``obj`` that reach the ROI's border or touch a masked pixel (the
+        structure goes on beyond the object: not the still core of a slow object) are
+        removed; ``obj`` is returned as it is when fewer than ``min_px`` pixels would be
+        left. The caller measures only objects larger than ``hold_max_area_px`` outside
+        static clutter this way (a swaying tree's own blob is left as it is).
+        """
+        cur_w, ref_s, ref_l = self._static_refs
+        s = self.s
+        hh, ww = obj.shape
+        Hw, Ww = cur_w.shape
+        wx0, wy0 = X0 // s, Y0 // s
+        wx1, wy1 = min(Ww, -(-(X0 + ww) // s)), min(Hw, -(-(Y0 + hh) // s))
+        win = (slice(wy0, wy1), slice(wx0, wx1))
+        c = cur_w[win].astype(np.float32)
+        # the sky plane at the work pixels (the full-resolution plane at their first pixel,
+        # within half a pixel's gradient of their mean)
+        oy, ox = wy0 * s - Y0, wx0 * s - X0  # <= 0: the work window may start before the ROI
+        sk = np.empty(c.shape, np.float32)
+        ys = np.clip(np.arange(c.shape[0]) * s + oy, 0, hh - 1)
+        xs = np.clip(np.arange(c.shape[1]) * s + ox, 0, ww - 1)
+        sk[:] = sky[np.ix_(ys, xs)]
+        static = np.ones(c.shape, bool)
+        for ref in (ref_s, ref_l):
+            r = ref[win].astype(np.float32)
+            static &= (np.abs(c - r) <= thr) & (np.abs(r - sk) > thr)
+        if not static.any():
+            return obj
+        if s > 1:
+            static = np.repeat(np.repeat(static, s, 0), s, 1)
+        full = np.zeros((hh, ww), bool)
+        part = static[-oy:-oy + hh, -ox:-ox + ww]
+        full[:part.shape[0], :part.shape[1]] = part
+        cand = (full & obj).view(np.uint8)
+        if not cand.any():
+            return obj
+        n, lab = cv2.connectedComponents(cand, connectivity=8)
+        # pieces that reach the ROI's border or touch a masked pixel
+        edge = np.zeros(n, bool)
+        edge[lab[0]] = edge[lab[-1]] = edge[lab[:, 0]] = edge[lab[:, -1]] = True
+        if not self._unmasked(X0, Y0, X0 + ww, Y0 + hh):
+            near_mask = cv2.dilate((self.mask[Y0:Y0 + hh, X0:X0 + ww] == 0).view(np.uint8),
+                                   _K3).view(bool)
+            edge[lab[near_mask]] = True
+        edge[0] = False
+        if not edge.any():
+            return obj
+        keep = obj & ~np.take(edge, lab)
+        return keep if np.count_nonzero(keep) >= min_px else obj
 
     @staticmethod
     def _inner(hh, ww, X0, Y0, x0, y0, x1, y1):
