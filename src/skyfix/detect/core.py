@@ -415,6 +415,29 @@ def _square(n: int) -> np.ndarray:
     return k
 
 
+def _work_window(X0: int, Y0: int, hh: int, ww: int, work_shape: tuple[int, int],
+                 s: int) -> tuple[slice, slice]:
+    """The work-resolution (scale ``s``) window covering the full-resolution ROI of shape
+    (hh, ww) at X0, Y0 (clipped to ``work_shape``), as (rows, columns) slices."""
+    Hw, Ww = work_shape
+    wx0, wy0 = X0 // s, Y0 // s
+    return (slice(wy0, min(Hw, -(-(Y0 + hh) // s))), slice(wx0, min(Ww, -(-(X0 + ww) // s))))
+
+
+def _roi_from_work(m: np.ndarray, win: tuple[slice, slice], X0: int, Y0: int, hh: int,
+                   ww: int, s: int) -> np.ndarray:
+    """Work-resolution image ``m`` over window ``win`` (:func:`_work_window`) as a bool
+    full-resolution ROI (hh, ww) at X0, Y0 (each work pixel repeated s x s; False where the
+    window ends before the ROI)."""
+    if s > 1:
+        m = np.repeat(np.repeat(m, s, 0), s, 1)
+    oy, ox = Y0 - win[0].start * s, X0 - win[1].start * s
+    out = np.zeros((hh, ww), bool)
+    part = m[oy:oy + hh, ox:ox + ww] > 0
+    out[:part.shape[0], :part.shape[1]] = part
+    return out
+
+
 def _overlap(a: Blob, b: Blob) -> bool:
     """Boxes overlap (with a 2 px margin)."""
     return (a.x - 2 < b.x + b.w and b.x - 2 < a.x + a.w
@@ -1505,30 +1528,21 @@ class FrameDetector:
         cur_w, ref_s, ref_l = self._static_refs
         s = self.s
         hh, ww = obj.shape
-        Hw, Ww = cur_w.shape
-        wx0, wy0 = X0 // s, Y0 // s
-        wx1, wy1 = min(Ww, -(-(X0 + ww) // s)), min(Hw, -(-(Y0 + hh) // s))
-        win = (slice(wy0, wy1), slice(wx0, wx1))
+        win = _work_window(X0, Y0, hh, ww, cur_w.shape, s)
         c = cur_w[win].astype(np.float32)
         # the sky plane at the work pixels (the full-resolution plane at their first pixel,
-        # within half a pixel's gradient of their mean)
-        oy, ox = wy0 * s - Y0, wx0 * s - X0  # <= 0: the work window may start before the ROI
-        sk = np.empty(c.shape, np.float32)
-        ys = np.clip(np.arange(c.shape[0]) * s + oy, 0, hh - 1)
-        xs = np.clip(np.arange(c.shape[1]) * s + ox, 0, ww - 1)
-        sk[:] = sky[np.ix_(ys, xs)]
+        # within half a pixel's gradient of their mean; the work window may start before
+        # the ROI)
+        ys = np.clip(np.arange(c.shape[0]) * s + (win[0].start * s - Y0), 0, hh - 1)
+        xs = np.clip(np.arange(c.shape[1]) * s + (win[1].start * s - X0), 0, ww - 1)
+        sk = sky[np.ix_(ys, xs)]
         static = np.ones(c.shape, bool)
         for ref in (ref_s, ref_l):
             r = ref[win].astype(np.float32)
             static &= (np.abs(c - r) <= thr) & (np.abs(r - sk) > thr)
         if not static.any():
             return obj
-        if s > 1:
-            static = np.repeat(np.repeat(static, s, 0), s, 1)
-        full = np.zeros((hh, ww), bool)
-        part = static[-oy:-oy + hh, -ox:-ox + ww]
-        full[:part.shape[0], :part.shape[1]] = part
-        cand = (full & obj).view(np.uint8)
+        cand = (_roi_from_work(static, win, X0, Y0, hh, ww, s) & obj).view(np.uint8)
         if not cand.any():
             return obj
         n, lab = cv2.connectedComponents(cand, connectivity=8)
@@ -1565,17 +1579,9 @@ class FrameDetector:
         pixels of its changing edges).
         """
         hh, ww = obj.shape
-        Hw, Ww = d.shape
-        wx0, wy0 = X0 // s, Y0 // s
-        wx1, wy1 = min(Ww, -(-(X0 + ww) // s)), min(Hw, -(-(Y0 + hh) // s))
-        ch = (d[wy0:wy1, wx0:wx1] >= np.ceil(T)).view(np.uint8)
+        win = _work_window(X0, Y0, hh, ww, d.shape, s)
+        ch = (d[win] >= np.ceil(T)).view(np.uint8)
         r = max(1, int(-(-gap_px // s)))
         ch = cv2.dilate(ch, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-        if s > 1:
-            ch = np.repeat(np.repeat(ch, s, 0), s, 1)
-        oy, ox = Y0 - wy0 * s, X0 - wx0 * s
-        near = np.zeros((hh, ww), bool)
-        part = ch[oy:oy + hh, ox:ox + ww] > 0
-        near[:part.shape[0], :part.shape[1]] = part
-        keep = obj & near
+        keep = obj & _roi_from_work(ch, win, X0, Y0, hh, ww, s)
         return keep if np.count_nonzero(keep) >= min_px else obj
