@@ -11,11 +11,13 @@ from skyfix.errors import ConfigError
 W = H = 320
 
 
-def _run(structure_cut: bool, *, block: bool = True):
+def _run(structure_cut: bool, *, block: bool = True, crown: bool = False,
+         frames: range = range(100, 130)):
     """A 40 x 6 px dark object (-40 grey on a 150 sky) flying right 1.2 px/frame along the
     top of a dark textured block (a roof or a tree block, 80 x 14 px, -45 grey) that stands
-    on the masked ground; mode "lag" with its defaults (30 / 90 frames). Returns per frame
-    over the block (truth centroid u, v; the nearest blob or None)."""
+    on the masked ground; mode "lag" with its defaults (30 / 90 frames). ``crown``: a
+    swaying crown (10 x 12 px, its texture redrawn every frame) on the block's right end.
+    Returns per frame of ``frames`` (truth centroid u, v; the nearest blob or None)."""
     rng = np.random.default_rng(3)
     sky = np.full((H, W), 150.0)
     mask = np.zeros((H, W), np.uint8)
@@ -25,15 +27,17 @@ def _run(structure_cut: bool, *, block: bool = True):
         sky[186:200, 130:210] = 105.0 + rng.normal(0.0, 6.0, (14, 80))
     det = FrameDetector(mask, DetectConfig(structure_cut=structure_cut))
     out = []
-    for i in range(130):
+    for i in range(frames.stop):
         x0 = int(20 + 1.2 * i)
         img = sky.copy()
+        if crown:
+            img[174:186, 200:210] = 105.0 + rng.normal(0.0, 8.0, (12, 10))
         obj = np.zeros((H, W), bool)
         obj[180:186, x0:x0 + 40] = True  # its lower edge touches the block's top
         img[obj] = 110.0
         frame = np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
         blobs = det.process(frame)
-        if i < 100:
+        if i not in frames:
             continue
         ys, xs = np.nonzero(obj)
         u, v = xs.mean(), ys.mean()
@@ -77,3 +81,44 @@ def test_structure_cut_is_a_bool_in_the_config():
     assert DetectConfig.from_dict({"structure_cut": True}).structure_cut is True
     with pytest.raises(ConfigError, match="structure_cut"):
         DetectConfig.from_dict({"structure_cut": 1})
+
+
+def test_structure_cut_drops_the_swaying_crown_of_the_block():
+    # the crown is not static (it sways), but the lag references held it: once the block
+    # between it and the object is cut, its piece goes too
+    frames = range(106, 117)  # the object 6-20 px left of the crown
+    err_off = _errors(_run(False, crown=True, frames=frames))
+    out = _run(True, crown=True, frames=frames)
+    err = _errors(out)
+    assert np.all(err_off > 5.0), err_off
+    assert np.all(err < 1.0), err
+    assert np.median(err) < 0.1, err
+    areas = np.array([b.area_px for _, _, b in out])
+    assert np.median(areas) == 240, areas
+
+
+def test_held_pieces_keep_the_moving_part():
+    """``_drop_held_pieces`` on hand-made masks: a piece beside the removed structure that
+    the references held is dropped, unless it is where the frame changed most (a slow
+    aircraft that the references held too)."""
+    keep = np.zeros((20, 40), bool)
+    removed = np.zeros_like(keep)
+    removed[10:20, 10:30] = True
+    keep[2:6, 2:12] = True     # piece 1: the aircraft, over sky in the references
+    keep[4:9, 24:30] = True    # piece 2: beside the removed block, held by the references
+    held = removed.copy()
+    held[4:9, 24:30] = True
+    changed = np.zeros_like(keep)
+    changed[2:6, 2:12] = True  # the aircraft changed; the crown only in 3 of its 30 px
+    changed[4, 24:27] = True
+    out = FrameDetector._drop_held_pieces(keep, removed, held, changed)
+    assert out[2:6, 2:12].all() and not out[4:9, 24:30].any()
+    # the held piece changed as densely as the other: both stay
+    changed[4:9, 24:30] = True
+    out = FrameDetector._drop_held_pieces(keep, removed, held, changed)
+    assert (out == keep).all()
+    # one piece only: nothing to choose
+    one = keep.copy()
+    one[2:6, 2:12] = False
+    out = FrameDetector._drop_held_pieces(one, removed, held, changed)
+    assert (out == one).all()

@@ -100,12 +100,14 @@ class DetectConfig:
         ``hold_max_area_px`` outside static clutter loses the static structure joined to it
         (a tree block or roof the aircraft passes): its work pixels that look the same in the
         current frame and both lag references (within the object threshold) while those
-        differ from the sky plane, in pieces that reach the ROI's border or the mask. On the
-        demo (atsugi seed 0) the clear aircraft's centroid RMS within 250 m 4.54 -> 2.95 px
-        and 3D 0.35 -> 0.24 m within 500 m; seed 1's recall within 250-500 m 95 -> 100 %.
-        False, the default for now: identification and fusion react to the changed blobs
-        on other surveys (atsugi seed 4 recall 96.3 -> 89.1 %, three_sites seed 1 3D within
-        1000 m 3.4 -> 13.3 m; BENCHMARKS.md, "Structure cut").
+        differ from the sky plane, in pieces that reach the ROI's border or the mask; then
+        what the cut left of the same structure (a swaying crown the references held).
+        Atsugi seed 4: clear centroid RMS within 250 m 9.46 -> 4.08 px, 3D within 500 m
+        1.83 -> 0.60 m; seed 1's recall within 250-500 m 95 -> 100 %. False, the default
+        for now: identification and fusion react to the changed blobs on other surveys
+        (the demo 3D within 500 m 0.35 -> 0.59 m, three_sites seed 1 within 1000 m
+        3.4 -> 12.5 m, three_sites seed 4 identify recall 98.9 -> 91.6 %; BENCHMARKS.md,
+        "Structure cut, round 2").
     clutter_frames : static-clutter map: per ``join_px`` cell of the image, a count of the
         frames in which the difference changed there, decaying with this time constant
         (frames; 0: off). A cell that changed in more than ``clutter_fraction`` of the

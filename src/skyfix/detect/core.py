@@ -52,6 +52,7 @@ LONG_GROW_PX = 8  # full-resolution px a long-lag box is grown by before it is m
 MAX_GROW_PX = 24
 WIDE_GROW_PX = 64
 _K3 = np.ones((3, 3), np.uint8)
+_K7 = np.ones((7, 7), np.uint8)
 OCC_RING_PX = 2  # outer ring of a blob tested for static structure (_occlusion)
 OCC_NEAR_PX = 2  # ... where no changed pixel of the difference lies within this (full-res px)
 _K5 = np.ones((2 * OCC_RING_PX + 1, 2 * OCC_RING_PX + 1), np.uint8)
@@ -1293,7 +1294,7 @@ class FrameDetector:
         if (self._static_refs is not None and area > cfg.hold_max_area_px
                 and (touches or not self._unmasked(X0, Y0, X1, Y1))
                 and not self._box_clutter(wx0, wy0, wx1, wy1)):
-            obj = self._static_cut(obj, sky, thr, X0, Y0, max(2, cfg.min_area_px))
+            obj = self._static_cut(obj, sky, thr, X0, Y0, max(2, cfg.min_area_px), d, T)
             area = int(np.count_nonzero(obj))
         if cfg.static_gap_px > 0 and cfg.hold_max_area_px < area <= cfg.max_area_px:
             # an extended object joined to static structure (a wing over a building's edge):
@@ -1508,7 +1509,7 @@ class FrameDetector:
             k += len(w) - int(np.count_nonzero(ch.ravel().take(w[:, 1] * ch.shape[1] + w[:, 0])))
         return min(1.0, (k + cut) / (n + cut))
 
-    def _static_cut(self, obj, sky, thr, X0, Y0, min_px):
+    def _static_cut(self, obj, sky, thr, X0, Y0, min_px, d, T):
         """Object ``obj`` (bool ROI at full-resolution X0, Y0; ``sky`` its sky plane, float32;
         ``thr`` the object threshold) without the static structure joined to it
         (``DetectConfig.structure_cut``).
@@ -1522,8 +1523,11 @@ class FrameDetector:
         Static pieces of ``obj`` that reach the ROI's border or touch a masked pixel (the
         structure goes on beyond the object: not the still core of a slow object) are
         removed; ``obj`` is returned as it is when fewer than ``min_px`` pixels would be
-        left. The caller measures only objects larger than ``hold_max_area_px`` outside
-        static clutter this way (a swaying tree's own blob is left as it is).
+        left. Then the swaying parts of the same structure that the cut left
+        (:meth:`_drop_held_pieces`; ``d``, ``T``: the work-resolution difference and its
+        threshold, which mark the moving part). The caller measures only objects larger
+        than ``hold_max_area_px`` outside static clutter this way (a swaying tree's own
+        blob is left as it is).
         """
         cur_w, ref_s, ref_l = self._static_refs
         s = self.s
@@ -1537,9 +1541,12 @@ class FrameDetector:
         xs = np.clip(np.arange(c.shape[1]) * s + (win[1].start * s - X0), 0, ww - 1)
         sk = sky[np.ix_(ys, xs)]
         static = np.ones(c.shape, bool)
+        held = np.ones(c.shape, bool)
         for ref in (ref_s, ref_l):
             r = ref[win].astype(np.float32)
-            static &= (np.abs(c - r) <= thr) & (np.abs(r - sk) > thr)
+            not_sky = np.abs(r - sk) > thr
+            held &= not_sky
+            static &= (np.abs(c - r) <= thr) & not_sky
         if not static.any():
             return obj
         cand = (_roi_from_work(static, win, X0, Y0, hh, ww, s) & obj).view(np.uint8)
@@ -1556,8 +1563,50 @@ class FrameDetector:
         edge[0] = False
         if not edge.any():
             return obj
-        keep = obj & ~np.take(edge, lab)
-        return keep if np.count_nonzero(keep) >= min_px else obj
+        removed = np.take(edge, lab)
+        keep = obj & ~removed
+        if np.count_nonzero(keep) < min_px:
+            return obj
+        dwin = _work_window(X0, Y0, hh, ww, d.shape, s)
+        changed = _roi_from_work(d[dwin] >= np.ceil(T), dwin, X0, Y0, hh, ww, s)
+        kept = self._drop_held_pieces(keep, removed,
+                                      _roi_from_work(held, win, X0, Y0, hh, ww, s), changed)
+        return kept if np.count_nonzero(kept) >= min_px else keep
+
+    @staticmethod
+    def _drop_held_pieces(keep, removed, held, changed):
+        """``keep`` (bool ROI, the object after the structure cut) without the pieces left
+        of the same structure.
+
+        A piece within 3 px of the ``removed`` structure goes when most of it lies where
+        both lag references held something other than sky (``held``; a tree's swaying
+        crown fails the static test pixel by pixel, but it was there before the aircraft
+        came), or when it is under a tenth of the largest piece (a rim). The piece with
+        the most ``changed`` pixels stays, and so does any piece that changed at least
+        half as densely: a slow aircraft held its own place in the references. Nothing is
+        dropped when every piece would be.
+        """
+        n, lab = cv2.connectedComponents(keep.view(np.uint8), connectivity=8)
+        if n <= 2:
+            return keep
+        near = cv2.dilate(removed.view(np.uint8), _K7).view(bool)
+        touch = np.zeros(n, bool)
+        touch[lab[near & keep]] = True
+        area = np.bincount(lab.ravel(), minlength=n)
+        in_held = np.bincount(lab[held], minlength=n)
+        area[0] = 0
+        drop = touch & ((2 * in_held > area) | (10 * area < area.max()))
+        n_ch = np.bincount(lab[changed & keep], minlength=n)
+        n_ch[0] = 0
+        top = int(np.argmax(n_ch))
+        if n_ch[top] > 0:
+            dens = n_ch / np.maximum(area, 1)
+            drop &= 2 * dens < dens[top]
+            drop[top] = False
+        drop[0] = False
+        if not drop.any() or drop[1:].all():
+            return keep
+        return keep & ~np.take(drop, lab)
 
     @staticmethod
     def _inner(hh, ww, X0, Y0, x0, y0, x1, y1):
