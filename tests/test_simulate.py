@@ -254,6 +254,18 @@ def test_bad_scenario_names_the_key(tmp_path, edit, key):
     assert str(p) in str(ei.value)
 
 
+def test_drone_kind_loads_with_its_real_size(tmp_path):
+    body = (CLEAN.format(dur=1.0, t_start=0.0).replace('kind = "jet"', 'kind = "drone"')
+            .replace("wingspan_m = 12.0", "wingspan_m = 0.8"))
+    sc = load_scenario(_scenario(tmp_path, body))
+    a = sc.aircraft[0]
+    assert (a.kind, a.wingspan_m, a.length_m) == ("drone", 0.8, pytest.approx(0.8))
+    with pytest.raises(ConfigError) as ei:
+        load_scenario(_scenario(tmp_path, body.replace("wingspan_m = 0.8", "wingspan_m = 0.1"),
+                                "bad.toml"))
+    assert ei.value.key == "aircraft[0].wingspan_m"
+
+
 def test_unknown_builtin_and_bad_toml(tmp_path, monkeypatch):
     with pytest.raises(ConfigError):
         load_scenario("no_such_scenario")

@@ -61,13 +61,41 @@ def test_body_axes_are_rotations_along_velocity():
         assert a[2, 1] == pytest.approx(0.0, abs=1e-12)  # wings level: no bank
 
 
-@pytest.mark.parametrize("kind", ["jet", "prop", "helicopter"])
+@pytest.mark.parametrize("kind", ["jet", "prop", "helicopter", "drone"])
 def test_silhouette_real_dimensions(kind):
     sil = aircraft_silhouette(kind, 30.0, 32.0)
     pts = sil.points
     assert pts[:, 1].max() - pts[:, 1].min() == pytest.approx(30.0, rel=0.02)
     assert 0.6 * 32 < pts[:, 0].max() - pts[:, 0].min() < 1.1 * 32 * 1.2
     assert len(sil.polygons) == len(sil.alphas)
+
+
+def test_overhead_drone_apparent_size():
+    """A 0.8 m quadcopter 50 m overhead: its rotor tips subtend 2 atan(0.4 / 50) = 0.92 deg
+    (4.4 px at 4.807 px/deg) both ways, and its centroid is the reference point."""
+    cam = _cam(W=960, ppd=4.807)
+    spec = AircraftSpec(1, "drone", 0.8, 0.8, {}, 0.5, 0.0, 10.0)
+
+    class P:
+        t_range_s = (-np.inf, np.inf)
+        heading_deg = 0.0
+
+        def position_enu(self, t):
+            return np.stack([0 * t, 15.0 * t - 15.0, 0 * t + 50.0], -1)
+
+        def axes(self, t):
+            return body_axes(np.tile([0, 15.0, 0], (len(t), 1)))
+
+    obj = AircraftObject(spec, P(), cam, (0, 0, 0), np.array([1.0]), 1e9)
+    Y = np.full((960, 960), 200, np.uint8)
+    U = np.full((480, 480), 128, np.uint8)
+    lab = obj.draw(0, Canvas(Y, U, U.copy(), np.zeros((960, 960), np.uint8)))
+    assert lab["visible"]
+    size_px = 2 * math.degrees(math.atan(0.4 / 50.0)) * 4.807
+    assert lab["bbox_w_px"] == pytest.approx(size_px, abs=2.0)
+    assert lab["bbox_h_px"] == pytest.approx(size_px, abs=2.0)
+    assert math.hypot(lab["centroid_u_px"] - 479.5, lab["centroid_v_px"] - 479.5) < 0.5
+    assert Y.min() < 200 - 20  # drawn: the body and arms at the full contrast, rotors faint
 
 
 def test_overhead_aircraft_apparent_span_and_heading():

@@ -25,10 +25,10 @@ __all__ = ["Scenario", "SiteSpec", "AircraftSpec", "SkySpec", "DistractorSpec", 
            "RunwaySpec", "load_scenario", "builtin_scenarios", "scenario_from_dict",
            "AIRCRAFT_KINDS", "PATH_TYPES"]
 
-AIRCRAFT_KINDS = ("jet", "prop", "helicopter")
+AIRCRAFT_KINDS = ("jet", "prop", "helicopter", "drone")
 PATH_TYPES = ("approach", "departure", "level", "transit", "hover", "waypoints", "file")
-_DEFAULT_SPAN_M = {"jet": 34.0, "prop": 20.0, "helicopter": 14.0}
-_LENGTH_RATIO = {"jet": 1.05, "prop": 0.75, "helicopter": 1.1}
+_DEFAULT_SPAN_M = {"jet": 34.0, "prop": 20.0, "helicopter": 14.0, "drone": 0.8}
+_LENGTH_RATIO = {"jet": 1.05, "prop": 0.75, "helicopter": 1.1, "drone": 1.0}
 
 
 class _T:
@@ -482,14 +482,14 @@ def scenario_from_dict(doc: dict, *, source: str = "<scenario>", text: str = "",
     for i, ad in enumerate(top.raw("aircraft", [])):
         a = _T(ad, source, f"aircraft[{i}]")
         kind = a.str("kind", "jet", choices=AIRCRAFT_KINDS)
-        span = a.num("wingspan_m", _DEFAULT_SPAN_M[kind], 2, 90)
+        span = a.num("wingspan_m", _DEFAULT_SPAN_M[kind], 0.2, 90)
         oid = a.int("object_id", i + 1, 1, 999)
         if any(x.object_id == oid for x in aircraft):
             raise ConfigError(source, a.key("object_id"), "a unique object_id", oid)
         path = _path(a.table("path"), runway, origin, base_dir, duration)
         aircraft.append(AircraftSpec(
             object_id=oid, kind=kind, wingspan_m=span,
-            length_m=a.num("length_m", span * _LENGTH_RATIO[kind], 2, 100),
+            length_m=a.num("length_m", span * _LENGTH_RATIO[kind], 0.2, 100),
             path=path, contrast=a.num("contrast", 0.45, -1.0, 0.95),
             t_start_s=a.num("t_start_s", 0.0), t_end_s=a.num("t_end_s", duration),
             label=a.str("label", "")))

@@ -92,7 +92,8 @@ def _wing(span, root, tip, sweep_m, x_root):
 
 
 def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhouette:
-    """A jet, propeller aircraft or helicopter of real dimensions (see module docstring)."""
+    """A jet, propeller aircraft, helicopter or quadcopter drone of real dimensions (see
+    module docstring). A drone's ``wingspan_m`` is its size across the rotor tips."""
     b, L = float(wingspan_m), float(length_m)
     polys, alphas = [], []
     if kind == "jet":
@@ -140,6 +141,26 @@ def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhou
         tr = _ellipse(0.09 * D, 0.09 * D, 16)
         polys.append(_xz(tr + np.array([-0.63 * D, 0.05 * D]), 0.02 * D))
         alphas.append(0.3)
+    elif kind == "drone":
+        # an X-frame quadcopter seen from below: a body, four arms, four rotor disks
+        # (blurred by their spin) whose tips reach the size ``b``
+        r_rot = 0.21 * b                       # rotor radius
+        arm = (b / 2 - r_rot) * math.sqrt(2)   # hub to motor, on the diagonals
+        body = _outline(np.array([0.12, 0.1, -0.1, -0.12]) * b,
+                        np.array([0.04, 0.08, 0.08, 0.04]) * b)
+        polys += [_xy(body), _xz(np.column_stack([body[:, 0], 0.5 * body[:, 1]]))]
+        for ang in (45.0, 135.0, 225.0, 315.0):
+            c, s_ = math.cos(math.radians(ang)), math.sin(math.radians(ang))
+            w = 0.015 * b
+            polys.append(_xy(np.array([[0.0 - w * s_, w * c], [arm * c - w * s_, arm * s_ + w * c],
+                                       [arm * c + w * s_, arm * s_ - w * c],
+                                       [0.0 + w * s_, -w * c]])))
+        alphas += [1.0] * len(polys)
+        for ang in (45.0, 135.0, 225.0, 315.0):
+            c, s_ = math.cos(math.radians(ang)), math.sin(math.radians(ang))
+            polys.append(_xy(_ellipse(r_rot, r_rot, 24) + np.array([arm * c, arm * s_]),
+                             0.02 * b))
+            alphas.append(0.3)
     else:
         raise ValueError(f"unknown aircraft kind {kind!r}")
     seg = max(b, L) / 24
@@ -150,7 +171,7 @@ def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhou
         shades[4] = 0.95     # fin
         for i in range(5, len(polys)):
             shades[i] = 1.15 if kind == "jet" else 1.0   # nacelles; prop disc
-    else:
+    elif kind == "helicopter":
         shades[2] = shades[3] = 0.9    # tail boom
     polys = [subdivide(np.asarray(p, float), seg) for p in polys]
     ref = planform_centroid(polys, alphas, shades)
