@@ -70,26 +70,32 @@ def test_silhouette_real_dimensions(kind):
     assert len(sil.polygons) == len(sil.alphas)
 
 
-def test_overhead_drone_apparent_size():
-    """A 0.8 m quadcopter 50 m overhead: its rotor tips subtend 2 atan(0.4 / 50) = 0.92 deg
-    (4.4 px at 4.807 px/deg) both ways, and its centroid is the reference point."""
+def _overhead(kind: str, span_m: float, length_m: float, speed_mps: float, height_m: float):
+    """An aircraft straight overhead at t = 1 s, flying north, drawn on a 200-grey sky with
+    nothing occluding it: (its label, the luma plane)."""
     cam = _cam(W=960, ppd=4.807)
-    spec = AircraftSpec(1, "drone", 0.8, 0.8, {}, 0.5, 0.0, 10.0)
+    spec = AircraftSpec(1, kind, span_m, length_m, {}, 0.5, 0.0, 10.0)
 
     class P:
         t_range_s = (-np.inf, np.inf)
         heading_deg = 0.0
 
         def position_enu(self, t):
-            return np.stack([0 * t, 15.0 * t - 15.0, 0 * t + 50.0], -1)
+            return np.stack([0 * t, speed_mps * (t - 1.0), 0 * t + height_m], -1)
 
         def axes(self, t):
-            return body_axes(np.tile([0, 15.0, 0], (len(t), 1)))
+            return body_axes(np.tile([0, speed_mps, 0], (len(t), 1)))
 
     obj = AircraftObject(spec, P(), cam, (0, 0, 0), np.array([1.0]), 1e9)
     Y = np.full((960, 960), 200, np.uint8)
     U = np.full((480, 480), 128, np.uint8)
-    lab = obj.draw(0, Canvas(Y, U, U.copy(), np.zeros((960, 960), np.uint8)))
+    return obj.draw(0, Canvas(Y, U, U.copy(), np.zeros((960, 960), np.uint8))), Y
+
+
+def test_overhead_drone_apparent_size():
+    """A 0.8 m quadcopter 50 m overhead: its rotor tips subtend 2 atan(0.4 / 50) = 0.92 deg
+    (4.4 px at 4.807 px/deg) both ways, and its centroid is the reference point."""
+    lab, Y = _overhead("drone", 0.8, 0.8, 15.0, 50.0)
     assert lab["visible"]
     size_px = 2 * math.degrees(math.atan(0.4 / 50.0)) * 4.807
     assert lab["bbox_w_px"] == pytest.approx(size_px, abs=2.0)
@@ -100,26 +106,7 @@ def test_overhead_drone_apparent_size():
 
 def test_overhead_aircraft_apparent_span_and_heading():
     """A jet straight overhead, flying north: span b at height h subtends 2 atan(b/2h)."""
-    cam = _cam(W=960, ppd=4.807)
-    spec = AircraftSpec(1, "jet", 30.0, 32.0, {}, 0.5, 0.0, 10.0)
-
-    class P:
-        t_range_s = (-np.inf, np.inf)
-        heading_deg = 0.0
-
-        def position_enu(self, t):
-            return np.stack([0 * t, 60.0 * t - 60.0, 0 * t + 300.0], -1)
-
-        def axes(self, t):
-            return body_axes(np.tile([0, 60.0, 0], (len(t), 1)))
-
-    t = np.array([1.0])
-    obj = AircraftObject(spec, P(), cam, (0, 0, 0), t, 1e9)
-    Y = np.full((960, 960), 200, np.uint8)
-    U = np.full((480, 480), 128, np.uint8)
-    V = U.copy()
-    mask = np.zeros((960, 960), np.uint8)  # nothing occludes
-    lab = obj.draw(0, Canvas(Y, U, V, mask))
+    lab, Y = _overhead("jet", 30.0, 32.0, 60.0, 300.0)
     assert lab["visible"]
     span_deg = 2 * math.degrees(math.atan(15.0 / 300.0))
     assert lab["bbox_w_px"] == pytest.approx(span_deg * 4.807, abs=2.0)  # wings across u
