@@ -1567,8 +1567,8 @@ class FrameDetector:
         keep = obj & ~removed
         if np.count_nonzero(keep) < min_px:
             return obj
-        dwin = _work_window(X0, Y0, hh, ww, d.shape, s)
-        changed = _roi_from_work(d[dwin] >= np.ceil(T), dwin, X0, Y0, hh, ww, s)
+        # d is a work image like cur_w: the same window
+        changed = _roi_from_work(d[win] >= np.ceil(T), win, X0, Y0, hh, ww, s)
         kept = self._drop_held_pieces(keep, removed,
                                       _roi_from_work(held, win, X0, Y0, hh, ww, s), changed)
         return kept if np.count_nonzero(kept) >= min_px else keep
