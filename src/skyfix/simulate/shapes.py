@@ -149,17 +149,15 @@ def aircraft_silhouette(kind: str, wingspan_m: float, length_m: float) -> Silhou
         body = _outline(np.array([0.12, 0.1, -0.1, -0.12]) * b,
                         np.array([0.04, 0.08, 0.08, 0.04]) * b)
         polys += [_xy(body), _xz(np.column_stack([body[:, 0], 0.5 * body[:, 1]]))]
-        for ang in (45.0, 135.0, 225.0, 315.0):
-            c, s_ = math.cos(math.radians(ang)), math.sin(math.radians(ang))
-            w = 0.015 * b
-            polys.append(_xy(np.array([[0.0 - w * s_, w * c], [arm * c - w * s_, arm * s_ + w * c],
-                                       [arm * c + w * s_, arm * s_ - w * c],
-                                       [0.0 + w * s_, -w * c]])))
+        diag = np.radians([45.0, 135.0, 225.0, 315.0])
+        along = np.column_stack([np.cos(diag), np.sin(diag)])   # hub -> motor, unit
+        across = 0.015 * b * np.column_stack([-along[:, 1], along[:, 0]])  # arm half-width
+        motors = arm * along
+        for m, w in zip(motors, across):
+            polys.append(_xy(np.array([w, m + w, m - w, -w])))
         alphas += [1.0] * len(polys)
-        for ang in (45.0, 135.0, 225.0, 315.0):
-            c, s_ = math.cos(math.radians(ang)), math.sin(math.radians(ang))
-            polys.append(_xy(_ellipse(r_rot, r_rot, 24) + np.array([arm * c, arm * s_]),
-                             0.02 * b))
+        for m in motors:
+            polys.append(_xy(_ellipse(r_rot, r_rot, 24) + m, 0.02 * b))
             alphas.append(0.3)
     else:
         raise ValueError(f"unknown aircraft kind {kind!r}")
