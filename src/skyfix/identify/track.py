@@ -1054,6 +1054,21 @@ def _structure_across_gap(t: np.ndarray, area: np.ndarray, occluded: np.ndarray 
     return None
 
 
+def _earlier_structure_cut(ts: np.ndarray, r: np.ndarray, rays: np.ndarray,
+                           area_px: np.ndarray, occluded_frac: np.ndarray | None,
+                           rad_px: float, c: TrackerConfig, j: int | None,
+                           e: int) -> tuple[int | None, int]:
+    """(j, e) of :func:`cut_where_it_stops` for the detections ``r`` of one track in
+    tail order (``ts`` their times, negated for the head), moved to a structure cut
+    (:func:`_merged_tail`, :func:`_structure_across_gap`) where one comes before ``j``."""
+    occ = None if occluded_frac is None else occluded_frac[r]
+    for g in (_merged_tail(ts, rays[r], area_px[r], rad_px, c),
+              _structure_across_gap(ts, area_px[r], occ, c)):
+        if g is not None and (j is None or g < j):
+            j, e = g, len(r)
+    return j, e
+
+
 def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.ndarray,
                        rays: np.ndarray, rad_px: float, config: TrackerConfig,
                        occluded_frac: np.ndarray | None = None,
@@ -1089,11 +1104,8 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
                 if j is None or (g is not None and g < j):
                     j, e = g, len(r)
                 if area_px is not None:
-                    occ = None if occluded_frac is None else occluded_frac[r]
-                    for g in (_merged_tail(t[r], rays[r], area_px[r], rad_px, config),
-                              _structure_across_gap(t[r], area_px[r], occ, config)):
-                        if g is not None and (j is None or g < j):
-                            j, e = g, len(r)
+                    j, e = _earlier_structure_cut(t[r], r, rays, area_px, occluded_frac,
+                                                  rad_px, config, j, e)
                 if j is None:
                     continue
                 tc = 0.5 * (t[r[j - 1]] + t[r[j]])
@@ -1108,11 +1120,8 @@ def cut_where_it_stops(track_id: np.ndarray, part_of_track: np.ndarray, t: np.nd
                 je = _still_end(-t[rr], rays[rr], rad_px, config)
                 j, e = je if je is not None else (None, len(rr))
                 if area_px is not None:
-                    occ = None if occluded_frac is None else occluded_frac[rr]
-                    for g in (_merged_tail(-t[rr], rays[rr], area_px[rr], rad_px, config),
-                              _structure_across_gap(-t[rr], area_px[rr], occ, config)):
-                        if g is not None and (j is None or g < j):
-                            j, e = g, len(rr)
+                    j, e = _earlier_structure_cut(-t[rr], rr, rays, area_px, occluded_frac,
+                                                  rad_px, config, j, e)
                 if j is None:
                     continue
                 tc = 0.5 * (t[rr[j - 1]] + t[rr[j]])
