@@ -121,6 +121,11 @@ def test_day_of_sun_recovers_heading_and_tilt():
     fit = fit_orientation(start, [obs], fit_center=True, center_sigma_px=0.2)
     dh, dt = _errors(fit)
     assert abs(dh) < TOL_DEG and dt < TOL_DEG
+    # the fitted camera states its orientation's sigma (camera.toml, fusion's sigma_m)
+    assert fit.camera.heading_sigma_deg == pytest.approx(fit.sigmas["heading_deg"])
+    assert fit.camera.tilt_sigma_deg == pytest.approx(
+        max(fit.sigmas["tilt_e_deg"], fit.sigmas["tilt_n_deg"]))
+    assert 0.0 < fit.camera.heading_sigma_deg < TOL_DEG
     # with the centre free (no lens circle), heading is still sharp; the tilt's east-west
     # part trades off against the centre, and the sigmas say so honestly
     fit2 = fit_orientation(NOMINAL, [obs], fit_center=True)

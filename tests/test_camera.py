@@ -151,7 +151,9 @@ def test_camera_toml_round_trip(tmp_path):
     for cam in (Camera(Equidistant(4.807, 480.5, 479.0, PAPER_CORRECTION), heading_deg=12.5,
                        tilt_deg=1.5, tilt_azimuth_deg=200.0),
                 Camera(KannalaBrandt(290, 291, 480, 481, (0.01, -0.001, 0.0002, 0.0)), 1280, 960, 3.0),
-                Camera(KannalaBrandt(290, 291, 480, 481, (0.3, 0.0, 0.0, 0.0), max_theta_deg=75.0))):
+                Camera(KannalaBrandt(290, 291, 480, 481, (0.3, 0.0, 0.0, 0.0), max_theta_deg=75.0)),
+                Camera(Equidistant(4.807, 480.5, 479.0), heading_deg=3.0, heading_sigma_deg=0.05,
+                       tilt_sigma_deg=0.12)):
         p = tmp_path / "camera.toml"
         p.write_text(camera_to_toml(cam))
         back = load_camera_toml(p)
@@ -166,6 +168,8 @@ def test_camera_toml_round_trip(tmp_path):
     ('model = "kannala_brandt"\nwidth_px=960\nheight_px=960\nheading_deg=0\ncenter_px=[480,480]\nfx=300\nfy=300\nk=[0,0]', "k"),
     ('model = "equidistant"\nwidth_px=960\nheight_px=960\ncenter_px=[480,480]\npx_per_deg=4.8', "heading_deg"),
     ('model = "equidistant"\nwidth_px=960\nheight_px=960\nheading_deg=nan\ncenter_px=[480,480]\npx_per_deg=4.8', "heading_deg"),
+    ('model = "equidistant"\nwidth_px=960\nheight_px=960\nheading_deg=0\ncenter_px=[480,480]\npx_per_deg=4.8\ntilt_sigma_deg=-0.1', "tilt_sigma_deg"),
+    ('model = "equidistant"\nwidth_px=960\nheight_px=960\nheading_deg=0\ncenter_px=[480,480]\npx_per_deg=4.8\nheading_sigma_deg="0.1"', "heading_sigma_deg"),
 ])
 def test_camera_toml_errors_name_file_and_key(tmp_path, text, key):
     p = tmp_path / "camera.toml"
@@ -204,3 +208,17 @@ def test_angular_sigma_uses_radial_scale():
     cam = Camera(Equidistant(4.807, 480, 480))
     s = cam.angular_sigma_rad(np.array([600.0]), np.array([480.0]), 0.5)
     assert abs(s[0] - 0.5 / (4.807 * 180 / math.pi)) < 1e-12
+
+
+def test_orientation_sigma_maps_tilt_and_heading_to_enu_rotations():
+    cam = Camera(Equidistant(4.8, 479.5, 479.5), heading_deg=30.0, heading_sigma_deg=0.2,
+                 tilt_sigma_deg=0.05)
+    np.testing.assert_allclose(cam.orientation_sigma_rad(), np.radians([0.05, 0.05, 0.2]))
+    assert not Camera(Equidistant(4.8, 479.5, 479.5)).orientation_sigma_rad().any()
+    # a heading error is a rotation about up: the ray to a pixel turns by it about the zenith
+    u, v = 700.0, 300.0
+    d0 = cam.pixel_to_ray_enu(u, v)
+    d1 = cam.with_orientation(30.2).pixel_to_ray_enu(u, v)
+    az0, az1 = np.degrees(np.arctan2(d0[0], d0[1])), np.degrees(np.arctan2(d1[0], d1[1]))
+    assert (az1 - az0) == pytest.approx(0.2, abs=1e-9)
+    assert d1[2] == pytest.approx(d0[2], abs=1e-12)

@@ -24,10 +24,11 @@ def _truth(t):
     return np.where((t < T0 + 35)[:, None], a, b)
 
 
-def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0):
+def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | None = None):
     """Survey whose camera.toml says heading 0; site tables from the cameras as they are
     (``bumped[name]`` degrees of heading off); rays computed through the written camera,
-    as the detect stage does."""
+    as the detect stage does. ``stated[name]``: (heading_sigma_deg, tilt_sigma_deg) written
+    in that site's camera.toml."""
     rng = np.random.default_rng(seed)
     written = Camera(Equidistant(4.807, 479.5, 479.5), 960, 960, heading_deg=0.0)
     lines = ['name = "t"', "[origin]", f"lat_deg = {ORIGIN.lat_deg}",
@@ -35,7 +36,8 @@ def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0):
     for name in sites:
         d = tmp_path / name
         d.mkdir(parents=True)
-        (d / "camera.toml").write_text(camera_to_toml(written))
+        cam_file = written.with_orientation_sigma(*(stated or {}).get(name, (0.0, 0.0)))
+        (d / "camera.toml").write_text(camera_to_toml(cam_file))
         (d / "seg-0001.mp4").write_bytes(b"")
         (d / "seg-0001.frames.csv").write_text("frame_index,t_unix_s\n0,1.0\n")
         lat, lon, alt = enu_to_geodetic(SITES[name], ORIGIN)
@@ -84,6 +86,38 @@ def test_bumped_heading_is_recovered_and_error_restored(tmp_path):
     summary = (out / "summary.txt").read_text()
     assert "site C: orientation refined" in summary and "RECALIBRATE" in summary
     assert not (out / "fuse" / "A.camera.refined.toml").exists()
+    # the refined camera states how well it is known, and sigma_m carries it
+    assert 0.0 < cam.heading_sigma_deg < 0.2 and cam.tilt_sigma_deg > 0.0
+    assert "camera orientation 1-sigma, in sigma_m: C heading" in summary
+    assert "camera orientation not stated for A, B" in summary
+
+
+def _coverage_2sigma(traj):
+    p = traj[["east_m", "north_m", "up_m"]].to_numpy(float)
+    e = np.linalg.norm(p - _truth(traj.t_unix_s.to_numpy(float)), axis=-1)
+    return float(np.mean(e <= 2 * traj.sigma_m.to_numpy(float)))
+
+
+def test_stated_orientation_sigma_makes_sigma_m_cover_a_heading_error(tmp_path):
+    """Two sites (never refined); B's camera is 0.3 deg off in heading. Its camera.toml
+    stating heading_sigma_deg = 0.3 puts that error into sigma_m; without it, sigma_m
+    only knows the pixel noise and covers few epochs. Clocks held: the term is the
+    triangulation's response with the offsets fixed (a fitted clock takes up part of a
+    heading error as a time shift, a response the term does not follow; docs/locate.md)."""
+    cfg = {"estimate_clock_offsets": False}
+    out, survey = build(tmp_path / "plain", {"B": 0.3}, sites=("A", "B"))
+    plain = fuse_run(out, survey, config=cfg)
+    out2, survey2 = build(tmp_path / "stated", {"B": 0.3}, sites=("A", "B"),
+                          stated={"B": (0.3, 0.1)})
+    stated = fuse_run(out2, survey2, config=cfg)
+    np.testing.assert_allclose(stated[["east_m", "north_m", "up_m"]],
+                               plain[["east_m", "north_m", "up_m"]])   # sigma only
+    assert _coverage_2sigma(plain) < 0.5
+    assert _coverage_2sigma(stated) > 0.9
+    assert (stated.sigma_m >= plain.sigma_m - 1e-9).all()
+    summary = (out2 / "summary.txt").read_text()
+    assert "in sigma_m: B heading 0.300, tilt 0.100 deg" in summary
+    assert "not stated for A:" in summary and "camera orientation part of sigma_m" in summary
 
 
 def test_two_sites_never_refined(tmp_path):
@@ -91,7 +125,8 @@ def test_two_sites_never_refined(tmp_path):
     fuse_run(out, survey)
     assert not list((out / "fuse").glob("*.refined.toml"))
     assert not (out / "fuse" / "orientation.csv").exists()
-    assert "orientation" not in (out / "summary.txt").read_text()
+    summary = (out / "summary.txt").read_text()
+    assert "orientation refined" not in summary and "NOT applied" not in summary
 
 
 def test_correct_cameras_not_corrected(tmp_path):

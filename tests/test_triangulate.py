@@ -6,8 +6,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy import stats
 
-from skyfix.triangulate import (TriangulationFlag, paper_forward_intersection,
-                                predicted_sigma_m, triangulate)
+from scipy.spatial.transform import Rotation
+
+from skyfix.errors import GeometryError
+from skyfix.triangulate import (TriangulationFlag, orientation_covariance,
+                                paper_forward_intersection, predicted_sigma_m, triangulate)
 
 
 def rays_to(X, sites):
@@ -141,3 +144,56 @@ def test_predicted_sigma_matches_triangulation_covariance():
     np.testing.assert_allclose(s, r.sigma_m, rtol=1e-6)
     # more sites, smaller predicted error
     assert np.all(predicted_sigma_m(X, sites[:2], 1e-3) > s)
+
+
+@given(site_sets, st.floats(-800, 800), st.floats(-800, 800), st.floats(40, 900),
+       st.integers(0, 2 ** 31 - 1))
+def test_orientation_covariance_is_the_triangulations_first_order_response(sites, x, y, z, seed):
+    """The analytic covariance equals sum_k J_k S_k J_k^T with J_k from turning site k's ray
+    by a small rotation and triangulating again (finite differences)."""
+    sites = np.array(sites)
+    if np.min(np.linalg.norm(sites[:, None] - sites[None], axis=-1) + np.eye(len(sites)) * 1e9) < 20:
+        return
+    X = np.array([x, y, z])
+    d = rays_to(X, sites)
+    tri = triangulate(sites, d, 1e-3, min_convergence_deg=0.0)
+    if tri.convergence_deg < 5.0 or tri.flags & TriangulationFlag.BEHIND_CAMERA:
+        return
+    rng = np.random.default_rng(seed)
+    n = len(sites)
+    sig = rng.uniform(0.5e-3, 2e-3, n)
+    s_rot = rng.uniform(0.0, 3e-3, (n, 3)) * (rng.random((n, 1)) < 0.7)
+    C = orientation_covariance(sites, d, X, sig, s_rot)
+    X0 = triangulate(sites, d, sig, min_convergence_deg=0.0, iterations=3).point_enu
+    h = 1e-6
+    C_fd = np.zeros((3, 3))
+    for k in range(n):
+        for j in range(3):
+            dk = d.copy()
+            dk[k] = Rotation.from_rotvec(h * np.eye(3)[j]).apply(d[k])
+            g = (triangulate(sites, dk, sig, min_convergence_deg=0.0, iterations=3).point_enu
+                 - X0) / h
+            C_fd += s_rot[k, j] ** 2 * np.outer(g, g)
+    scale = max(np.abs(C_fd).max(), 1e-12)
+    np.testing.assert_allclose(C / scale, C_fd / scale, atol=1e-4)
+
+
+def test_orientation_covariance_of_one_turned_site_is_rank_one():
+    # two sites 300 m apart, the point 300 m above the midpoint; site A turned about up
+    sites = np.array([[-150.0, 0.0, 0.0], [150.0, 0.0, 0.0]])
+    X = np.array([0.0, 200.0, 300.0])
+    d = rays_to(X, sites)
+    s = np.array([[0.0, 0.0, 1e-3], [0.0, 0.0, 0.0]])
+    C = orientation_covariance(sites, d, X, 1e-3, s)
+    w, V = np.linalg.eigh(C)
+    assert w[-1] > 0 and abs(w[0]) < 1e-12 * w[-1] and abs(w[1]) < 1e-12 * w[-1]
+    # one rotation axis: a rank-1 covariance; A's turn mostly moves the point along B's
+    # (unturned) line of sight, i.e. changes where on B's ray the rays meet
+    assert abs(V[:, -1] @ d[1]) > 0.9
+    with pytest.raises(GeometryError, match=r"\(N, 3\)"):
+        orientation_covariance(sites, d, X, 1e-3, np.zeros((3, 3)))
+    # epochs broadcast; an invalid ray (one site left) gives NaN, not a number
+    C2 = orientation_covariance(sites, np.stack([d, d]), np.stack([X, X]), 1e-3, s,
+                                valid=np.array([[True, True], [True, False]]))
+    np.testing.assert_allclose(C2[0], C)
+    assert np.isnan(C2[1]).all()

@@ -279,6 +279,9 @@ class Camera:
     """A lens model plus orientation and image size.
 
     ``heading_deg``: azimuth of the image top; ``tilt_deg`` toward ``tilt_azimuth_deg``.
+    ``heading_sigma_deg`` and ``tilt_sigma_deg`` (1-sigma of each horizontal component of the
+    tilt) state how well the orientation is known (0: not stated); fusion adds the position
+    error they imply to ``sigma_m``.
     """
 
     lens: LensModel
@@ -287,6 +290,8 @@ class Camera:
     heading_deg: float = 0.0
     tilt_deg: float = 0.0
     tilt_azimuth_deg: float = 0.0
+    heading_sigma_deg: float = 0.0
+    tilt_sigma_deg: float = 0.0
     R_enu_cam: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -323,6 +328,17 @@ class Camera:
         theta = np.arctan2(np.hypot(dc[..., 0], dc[..., 1]), dc[..., 2])
         return sigma_px / self.lens.radial_scale_px_per_rad(theta)
 
+    def orientation_sigma_rad(self) -> np.ndarray:
+        """(3,) 1-sigma (rad) of small rotations of the camera about the ENU east, north and
+        up axes: the tilt's two components and the heading (independent)."""
+        t, h = math.radians(self.tilt_sigma_deg), math.radians(self.heading_sigma_deg)
+        return np.array([t, t, h])
+
+    def with_orientation_sigma(self, heading_sigma_deg: float, tilt_sigma_deg: float
+                               ) -> "Camera":
+        return replace(self, heading_sigma_deg=float(heading_sigma_deg),
+                       tilt_sigma_deg=float(tilt_sigma_deg))
+
     def with_lens(self, lens: LensModel) -> "Camera":
         return replace(self, lens=lens)
 
@@ -339,6 +355,9 @@ class Camera:
             d["max_theta_deg"] = float(self.lens.max_theta_deg)
         if self.tilt_deg:
             d.update({"tilt_deg": self.tilt_deg, "tilt_azimuth_deg": self.tilt_azimuth_deg})
+        if self.heading_sigma_deg or self.tilt_sigma_deg:
+            d.update({"heading_sigma_deg": self.heading_sigma_deg,
+                      "tilt_sigma_deg": self.tilt_sigma_deg})
         return d
 
 
@@ -359,7 +378,8 @@ def _number(d: dict, key: str, file, *, positive=False, default=...) -> float:
 
 #: camera.toml keys common to every lens model (each model adds its own ``toml_keys``)
 CAMERA_KEYS = frozenset({"model", "width_px", "height_px", "center_px", "max_theta_deg",
-                         "heading_deg", "tilt_deg", "tilt_azimuth_deg"})
+                         "heading_deg", "tilt_deg", "tilt_azimuth_deg", "heading_sigma_deg",
+                         "tilt_sigma_deg"})
 
 
 def camera_from_dict(d: dict, file: str | Path | None = None,
@@ -397,9 +417,15 @@ def camera_from_dict(d: dict, file: str | Path | None = None,
     except GeometryError as exc:
         raise ConfigError(file, None, f"a valid {model} lens ({exc})") from None
     tilt = _number(d, "tilt_deg", file, default=0.0)
+    sig = {}
+    for key in ("heading_sigma_deg", "tilt_sigma_deg"):
+        sig[key] = _number(d, key, file, default=0.0)
+        if not 0.0 <= sig[key] <= 30.0:
+            raise ConfigError(file, key, "a 1-sigma angle in degrees, 0 to 30", d[key])
     return Camera(lens=lens, width_px=int(width), height_px=int(height),
                   heading_deg=_number(d, "heading_deg", file),
-                  tilt_deg=tilt, tilt_azimuth_deg=_number(d, "tilt_azimuth_deg", file, default=0.0))
+                  tilt_deg=tilt, tilt_azimuth_deg=_number(d, "tilt_azimuth_deg", file, default=0.0),
+                  **sig)
 
 
 def load_camera_toml(path: str | Path, center_px: tuple[float, float] | None = None) -> Camera:

@@ -24,8 +24,8 @@ import numpy as np
 from skyfix.errors import GeometryError
 from skyfix.frames import as_vectors
 
-__all__ = ["TriangulationFlag", "Triangulation", "triangulate", "predicted_sigma_m",
-           "paper_forward_intersection"]
+__all__ = ["TriangulationFlag", "Triangulation", "triangulate", "orientation_covariance",
+           "predicted_sigma_m", "paper_forward_intersection"]
 
 
 class TriangulationFlag(enum.IntFlag):
@@ -227,6 +227,59 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
     cov = np.where(few[..., None, None], np.nan, cov)
     return Triangulation(point_enu=Xa, cov_enu=cov, residuals_rad=resid, convergence_deg=conv,
                          flags=flags, n_rays=n)
+
+
+def orientation_covariance(origins_enu, rays_enu, points_enu, sigma_rad, rot_sigma_rad,
+                           valid=None) -> np.ndarray:
+    """Covariance (..., 3, 3) m^2 of triangulated points from the sites' orientation errors.
+
+    A site whose camera is turned by a small rotation vector ``w`` (rad, ENU axes) turns
+    each of its rays by ``w x d``. To first order the weighted triangulation of
+    :func:`triangulate` then moves its point by
+    ``dX = H^-1 sum_i (1 / (sigma_i^2 rho_i)) (w_i x d_i)``, with
+    ``H = sum_i (I - d_i d_i^T) / (sigma_i rho_i)^2`` and ``rho_i`` the range. Each site's
+    rotation is one error shared by all its rays (a bias of the whole track, which no
+    smoothing averages away); the sites' rotations are independent.
+
+    Parameters
+    ----------
+    origins_enu : (..., N, 3) or (N, 3) site positions, m
+    rays_enu : (..., N, 3) unit directions from each site, ENU
+    points_enu : (..., 3) the triangulated points, m
+    sigma_rad : scalar or (..., N) the rays' angular 1-sigma (their relative weights)
+    rot_sigma_rad : (N, 3) per site, 1-sigma of its rotation about east, north and up (rad):
+        two tilt components and the heading
+    valid : (..., N) bool or None; invalid rays take no part
+    """
+    d = as_vectors(rays_enu, "rays_enu")
+    o = np.broadcast_to(as_vectors(origins_enu, "origins_enu"), d.shape)
+    X = as_vectors(points_enu, "points_enu")
+    s_rot = np.asarray(rot_sigma_rad, float)
+    if s_rot.shape != (d.shape[-2], 3):
+        raise GeometryError(f"rot_sigma_rad must be (N, 3) = ({d.shape[-2]}, 3), got "
+                            f"{s_rot.shape}")
+    sig = np.broadcast_to(np.asarray(sigma_rad, float), d.shape[:-1])
+    ok = np.isfinite(d).all(-1) & np.isfinite(sig) & (sig > 0) & np.isfinite(X[..., None, 0])
+    if valid is not None:
+        ok &= np.broadcast_to(np.asarray(valid, bool), d.shape[:-1])
+    d = np.where(ok[..., None], d, [0.0, 0.0, 1.0])
+    rho = np.linalg.norm(np.nan_to_num(X)[..., None, :] - o, axis=-1)
+    rho = np.where(ok & (rho > 0), rho, 1.0)
+    w = np.where(ok, 1.0 / (np.where(ok, sig, 1.0) * rho) ** 2, 0.0)       # (..., N)
+    P = np.eye(3) - d[..., :, None] * d[..., None, :]                      # (..., N, 3, 3)
+    H = np.einsum("...n,...nij->...ij", w, P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        det = np.linalg.det(H)
+        good = np.isfinite(det) & (np.abs(det) > 0) & (ok.sum(-1) >= 2)
+        Hinv = np.linalg.inv(np.where(good[..., None, None], H, np.eye(3)))
+    # [d]_x S [d]_x^T for a cross-product matrix and S = diag(s^2): (..., N, 3, 3)
+    K = np.zeros(d.shape + (3,))
+    K[..., 0, 1], K[..., 0, 2] = -d[..., 2], d[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = d[..., 2], -d[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -d[..., 1], d[..., 0]
+    inner = np.einsum("...n,...nik,nk,...njk->...ij", (w * rho) ** 2, K, s_rot ** 2, K)
+    cov = Hinv @ inner @ Hinv
+    return np.where(good[..., None, None], cov, np.nan)
 
 
 def predicted_sigma_m(points_enu, sites_enu, sigma_rad: float) -> np.ndarray:

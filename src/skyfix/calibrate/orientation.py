@@ -395,6 +395,8 @@ def fit_orientation(camera: Camera, observations: Sequence[ObservationSet], *,
               "tilt_e_deg": p["tilt_e_deg"], "tilt_n_deg": p["tilt_n_deg"]}
     i_e, i_n = names.index("tilt_e_deg"), names.index("tilt_n_deg")
     sigmas = {"heading_deg": sd[0], "tilt_e_deg": sd[i_e], "tilt_n_deg": sd[i_n]}
+    # the camera carries its orientation's uncertainty (camera.toml; fusion's sigma_m)
+    cam = cam.with_orientation_sigma(float(sd[0]), float(max(sd[i_e], sd[i_n])))
     if tilt > 0:
         g_t = np.zeros(n_params)
         g_t[[i_e, i_n]] = [p["tilt_e_deg"] / tilt, p["tilt_n_deg"] / tilt]

@@ -41,7 +41,8 @@ from skyfix.fuse.smooth import local_process_noise, rts_smooth
 from skyfix.fuse.sync import (_aspect_sigma, estimate_clock_offsets,
                               estimate_group_offsets, group_epochs, sample_group)
 from skyfix.fuse.tracks import RayTrack, merge_tracks
-from skyfix.triangulate import Triangulation, TriangulationFlag, triangulate
+from skyfix.triangulate import (Triangulation, TriangulationFlag, orientation_covariance,
+                                 triangulate)
 
 __all__ = ["FusedTrack", "FuseResult", "fuse_tracks", "triangulate_robust",
            "extent_consistency"]
@@ -71,6 +72,8 @@ class FusedTrack:
     n_outlier_epochs: int
     aspect_model: str = "none"              # the aspect correction's silhouette ...
     aspect_length_m: float = float("nan")   # ... and its length fitted to the blobs (m)
+    sigma_orientation_m: np.ndarray | None = None  # (E,) part of sigma_m from the cameras'
+    #                                                stated orientation sigma (None: none)
 
 
 @dataclass
@@ -82,6 +85,7 @@ class FuseResult:
     site_names: list[str]
     sites_enu: np.ndarray
     n_site_tracks: dict = field(default_factory=dict)
+    orientation_sigma_rad: np.ndarray | None = None  # (N, 3) as given to fuse_tracks
 
 
 def triangulate_robust(origins, rays, sigma, valid, config: FuseConfig
@@ -458,7 +462,8 @@ def _long_runs(t, flag, min_s):
 
 
 def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
-                config: FuseConfig | None = None) -> FuseResult:
+                config: FuseConfig | None = None,
+                orientation_sigma_rad: np.ndarray | None = None) -> FuseResult:
     """Associate, synchronize, triangulate and smooth per-site ray tracks.
 
     With ``config.aspect_model`` set, a second pass moves every ray of a located object from
@@ -470,9 +475,16 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     tracks : ray tracks of all sites (site clock stamps)
     site_names : the survey's site names, in order; ``sites_enu`` (N, 3) their ENU positions
     config : FuseConfig (defaults if None)
+    orientation_sigma_rad : (N, 3) per site, 1-sigma (rad) of its camera's rotation about
+        east, north and up (:meth:`skyfix.camera.Camera.orientation_sigma_rad`); the position
+        error it implies is added to every point's covariance (None: zero)
     """
     cfg = config or FuseConfig()
     o = np.asarray(sites_enu, float)
+    ori = (np.zeros((len(site_names), 3)) if orientation_sigma_rad is None
+           else np.asarray(orientation_sigma_rad, float))
+    if ori.shape != (len(site_names), 3):
+        raise ValueError(f"orientation_sigma_rad must be ({len(site_names)}, 3), got {ori.shape}")
     site_pos = {n: o[k] for k, n in enumerate(site_names)}
     groups, pairs = associate(tracks, site_pos, cfg)
     members = []
@@ -485,7 +497,7 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     members, dropped = _drop_ground_objects(members, site_names, o, cfg)
     members = [extent_consistency(m, site_names, o, cfg) for m in members]
     # a second (aspect) pass repeats the first's messages about groups it cannot locate
-    located, offsets_df = _fuse_members(members, site_names, o, cfg,
+    located, offsets_df = _fuse_members(members, site_names, o, cfg, ori,
                                         quiet=cfg.aspect_model != "none")
     if cfg.aspect_model != "none":
         # one pass: the located track only sets the views; measured on five atsugi seeds, a
@@ -494,7 +506,7 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                  _aspect_corrected(m, f[0], site_names, o, f[1], cfg)
                  for m, f in zip(members, located)]
         members = [m for m, _ in fixed]
-        located, offsets_df = _fuse_members(members, site_names, o, cfg)
+        located, offsets_df = _fuse_members(members, site_names, o, cfg, ori)
         for (_, length_m), f in zip(fixed, located):
             if f is not None and np.isfinite(length_m):
                 f[0].aspect_model, f[0].aspect_length_m = cfg.aspect_model, length_m
@@ -519,7 +531,8 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                                               "t_start_unix_s", "t_end_unix_s", "n_detections",
                                               "offset_s", "apparent_lag_s"])
     counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
-    return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts)
+    return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts,
+                      None if orientation_sigma_rad is None else ori)
 
 
 def _aspect_corrected(m, ft: FusedTrack, site_names, o, offsets, cfg
@@ -551,7 +564,7 @@ def _aspect_corrected(m, ft: FusedTrack, site_names, o, offsets, cfg
     return {n: m[n].with_rays(r) for n, r in zip(names, rays)}, length_m
 
 
-def _fuse_members(members, site_names, o, cfg, quiet: bool = False):
+def _fuse_members(members, site_names, o, cfg, ori, quiet: bool = False):
     """Clock offsets, then each group triangulated and smoothed. Returns ([(FusedTrack,
     offsets (N,)) or None per group], offsets table). ``quiet``: messages at debug level."""
     say = log.debug if quiet else log.info
@@ -570,15 +583,15 @@ def _fuse_members(members, site_names, o, cfg, quiet: bool = False):
         if removed:
             say("clock fit again without %d misclosed ray samples", removed)
             offsets_df = estimate_clock_offsets(clean, site_names, o, cfg)
-    located = [_fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, quiet)
+    located = [_fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, ori, quiet)
                for m, cm in zip(members, clean)]
     return located, offsets_df
 
 
-def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, quiet: bool = False):
+def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, ori, quiet: bool = False):
     """One group: its offsets, epochs, triangulation and smoothing. Returns (FusedTrack with
     track_id 0, offsets (N,)), or None when it cannot be located (a warning, at debug level
-    when ``quiet``)."""
+    when ``quiet``). ``ori`` (N, 3): the cameras' orientation 1-sigma (rad)."""
     warn = log.debug if quiet else log.warning
     # the shift that closes this object's rays: clock + its apparent (aspect) lag
     offsets, off_sigma, off_status = estimate_group_offsets(cm, site_names, o, cfg,
@@ -619,6 +632,14 @@ def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, quiet: bool = F
                                 np.sqrt(F), cfg)
     Cclk = _clock_cov(o, m, site_names, tk, offsets, off_sigma, off_status, sig[keep],
                       vout[keep], X, cfg)
+    sig_ori = None
+    if np.any(ori > 0):
+        # like the clock's, a camera's orientation error is one bias of the whole track:
+        # added after the smoother, which would average it away as white noise
+        Cori = np.nan_to_num(orientation_covariance(o, rays[keep], X, sig[keep], ori,
+                                                    valid=vout[keep]))
+        Cclk = Cclk + Cori
+        sig_ori = np.sqrt(np.trace(Cori, axis1=-2, axis2=-1))
     res = tri.residuals_rad[keep]
     nr = tri_valid[keep].sum(-1)
     rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
@@ -654,5 +675,6 @@ def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, quiet: bool = F
         P[:] = np.nan
         P[:, :3, :3] = C + Cclk
     ft = FusedTrack(0, m, tk, X, C + Cclk, nr, rms, tri.convergence_deg[keep], pos, vel,
-                    P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs)
+                    P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs,
+                    sigma_orientation_m=sig_ori)
     return ft, offsets

@@ -174,9 +174,16 @@ def refine_site_orientation(S: dict, p_ref: np.ndarray, offset_s: float, *, fit_
     inflate = math.sqrt(max(Sm["t"].size / max(n_sec, 1), 1.0))
     p = fit.params
     s = {k: float(v) * inflate for k, v in fit.sigmas.items()}
+    # the refined camera's stated sigma: also at least the refit's residual RMS per located
+    # track. Its residuals are mostly the reference points' own errors (the other sites'
+    # aspect and clock biases), which are shared within a track, so each track is one
+    # independent look at the orientation; the per-detection sigma misses that
+    floor = float(fit.rms_deg) / math.sqrt(max(np.unique(Sm["k"]).size, 1))
+    refined = fit.camera.with_orientation_sigma(
+        max(s["heading_deg"], floor), max(s["tilt_e_deg"], s["tilt_n_deg"], floor))
     tilt_az = math.radians(cam.tilt_azimuth_deg)
     return OrientationRefinement(
-        site=site, applied=False, reason="", camera_before=cam, camera=fit.camera,
+        site=site, applied=False, reason="", camera_before=cam, camera=refined,
         delta_heading_deg=float((p["heading_deg"] - cam.heading_deg + 180) % 360 - 180),
         sigma_heading_deg=float(s["heading_deg"]),
         tilt_e_deg=float(p["tilt_e_deg"]), tilt_n_deg=float(p["tilt_n_deg"]),

@@ -28,7 +28,8 @@ from skyfix.survey import Survey
 from skyfix.trajectory import (make_trajectory, write_trajectory_csv, write_trajectory_geojson,
                                write_trajectory_kml)
 
-__all__ = ["fuse_run", "resolve_config", "load_site_tracks", "trajectory_table"]
+__all__ = ["fuse_run", "resolve_config", "load_site_tracks", "trajectory_table",
+           "orientation_sigma"]
 
 log = logging.getLogger("skyfix.fuse")
 
@@ -45,6 +46,34 @@ def resolve_config(survey: Survey, config) -> FuseConfig:
         d = survey.extra.get("fuse")
         return FuseConfig.from_dict(d, survey.path) if d is not None else FuseConfig()
     raise TypeError(f"config must be a FuseConfig, a dict or None, got {type(config).__name__}")
+
+
+def orientation_sigma(survey: Survey, out_dir: str | Path, cameras: dict | None = None
+                      ) -> np.ndarray:
+    """(N, 3) per site, the 1-sigma (rad) of its camera's rotation about east, north and up:
+    from ``cameras`` (refined ones) where given, else from its camera.toml's
+    ``tilt_sigma_deg`` and ``heading_sigma_deg`` (0 where not stated)."""
+    cameras = cameras or {}
+    return np.array([(cameras.get(s.name) or _camera_for_sigma(s, Path(out_dir)))
+                     .orientation_sigma_rad() for s in survey.sites])
+
+
+def _orientation_lines(result: FuseResult) -> list[str]:
+    """Summary lines: which cameras' orientation uncertainty is in sigma_m."""
+    ori = result.orientation_sigma_rad
+    if ori is None:
+        return []
+    stated = [f"{n} heading {np.degrees(s[2]):.3f}, tilt {np.degrees(s[0]):.3f} deg"
+              for n, s in zip(result.site_names, ori) if np.any(s > 0)]
+    missing = [n for n, s in zip(result.site_names, ori) if not np.any(s > 0)]
+    lines = []
+    if stated:
+        lines.append("camera orientation 1-sigma, in sigma_m: " + "; ".join(stated))
+    if missing:
+        lines.append(f"camera orientation not stated for {', '.join(missing)}: its error is "
+                     "not in sigma_m (camera.toml keys heading_sigma_deg, tilt_sigma_deg; "
+                     "skyfix calibrate writes them)")
+    return lines
 
 
 def _camera_for_sigma(site, out_dir: Path):
@@ -187,6 +216,7 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
                      "shift; used for its triangulation):")
         for r in a[a.apparent_lag_s != 0].drop_duplicates(["track_id", "site"]).itertuples():
             lines.append(f"  track {r.track_id} site {r.site}: {1e3 * r.apparent_lag_s:+.2f} ms")
+    lines += _orientation_lines(result)
     lines.append("")
     for ft in result.tracks:
         g = traj[traj.track_id == ft.track_id]
@@ -199,7 +229,10 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
             f"variance factor {ft.variance_factor:.2f}, outliers {ft.n_outlier_rays} rays / "
             f"{ft.n_outlier_epochs} epochs"
             + (f", aspect-corrected as a {ft.aspect_model} {ft.aspect_length_m:.0f} m long"
-               if np.isfinite(ft.aspect_length_m) else ""))
+               if np.isfinite(ft.aspect_length_m) else "")
+            + (f", camera orientation part of sigma_m median "
+               f"{np.median(ft.sigma_orientation_m):.2f} m"
+               if ft.sigma_orientation_m is not None else ""))
     lines += _unlocated_lines(result)
     lines.append(f"\nfuse time: {elapsed_s:.1f} s")
     return "\n".join(lines) + "\n"
@@ -222,7 +255,8 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
                                      f"{len(survey.sites)}")
     tracks = load_site_tracks(out_dir, survey, cfg)
     names = [s.name for s in survey.sites]
-    result = fuse_tracks(tracks, names, survey.sites_enu, cfg)
+    result = fuse_tracks(tracks, names, survey.sites_enu, cfg,
+                         orientation_sigma(survey, out_dir))
     fdir = out_dir / "fuse"
     for p in fdir.glob("*.camera.refined.toml") if fdir.is_dir() else ():
         p.unlink()
@@ -247,7 +281,8 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
             break
         cameras[r.site] = r.camera
         tracks = load_site_tracks(out_dir, survey, cfg, cameras)
-        result = fuse_tracks(tracks, names, survey.sites_enu, cfg)
+        result = fuse_tracks(tracks, names, survey.sites_enu, cfg,
+                             orientation_sigma(survey, out_dir, cameras))
         traj = write_outputs(out_dir, survey, result, time.perf_counter() - t0)
         if abs(r.delta_heading_deg) < 3 * r.sigma_heading_deg and max(
                 abs(r.tilt_e_deg - r.extra["tilt_before_e_deg"]),
