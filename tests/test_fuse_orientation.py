@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -98,13 +99,14 @@ def _coverage_2sigma(traj):
     return float(np.mean(e <= 2 * traj.sigma_m.to_numpy(float)))
 
 
-def test_stated_orientation_sigma_makes_sigma_m_cover_a_heading_error(tmp_path):
+@pytest.mark.parametrize("fit_clock", [True, False])
+def test_stated_orientation_sigma_makes_sigma_m_cover_a_heading_error(tmp_path, fit_clock):
     """Two sites (never refined); B's camera is 0.3 deg off in heading. Its camera.toml
     stating heading_sigma_deg = 0.3 puts that error into sigma_m; without it, sigma_m
-    only knows the pixel noise and covers few epochs. Clocks held: the term is the
-    triangulation's response with the offsets fixed (a fitted clock takes up part of a
-    heading error as a time shift, a response the term does not follow; docs/locate.md)."""
-    cfg = {"estimate_clock_offsets": False}
+    only knows the pixel noise and covers few epochs. With the clock fitted, part of the
+    heading error becomes a clock offset: the term follows that too (without it, 85 % of
+    these epochs were within 2 sigma_m)."""
+    cfg = {"estimate_clock_offsets": fit_clock}
     out, survey = build(tmp_path / "plain", {"B": 0.3}, sites=("A", "B"))
     plain = fuse_run(out, survey, config=cfg)
     out2, survey2 = build(tmp_path / "stated", {"B": 0.3}, sites=("A", "B"),
@@ -113,7 +115,7 @@ def test_stated_orientation_sigma_makes_sigma_m_cover_a_heading_error(tmp_path):
     np.testing.assert_allclose(stated[["east_m", "north_m", "up_m"]],
                                plain[["east_m", "north_m", "up_m"]])   # sigma only
     assert _coverage_2sigma(plain) < 0.5
-    assert _coverage_2sigma(stated) > 0.9
+    assert _coverage_2sigma(stated) > 0.97
     assert (stated.sigma_m >= plain.sigma_m - 1e-9).all()
     summary = (out2 / "summary.txt").read_text()
     assert "in sigma_m: B heading 0.300, tilt 0.100 deg" in summary

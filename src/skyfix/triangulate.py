@@ -24,7 +24,8 @@ import numpy as np
 from skyfix.errors import GeometryError
 from skyfix.frames import as_vectors
 
-__all__ = ["TriangulationFlag", "Triangulation", "triangulate", "orientation_covariance",
+__all__ = ["TriangulationFlag", "Triangulation", "triangulate", "orientation_jacobian",
+           "orientation_covariance",
            "predicted_sigma_m", "paper_forward_intersection"]
 
 
@@ -229,17 +230,15 @@ def triangulate(origins_enu, rays_enu, sigma_rad=1e-3, valid=None, *, iterations
                          flags=flags, n_rays=n)
 
 
-def orientation_covariance(origins_enu, rays_enu, points_enu, sigma_rad, rot_sigma_rad,
-                           valid=None) -> np.ndarray:
-    """Covariance (..., 3, 3) m^2 of triangulated points from the sites' orientation errors.
+def orientation_jacobian(origins_enu, rays_enu, points_enu, sigma_rad, valid=None
+                         ) -> np.ndarray:
+    """First-order response (..., N, 3, 3) m/rad of triangulated points to the sites' rotations.
 
-    A site whose camera is turned by a small rotation vector ``w`` (rad, ENU axes) turns
-    each of its rays by ``w x d``. To first order the weighted triangulation of
-    :func:`triangulate` then moves its point by
-    ``dX = H^-1 sum_i (1 / (sigma_i^2 rho_i)) (w_i x d_i)``, with
-    ``H = sum_i (I - d_i d_i^T) / (sigma_i rho_i)^2`` and ``rho_i`` the range. Each site's
-    rotation is one error shared by all its rays (a bias of the whole track, which no
-    smoothing averages away); the sites' rotations are independent.
+    Entry ``[..., k, j, :]`` is dX / dw_kj: how far the point of :func:`triangulate` moves per
+    radian of site ``k``'s camera turned about ENU axis ``j`` (east, north, up), which turns
+    each of its rays by ``w x d``: ``dX = H^-1 sum_i (w_i x d_i) / (sigma_i^2 rho_i)``, with
+    ``H = sum_i (I - d_i d_i^T) / (sigma_i rho_i)^2`` and ``rho_i`` the range. NaN where the
+    point is not determined (fewer than two valid rays); zero for invalid rays.
 
     Parameters
     ----------
@@ -247,17 +246,11 @@ def orientation_covariance(origins_enu, rays_enu, points_enu, sigma_rad, rot_sig
     rays_enu : (..., N, 3) unit directions from each site, ENU
     points_enu : (..., 3) the triangulated points, m
     sigma_rad : scalar or (..., N) the rays' angular 1-sigma (their relative weights)
-    rot_sigma_rad : (N, 3) per site, 1-sigma of its rotation about east, north and up (rad):
-        two tilt components and the heading
     valid : (..., N) bool or None; invalid rays take no part
     """
     d = as_vectors(rays_enu, "rays_enu")
     o = np.broadcast_to(as_vectors(origins_enu, "origins_enu"), d.shape)
     X = as_vectors(points_enu, "points_enu")
-    s_rot = np.asarray(rot_sigma_rad, float)
-    if s_rot.shape != (d.shape[-2], 3):
-        raise GeometryError(f"rot_sigma_rad must be (N, 3) = ({d.shape[-2]}, 3), got "
-                            f"{s_rot.shape}")
     sig = np.broadcast_to(np.asarray(sigma_rad, float), d.shape[:-1])
     ok = np.isfinite(d).all(-1) & np.isfinite(sig) & (sig > 0) & np.isfinite(X[..., None, 0])
     if valid is not None:
@@ -272,14 +265,32 @@ def orientation_covariance(origins_enu, rays_enu, points_enu, sigma_rad, rot_sig
         det = np.linalg.det(H)
         good = np.isfinite(det) & (np.abs(det) > 0) & (ok.sum(-1) >= 2)
         Hinv = np.linalg.inv(np.where(good[..., None, None], H, np.eye(3)))
-    # [d]_x S [d]_x^T for a cross-product matrix and S = diag(s^2): (..., N, 3, 3)
-    K = np.zeros(d.shape + (3,))
-    K[..., 0, 1], K[..., 0, 2] = -d[..., 2], d[..., 1]
-    K[..., 1, 0], K[..., 1, 2] = d[..., 2], -d[..., 0]
-    K[..., 2, 0], K[..., 2, 1] = -d[..., 1], d[..., 0]
-    inner = np.einsum("...n,...nik,nk,...njk->...ij", (w * rho) ** 2, K, s_rot ** 2, K)
-    cov = Hinv @ inner @ Hinv
-    return np.where(good[..., None, None], cov, np.nan)
+    # e_j x d for the three axes: (..., N, 3 axes, 3)
+    turned = np.moveaxis(np.cross(np.eye(3)[:, None, :], d[..., None, :, :]), -3, -2)
+    J = np.einsum("...ik,...njk->...nji", Hinv, (w * rho)[..., None, None] * turned)
+    return np.where(good[..., None, None, None], J, np.nan)
+
+
+def orientation_covariance(origins_enu, rays_enu, points_enu, sigma_rad, rot_sigma_rad,
+                           valid=None) -> np.ndarray:
+    """Covariance (..., 3, 3) m^2 of triangulated points from the sites' orientation errors.
+
+    ``sum_kj s_kj^2 J_kj J_kj^T`` with ``J`` of :func:`orientation_jacobian`: each site's
+    rotation is one error shared by all its rays (a bias of the whole track, which no
+    smoothing averages away); the sites' rotations are independent.
+
+    Parameters
+    ----------
+    origins_enu, rays_enu, points_enu, sigma_rad, valid : as :func:`orientation_jacobian`
+    rot_sigma_rad : (N, 3) per site, 1-sigma of its rotation about east, north and up (rad):
+        two tilt components and the heading
+    """
+    n = np.shape(rays_enu)[-2]
+    s_rot = np.asarray(rot_sigma_rad, float)
+    if s_rot.shape != (n, 3):
+        raise GeometryError(f"rot_sigma_rad must be (N, 3) = ({n}, 3), got {s_rot.shape}")
+    J = orientation_jacobian(origins_enu, rays_enu, points_enu, sigma_rad, valid)
+    return np.einsum("...nji,...njk,nj->...ik", J, J, s_rot ** 2)
 
 
 def predicted_sigma_m(points_enu, sites_enu, sigma_rad: float) -> np.ndarray:

@@ -41,7 +41,7 @@ from skyfix.fuse.smooth import local_process_noise, rts_smooth
 from skyfix.fuse.sync import (_aspect_sigma, estimate_clock_offsets,
                               estimate_group_offsets, group_epochs, sample_group)
 from skyfix.fuse.tracks import RayTrack, merge_tracks
-from skyfix.triangulate import (Triangulation, TriangulationFlag, orientation_covariance,
+from skyfix.triangulate import (Triangulation, TriangulationFlag, orientation_jacobian,
                                  triangulate)
 
 __all__ = ["FusedTrack", "FuseResult", "fuse_tracks", "triangulate_robust",
@@ -170,6 +170,19 @@ def _common_cov(o, members, site_names, t, offsets, valid, X, fraction):
     return (s ** 2)[:, None, None] * np.eye(3)
 
 
+def _offset_derivative(o, members, site_names, t, offsets, k, sig, valid, X, cfg):
+    """dX/d offset_k (E, 3), m/s: re-triangulating with site k's offset moved by 1 ms."""
+    h = 1e-3
+    off = offsets.copy()
+    off[k] += h
+    rays, _, v = sample_group(members, site_names, t, off, cfg.max_gap_s)
+    v &= valid
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tri = triangulate(o, np.where(v[..., None], rays, [0.0, 0.0, 1.0]),
+                          np.where(v, sig, 1.0), v, min_convergence_deg=0.0)
+    return np.nan_to_num((tri.point_enu - X) / h)
+
+
 def _clock_cov(o, members, site_names, t, offsets, sigma_s, status, sig, valid, X, cfg):
     """Covariance (E, 3, 3) of the points from the clock offsets' uncertainty: dX/d offset_k
     (by re-triangulating with offset_k + h) times sigma_k^2, summed over the sites; sites
@@ -177,7 +190,6 @@ def _clock_cov(o, members, site_names, t, offsets, sigma_s, status, sig, valid, 
     The error is common to all epochs, so it is added after (not inside) the smoother's
     white-noise measurement model would average it away: see fuse_tracks."""
     out = np.zeros((len(t), 3, 3))
-    h = 1e-3
     for k, st in enumerate(status):
         if st in ("estimated", "group"):
             sk = sigma_s[k]
@@ -187,16 +199,45 @@ def _clock_cov(o, members, site_names, t, offsets, sigma_s, status, sig, valid, 
             continue
         if not np.isfinite(sk) or sk <= 0:
             continue
-        off = offsets.copy()
-        off[k] += h
-        rays, _, v = sample_group(members, site_names, t, off, cfg.max_gap_s)
-        v &= valid
-        with np.errstate(invalid="ignore", divide="ignore"):
-            tri = triangulate(o, np.where(v[..., None], rays, [0.0, 0.0, 1.0]),
-                              np.where(v, sig, 1.0), v, min_convergence_deg=0.0)
-        d = np.nan_to_num((tri.point_enu - X) / h)
+        d = _offset_derivative(o, members, site_names, t, offsets, k, sig, valid, X, cfg)
         out += sk ** 2 * d[:, :, None] * d[:, None, :]
     return out
+
+
+def _orientation_cov(o, m, cm, site_names, t, offsets, rays, sig, valid, X, ori, cfg,
+                     offsets_df, n_groups):
+    """Covariance (E, 3, 3) of the points from the cameras' orientation sigmas ``ori``
+    (N, 3, rad about east, north, up), and its part of sigma_m (E,).
+
+    Per site and axis, the response to a one-sigma turn: the triangulation's own
+    (:func:`skyfix.triangulate.orientation_jacobian`, offsets held) plus that of the
+    group's fitted offsets, which take up part of a turn as a time shift (a heading error
+    along the flight direction looks like a clock offset): the offsets refitted with that
+    site's rays turned by one sigma (a secant: the fit's tolerance rules out a tiny step;
+    the survey-wide clock fit held) times dX/d offset. Rotations of different sites and
+    axes are independent."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    G = np.nan_to_num(orientation_jacobian(o, rays, X, sig, valid=valid)) * ori[None, :, :, None]
+    if cfg.estimate_clock_offsets:
+        dX = {}
+        for k, j in zip(*np.nonzero(ori > 0)):
+            name = site_names[k]
+            if name not in cm:
+                continue
+            R = Rotation.from_rotvec(ori[k, j] * np.eye(3)[j])
+            turned = {**cm, name: replace(cm[name], rays_enu=R.apply(cm[name].rays_enu))}
+            d_off = estimate_group_offsets(turned, site_names, o, cfg, offsets_df,
+                                           n_groups)[0] - offsets   # (N,) s per one sigma
+            for kk in np.flatnonzero(np.isfinite(d_off) & (np.abs(d_off) > 1e-7)):
+                if kk not in dX:
+                    dX[kk] = _offset_derivative(o, m, site_names, t, offsets, kk, sig, valid,
+                                                X, cfg)
+                G[:, k, j, :] += d_off[kk] * dX[kk]
+    C = np.einsum("enji,enjk->eik", G, G)
+    return C, np.sqrt(np.trace(C, axis1=-2, axis2=-1))
 
 
 def _drop_ground_objects(members, site_names, o, cfg):
@@ -497,7 +538,9 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     members, dropped = _drop_ground_objects(members, site_names, o, cfg)
     members = [extent_consistency(m, site_names, o, cfg) for m in members]
     # a second (aspect) pass repeats the first's messages about groups it cannot locate
-    located, offsets_df = _fuse_members(members, site_names, o, cfg, ori,
+    # a first pass before the aspect correction only sets the views: no orientation term
+    located, offsets_df = _fuse_members(members, site_names, o, cfg,
+                                        ori if cfg.aspect_model == "none" else 0 * ori,
                                         quiet=cfg.aspect_model != "none")
     if cfg.aspect_model != "none":
         # one pass: the located track only sets the views; measured on five atsugi seeds, a
@@ -636,10 +679,10 @@ def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, ori, quiet: boo
     if np.any(ori > 0):
         # like the clock's, a camera's orientation error is one bias of the whole track:
         # added after the smoother, which would average it away as white noise
-        Cori = np.nan_to_num(orientation_covariance(o, rays[keep], X, sig[keep], ori,
-                                                    valid=vout[keep]))
+        Cori, sig_ori = _orientation_cov(o, m, cm, site_names, tk, offsets, rays[keep],
+                                         sig[keep], vout[keep], X, ori, cfg, offsets_df,
+                                         n_groups)
         Cclk = Cclk + Cori
-        sig_ori = np.sqrt(np.trace(Cori, axis1=-2, axis2=-1))
     res = tri.residuals_rad[keep]
     nr = tri_valid[keep].sum(-1)
     rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
