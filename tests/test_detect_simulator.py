@@ -27,6 +27,8 @@ def test_tiny_recall_precision_and_centroid_against_truth(tiny):
     ev = evaluate_detections(out, res.truth_dir)
     o = ev.overall
     assert o["n_truth"] > 150
+    # the simulator's DIR works as DIR/truth does (as evaluate identify / locate take it)
+    assert evaluate_detections(out, res.truth_dir.parent).overall == o
     # every visible aircraft frame, the first ones too (differenced against the frame
     # lag_frames ahead: warmup_backfill)
     assert o["recall"] >= 0.99, ev.format()

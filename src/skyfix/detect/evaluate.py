@@ -318,7 +318,7 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
     Parameters
     ----------
     out_dir : the run folder OUT (after ``skyfix detect``)
-    truth_dir : the simulator's ``DIR/truth``
+    truth_dir : the simulator's ``DIR/truth`` (or ``DIR``, as the other evaluations take)
     sites : site names (default: every site with both detections and labels)
     range_bins_m, contrast_bins : bin edges
     min_size_px : centroid RMS over aircraft at least this large (truth size_px)
@@ -327,6 +327,8 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
     from skyfix.detect.survey_run import read_detections
 
     out_dir, truth_dir = Path(out_dir), Path(truth_dir)
+    if (truth_dir / "truth").is_dir() and not any(truth_dir.glob("*/labels.parquet")):
+        truth_dir = truth_dir / "truth"   # the simulator's DIR, as evaluate identify takes
     if not truth_dir.is_dir():
         raise DataError(truth_dir, "not a truth folder (expected DIR/truth from skyfix simulate)")
     if sites is None:

@@ -15,6 +15,10 @@ TOML (``--config identify.toml``, or an ``[identify]`` table in survey.toml)::
     [decision]                  # DecisionConfig fields
     min_duration_s = 1.0
 
+    [confirm]                   # ConfirmConfig fields (skyfix.identify.confirm): a track
+    min_speed_mps = 30.0        # another site's rays meet as an aircraft is one
+    enabled = true
+
     [hue]                       # the paper's screening
     threshold = 0.85
     window_s = 2.0
@@ -37,6 +41,7 @@ from pathlib import Path
 
 from skyfix.fsutil import load_toml
 from skyfix.errors import ConfigError
+from skyfix.identify.confirm import ConfirmConfig
 from skyfix.identify.screen import BoundaryBand
 from skyfix.identify.track import TrackerConfig
 
@@ -272,6 +277,7 @@ class IdentifyConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     decision: DecisionConfig = field(default_factory=DecisionConfig)
     hue: HueConfig = field(default_factory=HueConfig)
+    confirm: ConfirmConfig = field(default_factory=ConfirmConfig)
     band: BoundaryBand | None = None
     site_bands: dict = field(default_factory=dict)
 
@@ -307,6 +313,8 @@ class IdentifyConfig:
                 kw[k] = _table(DecisionConfig.from_dict, v, file, key)
             elif k == "hue":
                 kw[k] = _table(HueConfig.from_dict, v, file, key)
+            elif k == "confirm":
+                kw[k] = _table(ConfirmConfig.from_dict, v, file, key)
             elif k == "band":
                 kw[k] = _table(BoundaryBand.from_dict, v, file, key)
             elif k == "sites":
@@ -322,8 +330,8 @@ class IdentifyConfig:
                 kw["site_bands"] = bands
             else:
                 raise ConfigError(file, key, "one of method, model, threads, "
-                                  "max_votes_per_track, cnn_scope, tracker, decision, hue, band, "
-                                  "sites", k)
+                                  "max_votes_per_track, cnn_scope, tracker, decision, hue, "
+                                  "confirm, band, sites", k)
         if kw.get("cnn_scope") == "band" and "band" not in kw and not kw.get("site_bands"):
             raise ConfigError(file, pre + "cnn_scope", "a [band] table when cnn_scope = 'band'")
         return cls(**kw)

@@ -885,7 +885,44 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
         result[site] = p
         if progress:  # a progress line, as the other stages print theirs (not a warning)
             print(line, file=sys.stderr, flush=True)
+    if survey is not None and config.method == "track" and config.confirm.enabled:
+        for note in _confirm_run(idir, survey, sites, config):
+            if progress:
+                print(f"identify: {note}", file=sys.stderr, flush=True)
     return result
+
+
+def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig) -> list[str]:
+    """Cross-site confirmation (:mod:`skyfix.identify.confirm`) on the written tables of
+    ``sites``; rewrites the tables of the sites it changed. Returns its notes."""
+    import pyarrow.parquet as pq
+
+    from skyfix.identify.confirm import confirm_across_sites
+
+    pos = {s.name: np.asarray(s.position_enu, float) for s in survey.sites}
+    dets, tracks, complete = {}, {}, {}
+    for site in sites:
+        p, tp = idir / f"{site}.parquet", idir / f"{site}_tracks.csv"
+        if site not in pos or not p.is_file() or not tp.is_file():
+            continue
+        table = pq.read_table(p)
+        complete[site] = (table.schema.metadata or {}).get(b"skyfix:complete") != b"false"
+        dets[site] = table.to_pandas()
+        tracks[site] = pd.read_csv(tp)
+    if len(dets) < 2:
+        return []
+    new_dets, new_tracks, notes = confirm_across_sites(dets, tracks, pos, config.confirm)
+    for site in dets:
+        changed = not new_tracks[site]["class"].equals(tracks[site]["class"])
+        if not changed and "confirmed_by" in tracks[site]:
+            continue
+        if changed:
+            _write_parquet(new_dets[site], idir / f"{site}.parquet", complete[site])
+        tp = idir / f"{site}_tracks.csv"
+        tmp = tp.with_name(tp.name + ".tmp")
+        new_tracks[site].to_csv(tmp, index=False, float_format="%.6g")
+        tmp.replace(tp)
+    return notes
 
 
 def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None):

@@ -1,0 +1,262 @@
+"""Cross-site confirmation: a track one site's decision called "other" that another site's
+track intersects, as one object with an aircraft's physics, is an aircraft.
+
+A single camera has no range: a small aircraft far away (an 11 m light aircraft at 600 m is
+a 3 px dot crossing 5-15 of its own blob sizes per second) and a bird nearby look alike to
+the per-site decision (:func:`skyfix.identify.run.decide_tracks`), whose speed term is in
+body lengths per second. Two sites hundreds of metres apart see the same aircraft along
+rays that meet, all along the overlap, at one point that moves like an aircraft; a bird
+near one site is not on the other site's rays, and birds seen by both move at bird speeds.
+
+For every pair of tracks at two sites (a candidate: class other, at least ``min_detections``
+detections, straightness at least ``min_straightness``, not a still piece; a partner: a
+candidate or an aircraft track) overlapping by ``min_overlap_s``, the candidate's rays are
+triangulated with the partner's interpolated to the same stamps. The pair is one object
+when at ``min_consistent_fraction`` of the epochs both rays pass within
+``max_residual_deg`` (plus the angular motion in ``clock_tolerance_s``, the sites' clocks)
+of the point, the rays converge by ``min_convergence_deg``, and the point is in front of
+both. It is an aircraft when its median height above the lowest site is at least
+``min_height_m`` and its speed (a straight-line fit over the overlap) is at least
+``min_speed_mps`` or its size (the candidate's blob size times range) is at least
+``min_size_m``. A candidate whose CNN votes lean the other way (mean probability below
+``min_cnn_prob``) is not one, and where a third site has an aircraft track of the partner's
+object overlapping the candidate, the candidate must meet that site's rays too (two rays
+always meet somewhere in their epipolar plane; three do not). Both tracks then become aircraft (confidence 0.5 + half the consistent
+fraction), and ``confirmed_by`` in ``<site>_tracks.csv`` names the partner. A confirmed
+track can confirm another in a second round.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pandas as pd
+
+from skyfix.triangulate import TriangulationFlag, triangulate
+
+__all__ = ["ConfirmConfig", "confirm_across_sites"]
+
+
+@dataclass(frozen=True)
+class ConfirmConfig:
+    """Cross-site confirmation (see module docstring). ``enabled = false`` turns it off."""
+
+    enabled: bool = True
+    min_detections: int = 30
+    min_straightness: float = 0.8
+    min_overlap_s: float = 2.0
+    max_epochs: int = 200
+    max_residual_deg: float = 0.3
+    clock_tolerance_s: float = 0.05
+    min_consistent_fraction: float = 0.8
+    min_convergence_deg: float = 2.0
+    min_height_m: float = 30.0
+    min_speed_mps: float = 30.0
+    min_size_m: float = 4.0
+    min_cnn_prob: float = 0.5
+
+    @classmethod
+    def from_dict(cls, d: dict, file=None, where: str = "confirm") -> "ConfirmConfig":
+        from skyfix.errors import ConfigError
+
+        names = {f for f in cls.__dataclass_fields__}
+        kw = {}
+        for k, v in d.items():
+            if k not in names:
+                raise ConfigError(file, f"{where}.{k}", f"one of {sorted(names)}", k)
+            if k == "enabled":
+                if not isinstance(v, bool):
+                    raise ConfigError(file, f"{where}.{k}", "true or false", v)
+                kw[k] = v
+                continue
+            integer = k in ("min_detections", "max_epochs")
+            unit = k in ("min_straightness", "min_consistent_fraction", "min_cnn_prob")
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or v < 0 or (integer and int(v) != v) or (unit and v > 1)):
+                raise ConfigError(file, f"{where}.{k}", "a non-negative integer" if integer
+                                  else "a non-negative number" + (" up to 1" if unit else ""), v)
+            kw[k] = int(v) if integer else float(v)
+        return cls(**kw)
+
+
+def _track_arrays(dets: pd.DataFrame, tracks: pd.DataFrame, cfg: ConfirmConfig) -> dict:
+    """{track_id: (t (n,), rays (n, 3), row of tracks)} of the tracks worth a look."""
+    out = {}
+    if not len(tracks) or not len(dets):
+        return out
+    rows = tracks.set_index("track_id")
+    d = dets[dets["track_id"] >= 0]
+    for tid, g in d.groupby("track_id", sort=False):
+        if tid not in rows.index or len(g) < cfg.min_detections:
+            continue
+        row = rows.loc[tid]
+        is_air = row["class"] == "aircraft"
+        p_cnn = row.get("cnn_mean_prob", np.nan)
+        if not is_air and not (row.get("straightness", 0.0) >= cfg.min_straightness
+                               and not bool(row.get("still_piece", False))
+                               and (not np.isfinite(p_cnn) or p_cnn >= cfg.min_cnn_prob)):
+            continue
+        g = g.sort_values("t_unix_s")
+        t = g["t_unix_s"].to_numpy(float)
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        rays = g[["ray_e", "ray_n", "ray_u"]].to_numpy(float)[keep]
+        out[int(tid)] = (t[keep], rays / np.linalg.norm(rays, axis=-1, keepdims=True), row)
+    return out
+
+
+def _interp_rays(t_q: np.ndarray, t: np.ndarray, rays: np.ndarray, max_gap_s: float):
+    """Rays of a track at ``t_q`` (linear in components, renormalized); NaN in gaps."""
+    r = np.stack([np.interp(t_q, t, rays[:, c]) for c in range(3)], -1)
+    r /= np.linalg.norm(r, axis=-1, keepdims=True)
+    i = np.clip(np.searchsorted(t, t_q), 1, len(t) - 1)
+    gap = (t[i] - t[i - 1]) > max_gap_s
+    r[gap] = np.nan
+    return r
+
+
+def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig):
+    """(is aircraft, consistent fraction, details) of candidate ``a`` with partner ``b``."""
+    ta, ra, rowa = a
+    tb, rb, _ = b
+    t0, t1 = max(ta[0], tb[0]), min(ta[-1], tb[-1])
+    if t1 - t0 < cfg.min_overlap_s:
+        return False, 0.0, None
+    sel = np.flatnonzero((ta >= t0) & (ta <= t1))
+    if len(sel) > cfg.max_epochs:
+        sel = sel[np.linspace(0, len(sel) - 1, cfg.max_epochs).round().astype(int)]
+    tq, r1 = ta[sel], ra[sel]
+    r2 = _interp_rays(tq, tb, rb, 0.5)
+    ok = np.isfinite(r2).all(-1)
+    if ok.sum() < 10:
+        return False, 0.0, None
+    tq, r1, r2 = tq[ok], r1[ok], r2[ok]
+    origins = np.stack([pos_a, pos_b])
+    tri = triangulate(origins, np.stack([r1, r2], 1), 1e-3, min_convergence_deg=0.0)
+    # the candidate's angular rate: the clocks' error moves its ray by rate x tolerance
+    step = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", r1[1:], r1[:-1]), -1, 1)))
+    dt = np.diff(tq)
+    rate = float(np.median(step / np.where(dt > 0, dt, np.inf))) if len(dt) else 0.0
+    tol = math.radians(cfg.max_residual_deg + rate * cfg.clock_tolerance_s)
+    good = (np.nanmax(tri.residuals_rad, axis=-1) <= tol) & (
+        (tri.flags & int(TriangulationFlag.BEHIND_CAMERA)) == 0)
+    frac = float(good.mean())
+    if frac < cfg.min_consistent_fraction or good.sum() < 10:
+        return False, frac, None
+    if np.median(tri.convergence_deg[good]) < cfg.min_convergence_deg:
+        return False, frac, None
+    X = tri.point_enu[good]
+    tg = tq[good] - tq[good][0]
+    height = float(np.median(X[:, 2]) - min(pos_a[2], pos_b[2]))
+    v = np.array([np.polyfit(tg, X[:, c], 1)[0] for c in range(3)]) if np.ptp(tg) > 0 else np.zeros(3)
+    speed = float(np.linalg.norm(v))
+    rng_m = float(np.median(np.linalg.norm(X - pos_a, axis=-1)))
+    size_deg = float(rowa.get("size_median_deg", np.nan))
+    size_m = math.radians(size_deg) * rng_m if np.isfinite(size_deg) else 0.0
+    is_air = height >= cfg.min_height_m and (speed >= cfg.min_speed_mps or size_m >= cfg.min_size_m)
+    return is_air, frac, {"height_m": height, "speed_mps": speed, "size_m": size_m,
+                          "range_m": rng_m}
+
+
+def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) -> bool:
+    """Whether candidate ``a`` (site ``sa``) is also consistent with every aircraft track of a
+    third site that sees the partner's object (consistent with partner ``pid`` of ``sb``)
+    while ``a`` does: two rays always meet somewhere in their epipolar plane, three do not."""
+    b = arrays[sb][pid]
+    pb = np.asarray(sites_enu[sb], float)
+    for sc in names:
+        if sc in (sa, sb):
+            continue
+        pc = np.asarray(sites_enu[sc], float)
+        cls = dict(zip(tracks[sc]["track_id"], tracks[sc]["class"]))
+        for cid, c in arrays[sc].items():
+            if cls.get(cid) != "aircraft":
+                continue
+            t0, t1 = max(a[0][0], c[0][0]), min(a[0][-1], c[0][-1])
+            if t1 - t0 < cfg.min_overlap_s:
+                continue
+            same, _, _ = _pair(c, b, pc, pb, replace(cfg, min_height_m=-np.inf,
+                                                     min_speed_mps=0.0))
+            if same and not _pair(a, c, np.asarray(sites_enu[sa], float), pc,
+                                  replace(cfg, min_height_m=-np.inf, min_speed_mps=0.0))[0]:
+                return False
+    return True
+
+
+def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.DataFrame],
+                         sites_enu: dict[str, np.ndarray], config: ConfirmConfig | None = None
+                         ) -> tuple[dict, dict, list[str]]:
+    """Relabel "other" tracks that another site's track confirms as an aircraft.
+
+    Parameters
+    ----------
+    dets : site -> the identify detections table (``t_unix_s``, ``ray_e/n/u``, ``track_id``,
+        ``part_of_track``, ``class``, ``confidence``)
+    tracks : site -> the identify tracks table (``<site>_tracks.csv``: track_id, class,
+        confidence, straightness, still_piece, size_median_deg)
+    sites_enu : site -> ENU position (3,), m
+    config : ConfirmConfig (defaults if None)
+
+    Returns
+    -------
+    (dets, tracks, notes): copies with the confirmed tracks' class, confidence and (tracks)
+    ``confirmed_by``; one note per confirmed track.
+    """
+    cfg = config or ConfirmConfig()
+    dets = {s: d.copy() for s, d in dets.items()}
+    tracks = {s: t.copy() for s, t in tracks.items()}
+    for t in tracks.values():
+        if "confirmed_by" not in t:
+            t["confirmed_by"] = ""
+    notes: list[str] = []
+    if not cfg.enabled or len(dets) < 2:
+        return dets, tracks, notes
+    arrays = {s: _track_arrays(dets[s], tracks[s], cfg) for s in dets if s in tracks}
+    names = [s for s in arrays if s in sites_enu]
+    for _ in range(2):   # a track confirmed in round 1 can confirm another in round 2
+        changed = False
+        for sa in names:
+            ta = tracks[sa]
+            cls = dict(zip(ta["track_id"], ta["class"]))
+            for tid, a in arrays[sa].items():
+                if cls.get(tid) == "aircraft":
+                    continue
+                best = None
+                for sb in names:
+                    if sb == sa:
+                        continue
+                    for pid, b in arrays[sb].items():
+                        ok, frac, info = _pair(a, b, np.asarray(sites_enu[sa], float),
+                                               np.asarray(sites_enu[sb], float), cfg)
+                        if ok and (best is None or frac > best[2]):
+                            best = (sb, pid, frac, info)
+                if best is None:
+                    continue
+                sb, pid, frac, info = best
+                if not _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu,
+                                          cfg):
+                    continue
+                for s, k, partner in ((sa, tid, f"{sb}:{pid}"), (sb, pid, f"{sa}:{tid}")):
+                    tt = tracks[s]
+                    m = tt["track_id"] == k
+                    if (tt.loc[m, "class"] == "aircraft").all():
+                        continue
+                    conf = 0.5 + 0.5 * frac
+                    tt.loc[m, "class"] = "aircraft"
+                    tt.loc[m, "confidence"] = conf
+                    tt.loc[m, "confirmed_by"] = partner
+                    dd = dets[s]
+                    md = (dd["track_id"] == k) | (dd.get("part_of_track", -1) == k)
+                    dd.loc[md, "class"] = "aircraft"
+                    dd.loc[md, "confidence"] = conf
+                    notes.append(f"site {s} track {k}: aircraft, confirmed by site "
+                                 f"{partner.replace(':', ' track ')} ({100 * frac:.0f} % of "
+                                 f"the overlap consistent; height {info['height_m']:.0f} m, "
+                                 f"speed {info['speed_mps']:.0f} m/s, size "
+                                 f"{info['size_m']:.1f} m)")
+                    changed = True
+                cls = dict(zip(ta["track_id"], ta["class"]))
+        if not changed:
+            break
+    return dets, tracks, notes

@@ -1,0 +1,131 @@
+"""Cross-site confirmation (skyfix.identify.confirm): a dot one site calls "other" that
+another site's rays meet, as an object with an aircraft's physics, is an aircraft."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from skyfix.errors import ConfigError
+from skyfix.identify.config import IdentifyConfig
+from skyfix.identify.confirm import ConfirmConfig, confirm_across_sites
+
+T0 = 1_700_000_000.0
+SITES = {"A": np.array([0.0, 0.0, 1.5]), "B": np.array([450.0, 80.0, 1.5]),
+         "C": np.array([100.0, 500.0, 1.5])}
+
+
+def light_aircraft(t):
+    """11 m light aircraft, 70 m/s at 200 m: a 3 px dot from every site."""
+    return np.array([-700.0, 300.0, 200.0]) + (t - T0)[:, None] * np.array([70.0, -5.0, 0.0])
+
+
+def site_track(site, tid, t, points, *, cls="other", cnn=0.9, size_deg=0.6, noise_deg=0.02,
+               seed=0):
+    """(detections, track row) of a track at ``site`` seeing ``points`` (n, 3) at ``t``."""
+    rng = np.random.default_rng(seed)
+    d = points - SITES[site]
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    d = d + rng.normal(0, math.radians(noise_deg), d.shape)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    dets = pd.DataFrame({"t_unix_s": t, "ray_e": d[:, 0], "ray_n": d[:, 1], "ray_u": d[:, 2],
+                         "track_id": tid, "part_of_track": -1, "class": cls,
+                         "confidence": 0.8})
+    row = {"track_id": tid, "class": cls, "confidence": 0.8, "straightness": 0.99,
+           "still_piece": False, "cnn_mean_prob": cnn, "size_median_deg": size_deg,
+           "n_detections": len(t)}
+    return dets, row
+
+
+def scene(parts):
+    """parts: (site, tid, t, points, kwargs) -> dets and tracks tables per site."""
+    dets, rows = {}, {}
+    for site, tid, t, pts, kw in parts:
+        d, r = site_track(site, tid, t, pts, **kw)
+        dets.setdefault(site, []).append(d)
+        rows.setdefault(site, []).append(r)
+    return ({s: pd.concat(v, ignore_index=True) for s, v in dets.items()},
+            {s: pd.DataFrame(v) for s, v in rows.items()})
+
+
+T = T0 + np.arange(0.0, 8.0, 1 / 15)
+
+
+def test_a_dot_both_sites_call_other_is_confirmed_as_an_aircraft():
+    P = light_aircraft(T)
+    dets, tracks = scene([("A", 3, T, P, {}), ("B", 7, T, P, {"seed": 1})])
+    nd, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    for site, tid, partner in (("A", 3, "B:7"), ("B", 7, "A:3")):
+        row = nt[site].set_index("track_id").loc[tid]
+        assert row["class"] == "aircraft" and row["confirmed_by"] == partner
+        assert row["confidence"] > 0.9
+        assert (nd[site]["class"] == "aircraft").all()
+    assert len(notes) == 2 and "speed 70 m/s" in notes[0] and "height 198 m" in notes[0]
+    # the inputs are not changed in place
+    assert (dets["A"]["class"] == "other").all()
+
+
+def test_off_by_config_and_one_site_only():
+    P = light_aircraft(T)
+    dets, tracks = scene([("A", 3, T, P, {}), ("B", 7, T, P, {"seed": 1})])
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES, ConfirmConfig(enabled=False))
+    assert not notes and (nt["A"]["class"] == "other").all()
+    _, nt, notes = confirm_across_sites({"A": dets["A"]}, {"A": tracks["A"]}, SITES)
+    assert not notes
+
+
+@pytest.mark.parametrize("what", ["bird", "static", "low", "cnn_says_no", "not_the_same"])
+def test_what_is_not_confirmed(what):
+    if what == "bird":     # seen by both, but 15 m/s and under a metre across
+        P = np.array([200.0, 50.0, 60.0]) + (T - T0)[:, None] * np.array([12.0, 9.0, 0.0])
+        parts = [("A", 3, T, P, {"size_deg": 0.6}), ("B", 7, T, P, {"seed": 1, "size_deg": 0.6})]
+    elif what == "static":  # two rays to one point for seconds: a corner seen by both
+        P = np.repeat([[200.0, 100.0, 40.0]], len(T), 0)
+        parts = [("A", 3, T, P, {"size_deg": 0.3}), ("B", 7, T, P, {"seed": 1, "size_deg": 0.3})]
+    elif what == "low":     # fast and large but a car on a road (height 0.5 m)
+        P = np.array([-300.0, 200.0, 2.0]) + (T - T0)[:, None] * np.array([40.0, 0.0, 0.0])
+        parts = [("A", 3, T, P, {"size_deg": 2.0}), ("B", 7, T, P, {"seed": 1, "size_deg": 2.0})]
+    elif what == "cnn_says_no":
+        P = light_aircraft(T)
+        parts = [("A", 3, T, P, {"cnn": 0.3}), ("B", 7, T, P, {"seed": 1, "cnn": 0.3})]
+    else:                   # A sees a bird near itself, B the aircraft: rays do not meet
+        P = light_aircraft(T)
+        Q = np.array([30.0, 40.0, 50.0]) + (T - T0)[:, None] * np.array([-8.0, 6.0, 0.5])
+        parts = [("A", 3, T, Q, {}), ("B", 7, T, P, {"seed": 1, "cls": "aircraft"})]
+    dets, tracks = scene(parts)
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert not notes
+    assert (nt["A"]["class"] == "other").all()
+
+
+def test_a_third_site_rejects_an_object_only_in_the_partners_epipolar_plane():
+    """A's candidate sees a second object on B's rays to the aircraft (half its range from
+    B): A and B's rays meet there, at aircraft speed and height, but C's aircraft track of
+    the same aircraft is not on A's rays."""
+    P = light_aircraft(T)
+    Y = SITES["B"] + 0.5 * (P - SITES["B"])
+    base = [("B", 7, T, P, {"seed": 1, "cls": "aircraft"}),
+            ("C", 9, T, P, {"seed": 2, "cls": "aircraft"})]
+    dets, tracks = scene([("A", 3, T, Y, {})] + base)
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert not notes and (nt["A"]["class"] == "other").all()
+    # without the third site the same pair is (wrongly, unavoidably) confirmed
+    two = {s: v for s, v in dets.items() if s != "C"}
+    _, nt2, notes2 = confirm_across_sites(two, {s: tracks[s] for s in two}, SITES)
+    assert len(notes2) == 1
+    # and the real aircraft at A is confirmed with all three
+    dets3, tracks3 = scene([("A", 3, T, P, {})] + base)
+    _, nt3, notes3 = confirm_across_sites(dets3, tracks3, SITES)
+    assert nt3["A"].set_index("track_id").loc[3, "class"] == "aircraft"
+
+
+def test_confirm_config_from_toml_keys():
+    cfg = IdentifyConfig.from_dict({"confirm": {"min_speed_mps": 25, "enabled": False}})
+    assert cfg.confirm.min_speed_mps == 25.0 and cfg.confirm.enabled is False
+    with pytest.raises(ConfigError, match="confirm.min_spead_mps"):
+        IdentifyConfig.from_dict({"confirm": {"min_spead_mps": 25}})
+    with pytest.raises(ConfigError, match="confirm.min_cnn_prob"):
+        IdentifyConfig.from_dict({"confirm": {"min_cnn_prob": 1.5}})
+    with pytest.raises(ConfigError, match="confirm.enabled"):
+        IdentifyConfig.from_dict({"confirm": {"enabled": 1}})
