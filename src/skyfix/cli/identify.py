@@ -14,7 +14,9 @@ def register(sub) -> None:
                        description=DESCRIPTION)
     p.add_argument("out", metavar="OUT", help="run folder with detect/<site>/")
     p.add_argument("--survey", metavar="survey.toml", default=None,
-                   help="the survey (its sites; an [identify] table configures this stage)")
+                   help="the survey (its sites, and their positions for the cross-site "
+                        "confirmation, which is skipped without it; an [identify] table "
+                        "configures this stage)")
     p.add_argument("--config", metavar="identify.toml", default=None,
                    help="identify settings (see docs/identify.md)")
     p.add_argument("--method", choices=("track", "paper"), default=None,
