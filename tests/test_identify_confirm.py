@@ -22,7 +22,7 @@ def light_aircraft(t):
 
 
 def site_track(site, tid, t, points, *, cls="other", cnn=0.9, size_deg=0.6, noise_deg=0.02,
-               seed=0):
+               seed=0, straightness=0.99):
     """(detections, track row) of a track at ``site`` seeing ``points`` (n, 3) at ``t``."""
     rng = np.random.default_rng(seed)
     d = points - SITES[site]
@@ -32,7 +32,7 @@ def site_track(site, tid, t, points, *, cls="other", cnn=0.9, size_deg=0.6, nois
     dets = pd.DataFrame({"t_unix_s": t, "ray_e": d[:, 0], "ray_n": d[:, 1], "ray_u": d[:, 2],
                          "track_id": tid, "part_of_track": -1, "class": cls,
                          "confidence": 0.8})
-    row = {"track_id": tid, "class": cls, "confidence": 0.8, "straightness": 0.99,
+    row = {"track_id": tid, "class": cls, "confidence": 0.8, "straightness": straightness,
            "still_piece": False, "cnn_mean_prob": cnn, "size_median_deg": size_deg,
            "n_detections": len(t)}
     return dets, row
@@ -129,3 +129,34 @@ def test_confirm_config_from_toml_keys():
         IdentifyConfig.from_dict({"confirm": {"min_cnn_prob": 1.5}})
     with pytest.raises(ConfigError, match="confirm.enabled"):
         IdentifyConfig.from_dict({"confirm": {"enabled": 1}})
+
+
+def test_a_hover_is_confirmed_by_an_aircraft_track_only():
+    """A hovering helicopter (14 m at 60 m height, drifting): straightness near 0. Another
+    site's aircraft track confirms it; another site's "other" track does not (two such
+    tracks could be one roof corner seen from both sites)."""
+    ph = 2 * np.pi * (T - T0) / 25.0
+    P = np.array([150.0, 300.0, 60.0]) + 4.0 * np.stack([np.cos(ph), np.sin(ph), 0 * ph], -1)
+    hover = {"straightness": 0.05, "size_deg": 1.0}
+    dets, tracks = scene([("A", 3, T, P, hover),
+                          ("B", 7, T, P, {**hover, "seed": 1, "cls": "aircraft"})])
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert nt["A"].set_index("track_id").loc[3, "class"] == "aircraft"
+    assert "speed 1 m/s" in notes[0] and "size 6.0 m" in notes[0]   # 1 deg at 340 m
+    dets, tracks = scene([("A", 3, T, P, hover), ("B", 7, T, P, {**hover, "seed": 1})])
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert not notes
+
+
+def test_nearly_parallel_rays_meeting_far_away_are_not_an_aircraft():
+    """Two dots whose rays meet 20 km away "move" at 2000 m/s: not an aircraft."""
+    P = np.array([-20000.0, 3000.0, 2500.0]) + (T - T0)[:, None] * np.array([0.0, 2000.0, 0.0])
+    dets, tracks = scene([("A", 3, T, P, {"noise_deg": 0.001}),
+                          ("B", 7, T, P, {"seed": 1, "noise_deg": 0.001})])
+    cfg = ConfirmConfig(min_convergence_deg=0.5)
+    _, _, notes = confirm_across_sites(dets, tracks, SITES, cfg)
+    assert not notes
+    _, _, notes = confirm_across_sites(dets, tracks, SITES,
+                                       ConfirmConfig(min_convergence_deg=0.5,
+                                                     max_speed_mps=5000.0))
+    assert len(notes) == 2

@@ -9,16 +9,19 @@ rays that meet, all along the overlap, at one point that moves like an aircraft;
 near one site is not on the other site's rays, and birds seen by both move at bird speeds.
 
 For every pair of tracks at two sites (a candidate: class other, at least ``min_detections``
-detections, straightness at least ``min_straightness``, not a still piece; a partner: a
-candidate or an aircraft track) overlapping by ``min_overlap_s``, the candidate's rays are
+detections, not a still piece; a partner: a candidate or an aircraft track; a candidate
+whose straightness is under ``min_straightness`` (a hover, a circle) only with an aircraft
+track: two such "other" tracks could be one tree or roof corner seen from both sites)
+overlapping by ``min_overlap_s``, the candidate's rays are
 triangulated with the partner's interpolated to the same stamps. The pair is one object
 when at ``min_consistent_fraction`` of the epochs both rays pass within
 ``max_residual_deg`` (plus the angular motion in ``clock_tolerance_s``, the sites' clocks)
 of the point, the rays converge by ``min_convergence_deg``, and the point is in front of
 both. It is an aircraft when its median height above the lowest site is at least
-``min_height_m`` and its speed (a straight-line fit over the overlap) is at least
-``min_speed_mps`` or its size (the candidate's blob size times range) is at least
-``min_size_m``. A candidate whose CNN votes lean the other way (mean probability below
+``min_height_m``, its speed (a straight-line fit over the overlap) at most
+``max_speed_mps`` (two birds' nearly parallel rays meet far away, "moving" at hundreds of
+m/s) and at least ``min_speed_mps`` or its size (the candidate's blob size times range) at
+least ``min_size_m``. A candidate whose CNN votes lean the other way (mean probability below
 ``min_cnn_prob``) is not one, and where a third site has an aircraft track of the partner's
 object overlapping the candidate, the candidate must meet that site's rays too (two rays
 always meet somewhere in their epipolar plane; three do not). Both tracks then become aircraft (confidence 0.5 + half the consistent
@@ -54,6 +57,7 @@ class ConfirmConfig:
     min_convergence_deg: float = 2.0
     min_height_m: float = 30.0
     min_speed_mps: float = 30.0
+    max_speed_mps: float = 350.0
     min_size_m: float = 4.0
     min_cnn_prob: float = 0.5
 
@@ -94,9 +98,8 @@ def _track_arrays(dets: pd.DataFrame, tracks: pd.DataFrame, cfg: ConfirmConfig) 
         row = rows.loc[tid]
         is_air = row["class"] == "aircraft"
         p_cnn = row.get("cnn_mean_prob", np.nan)
-        if not is_air and not (row.get("straightness", 0.0) >= cfg.min_straightness
-                               and not bool(row.get("still_piece", False))
-                               and (not np.isfinite(p_cnn) or p_cnn >= cfg.min_cnn_prob)):
+        if not is_air and (bool(row.get("still_piece", False))
+                           or (np.isfinite(p_cnn) and p_cnn < cfg.min_cnn_prob)):
             continue
         g = g.sort_values("t_unix_s")
         t = g["t_unix_s"].to_numpy(float)
@@ -154,7 +157,8 @@ def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig):
     rng_m = float(np.median(np.linalg.norm(X - pos_a, axis=-1)))
     size_deg = float(rowa.get("size_median_deg", np.nan))
     size_m = math.radians(size_deg) * rng_m if np.isfinite(size_deg) else 0.0
-    is_air = height >= cfg.min_height_m and (speed >= cfg.min_speed_mps or size_m >= cfg.min_size_m)
+    is_air = (height >= cfg.min_height_m and speed <= cfg.max_speed_mps
+              and (speed >= cfg.min_speed_mps or size_m >= cfg.min_size_m))
     return is_air, frac, {"height_m": height, "speed_mps": speed, "size_m": size_m,
                           "range_m": rng_m}
 
@@ -223,10 +227,18 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
                 if cls.get(tid) == "aircraft":
                     continue
                 best = None
+                # a track that does not go straight (a hover, a circle) only with an aircraft
+                # track: two such "other" tracks could be the same tree or roof corner
+                straight = a[2].get("straightness", 0.0) >= cfg.min_straightness
                 for sb in names:
                     if sb == sa:
                         continue
+                    cls_b = dict(zip(tracks[sb]["track_id"], tracks[sb]["class"]))
                     for pid, b in arrays[sb].items():
+                        if cls_b.get(pid) != "aircraft" and not (
+                                straight and b[2].get("straightness", 0.0)
+                                >= cfg.min_straightness):
+                            continue
                         ok, frac, info = _pair(a, b, np.asarray(sites_enu[sa], float),
                                                np.asarray(sites_enu[sb], float), cfg)
                         if ok and (best is None or frac > best[2]):
