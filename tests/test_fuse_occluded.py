@@ -88,3 +88,56 @@ def test_occluded_settings_are_checked():
         FuseConfig.from_dict({"occluded_hold_s": -1.0})
     cfg = FuseConfig.from_dict({"occluded_frac_max": 0.2, "occluded_sigma_fraction": 0.0})
     assert cfg.occluded_frac_max == 0.2 and cfg.occluded_sigma_fraction == 0.0
+
+
+def _hover_tracks(seed=0):
+    """A 14 m helicopter hovering at 60 m, drifting on a 4 m circle (1 m/s), seen by two
+    sites for 20 s, every blob flagged ``occluded_frac`` 0.6 as detect's occlusion test
+    flags a hover (its unchanged rotor disk reads as structure)."""
+    from skyfix.camera import Camera, Equidistant
+    from skyfix.fuse.tracks import tracks_from_table
+
+    rng = np.random.default_rng(seed)
+    cam = Camera(Equidistant(4.807, 479.5, 479.5))
+    sites = {"A": np.array([0.0, 0.0, 1.5]), "B": np.array([160.0, 80.0, 1.5])}
+    t = T0_UNIX_S + np.arange(0.0, 20.0, 1 / 30)
+    ph = 2 * np.pi * (t - t[0]) / 25.0
+    P = np.array([150.0, 300.0, 60.0]) + 4.0 * np.stack([np.cos(ph), np.sin(ph), 0 * ph], -1)
+    tracks = []
+    for name, pos in sites.items():
+        u, v = cam.enu_to_pixel(P - pos)
+        u, v = u + rng.normal(0, 0.3, u.size), v + rng.normal(0, 0.3, v.size)
+        d = cam.pixel_to_ray_enu(u, v)
+        box = 14.0 / np.linalg.norm(P - pos, axis=-1) * np.degrees(1) * 4.807
+        df = pd.DataFrame({"t_unix_s": t, "u_px": u, "v_px": v, "ray_e": d[:, 0],
+                           "ray_n": d[:, 1], "ray_u": d[:, 2], "track_id": 1,
+                           "class": "aircraft", "confidence": 0.9,
+                           "bbox_w_px": box.astype(int), "bbox_h_px": box.astype(int),
+                           "area_px": 0.3 * box ** 2, "occluded_frac": 0.6})
+        tracks += tracks_from_table(df, name, cam, FuseConfig())
+    return tracks, sites, t, P
+
+
+def test_a_hover_flagged_as_occluded_is_located_from_its_rays(monkeypatch):
+    """The first pass finds the group slow (a hover): its rays lose the occlusion sigma,
+    which says nothing about a hidden part there, and the drift is followed."""
+    import skyfix.fuse.core as core
+    from skyfix.fuse import fuse_tracks
+
+    tracks, sites, t, P = _hover_tracks()
+    names = list(sites)
+    O = np.array([sites[n] for n in names])
+
+    def rms(res):
+        ft = res.tracks[0]
+        Q = np.stack([np.interp(ft.t_s, t, P[:, c]) for c in range(3)], -1)
+        return float(np.sqrt(np.mean(np.sum((ft.p_enu - Q) ** 2, -1)))), ft
+
+    cfg = FuseConfig(estimate_clock_offsets=False)
+    err, ft = rms(fuse_tracks(tracks, names, O, cfg))
+    monkeypatch.setattr(core, "HOVER_SPEED_MPS", 0.0)
+    err_off, ft_off = rms(fuse_tracks(tracks, names, O, cfg))
+    assert err < 0.5, err
+    assert err_off > 2 * err
+    # and its sigma_m comes down from the whole rotor's extent to what the rays say
+    assert np.median(np.sqrt(np.trace(ft.cov_p, axis1=1, axis2=2))) < 1.0

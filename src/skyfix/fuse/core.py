@@ -28,7 +28,7 @@ smoother assuming independent measurements would otherwise turn into overconfide
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -387,6 +387,21 @@ def _segments(t: np.ndarray, gap_s: float):
     return list(zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(t)]])))
 
 
+HOVER_SPEED_MPS = 10.0   # a located object slower than this hovers (see _without_occlusion)
+
+
+def _without_occlusion(tr: RayTrack) -> RayTrack:
+    """The track without its partly-hidden / extent-consistency sigma (``sigma_extent_rad``).
+
+    For a hovering object: detect's occlusion test assumes a moving object (static
+    structure next to it does not change), so a hover's own unchanged parts (a rotor disk)
+    read as structure and every blob is flagged; with its whole extent as sigma, the
+    smoother then trusts its motion model over rays good to a fraction of a metre."""
+    rest = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_extent_rad ** 2, 0, None))
+    return replace(tr, sigma_rad=np.maximum(rest, 1e-9),
+                   sigma_extent_rad=np.zeros_like(rest))
+
+
 def _model_copy(tr: RayTrack) -> RayTrack:
     """The track with only the white part of its ray sigmas: without the centroid wander
     (``sigma_corr_rad``) and without the extent-consistency term."""
@@ -542,6 +557,14 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     located, offsets_df = _fuse_members(members, site_names, o, cfg,
                                         ori if cfg.aspect_model == "none" else 0 * ori,
                                         quiet=cfg.aspect_model != "none")
+    # a group the first pass locates hovering: its rays without the occlusion sigma
+    slow = [f is not None and np.nanmedian(np.linalg.norm(f[0].v_enu, axis=-1))
+            < HOVER_SPEED_MPS for f in located]
+    if any(slow):
+        members = [{s: _without_occlusion(tr) for s, tr in m.items()} if sl else m
+                   for m, sl in zip(members, slow)]
+        if cfg.aspect_model == "none":
+            located, offsets_df = _fuse_members(members, site_names, o, cfg, ori)
     if cfg.aspect_model != "none":
         # one pass: the located track only sets the views; measured on five atsugi seeds, a
         # second iteration moved the result by about its scatter, not towards the truth

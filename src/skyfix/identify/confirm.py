@@ -211,8 +211,9 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
     dets = {s: d.copy() for s, d in dets.items()}
     tracks = {s: t.copy() for s, t in tracks.items()}
     for t in tracks.values():
-        if "confirmed_by" not in t:
-            t["confirmed_by"] = ""
+        # (read back from CSV, an empty column is NaN floats)
+        c = t["confirmed_by"].astype(object) if "confirmed_by" in t else None
+        t["confirmed_by"] = c.where(c.notna(), "") if c is not None else ""
     notes: list[str] = []
     if not cfg.enabled or len(dets) < 2:
         return dets, tracks, notes

@@ -621,7 +621,8 @@ def _leave_tracks(mask: np.ndarray, tid: np.ndarray, part: np.ndarray, cls: np.n
 
 def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                   classifier: Classifier | None = None, *, site: str | None = None,
-                  file=None) -> tuple[pd.DataFrame, pd.DataFrame]:
+                  file=None, force_aircraft: dict[int, float] | None = None
+                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Track, classify and decide one site's detections.
 
     Parameters
@@ -630,6 +631,9 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     config : IdentifyConfig (defaults if None)
     classifier : a loaded Classifier (the config's model if None)
     site : site name (selects the site's boundary band)
+    force_aircraft : {track_id: confidence} decided aircraft whatever their score (tracks
+        that another site confirmed, :mod:`skyfix.identify.confirm`); the steps after the
+        decision (ghosts, the gated path, merged blobs) then treat them as aircraft
 
     Returns
     -------
@@ -725,6 +729,10 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
         if band is not None and config.cnn_scope == "band":
             never = ~feats["crosses_band"].to_numpy(bool)
             feats.loc[never, "class"] = "other"
+        if force_aircraft:
+            fm = feats["track_id"].isin(list(force_aircraft)).to_numpy()
+            feats.loc[fm, "class"] = "aircraft"
+            feats.loc[fm, "confidence"] = feats.loc[fm, "track_id"].map(force_aircraft)
         tc = dict(zip(feats["track_id"], feats["class"]))
         tconf = dict(zip(feats["track_id"], feats["confidence"]))
         for k in feats["track_id"]:
@@ -886,53 +894,64 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
         if progress:  # a progress line, as the other stages print theirs (not a warning)
             print(line, file=sys.stderr, flush=True)
     if survey is not None and config.method == "track" and config.confirm.enabled:
-        for note in _confirm_run(idir, survey, sites, config):
+        forced, by, notes = _confirm_run(idir, survey, sites, config)
+        if forced:
+            # decide those sites again with the confirmed tracks as aircraft: the steps
+            # after the decision (ghosts, gated path, merged blobs) then apply to them too
+            clf = Classifier(config.model, threads=config.threads)
+            for site in forced:
+                _identify_one(out_dir, site, config, clf, forced[site], by[site])
+        for note in notes:
             if progress:
                 print(f"identify: {note}", file=sys.stderr, flush=True)
     return result
 
 
-def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig) -> list[str]:
+def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig):
     """Cross-site confirmation (:mod:`skyfix.identify.confirm`) on the written tables of
-    ``sites``; rewrites the tables of the sites it changed. Returns its notes."""
+    ``sites``. Returns ({site: {track_id: confidence}} of the confirmed tracks, {site:
+    {track_id: "site:track"}}, notes)."""
     import pyarrow.parquet as pq
 
     from skyfix.identify.confirm import confirm_across_sites
 
     pos = {s.name: np.asarray(s.position_enu, float) for s in survey.sites}
-    dets, tracks, complete = {}, {}, {}
+    dets, tracks = {}, {}
     for site in sites:
         p, tp = idir / f"{site}.parquet", idir / f"{site}_tracks.csv"
         if site not in pos or not p.is_file() or not tp.is_file():
             continue
-        table = pq.read_table(p)
-        complete[site] = (table.schema.metadata or {}).get(b"skyfix:complete") != b"false"
-        dets[site] = table.to_pandas()
+        dets[site] = pq.read_table(p).to_pandas()
         tracks[site] = pd.read_csv(tp)
     if len(dets) < 2:
-        return []
-    new_dets, new_tracks, notes = confirm_across_sites(dets, tracks, pos, config.confirm)
-    for site in dets:
-        changed = not new_tracks[site]["class"].equals(tracks[site]["class"])
-        if not changed and "confirmed_by" in tracks[site]:
-            continue
-        if changed:
-            _write_parquet(new_dets[site], idir / f"{site}.parquet", complete[site])
-        tp = idir / f"{site}_tracks.csv"
-        tmp = tp.with_name(tp.name + ".tmp")
-        new_tracks[site].to_csv(tmp, index=False, float_format="%.6g")
-        tmp.replace(tp)
-    return notes
+        return {}, {}, []
+    _, new_tracks, notes = confirm_across_sites(dets, tracks, pos, config.confirm)
+    forced, by = {}, {}
+    for site, t in new_tracks.items():
+        cb = t["confirmed_by"].astype(object)
+        c = t[cb.where(cb.notna(), "").astype(str) != ""]
+        if len(c):
+            forced[site] = dict(zip(c["track_id"].astype(int), c["confidence"].astype(float)))
+            by[site] = dict(zip(c["track_id"].astype(int), c["confirmed_by"].astype(str)))
+    return forced, by, notes
 
 
-def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None):
-    """identify one site of ``out_dir``; returns (site, parquet path, summary line)."""
+def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None,
+                  force_aircraft: dict[int, float] | None = None,
+                  confirmed_by: dict[int, str] | None = None):
+    """identify one site of ``out_dir``; returns (site, parquet path, summary line).
+    ``force_aircraft``: see :func:`identify_site`; ``confirmed_by``: {track_id: "site:track"}
+    for the tracks table's ``confirmed_by`` column."""
     if clf is None:
         clf = Classifier(config.model, threads=config.threads)
     idir = out_dir / "identify"
     df = _read_site(out_dir, site)
     incomplete = df.attrs.get("incomplete_videos", [])
-    dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site)
+    dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site,
+                                 force_aircraft=force_aircraft)
+    if len(tracks):
+        c = tracks["track_id"].map(confirmed_by or {}).astype(object)
+        tracks["confirmed_by"] = c.where(c.notna(), "")
     p = idir / f"{site}.parquet"
     _write_parquet(dets, p, complete=not incomplete)
     tp = idir / f"{site}_tracks.csv"
