@@ -9,10 +9,8 @@ rays that meet, all along the overlap, at one point that moves like an aircraft;
 near one site is not on the other site's rays, and birds seen by both move at bird speeds.
 
 For every pair of tracks at two sites (a candidate: class other, at least ``min_detections``
-detections, not a still piece; a partner: a candidate or an aircraft track; a candidate
-whose straightness is under ``min_straightness`` (a hover, a circle) only with an aircraft
-track: two such "other" tracks could be one tree or roof corner seen from both sites)
-overlapping by ``min_overlap_s``, the candidate's rays are
+detections, not a still piece; a partner: a candidate or an aircraft track) overlapping by
+``min_overlap_s``, the candidate's rays are
 triangulated with the partner's interpolated to the same stamps. The pair is one object
 when at ``min_consistent_fraction`` of the epochs both rays pass within
 ``max_residual_deg`` (plus the angular motion in ``clock_tolerance_s``, the sites' clocks)
@@ -21,7 +19,10 @@ both. It is an aircraft when its median height above the lowest site is at least
 ``min_height_m``, its speed (a straight-line fit over the overlap) at most
 ``max_speed_mps`` (two birds' nearly parallel rays meet far away, "moving" at hundreds of
 m/s) and at least ``min_speed_mps`` or its size (the candidate's blob size times range) at
-least ``min_size_m``. A candidate whose CNN votes lean the other way (mean probability below
+least ``min_size_m``; the size route only with an aircraft partner or when both tracks go
+straight (straightness at least ``min_straightness``): two "other" tracks that do not (a
+hover, a circle, a swaying crown) could be one tall tree or roof corner seen from both
+sites, while a turning light aircraft qualifies by its speed. A candidate whose CNN votes lean the other way (mean probability below
 ``min_cnn_prob``) is not one, and where a third site has an aircraft track of the partner's
 object overlapping the candidate, the candidate must meet that site's rays too (two rays
 always meet somewhere in their epipolar plane; three do not). Both tracks then become aircraft (confidence 0.5 + half the consistent
@@ -119,8 +120,9 @@ def _interp_rays(t_q: np.ndarray, t: np.ndarray, rays: np.ndarray, max_gap_s: fl
     return r
 
 
-def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig):
-    """(is aircraft, consistent fraction, details) of candidate ``a`` with partner ``b``."""
+def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig, *, size_route: bool = True):
+    """(is aircraft, consistent fraction, details) of candidate ``a`` with partner ``b``.
+    ``size_route``: a slow object may qualify by its size (else only by its speed)."""
     ta, ra, rowa = a
     tb, rb, _ = b
     t0, t1 = max(ta[0], tb[0]), min(ta[-1], tb[-1])
@@ -158,7 +160,7 @@ def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig):
     size_deg = float(rowa.get("size_median_deg", np.nan))
     size_m = math.radians(size_deg) * rng_m if np.isfinite(size_deg) else 0.0
     is_air = (height >= cfg.min_height_m and speed <= cfg.max_speed_mps
-              and (speed >= cfg.min_speed_mps or size_m >= cfg.min_size_m))
+              and (speed >= cfg.min_speed_mps or (size_route and size_m >= cfg.min_size_m)))
     return is_air, frac, {"height_m": height, "speed_mps": speed, "size_m": size_m,
                           "range_m": rng_m}
 
@@ -228,20 +230,21 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
                 if cls.get(tid) == "aircraft":
                     continue
                 best = None
-                # a track that does not go straight (a hover, a circle) only with an aircraft
-                # track: two such "other" tracks could be the same tree or roof corner
+                # a slow object by its size only with an aircraft track, or when both tracks
+                # go straight: two "other" tracks that do not (a hover, a circle, a swaying
+                # crown) could be one tall tree or roof corner seen from both sites; a fast
+                # one (a turning light aircraft) qualifies by its speed
                 straight = a[2].get("straightness", 0.0) >= cfg.min_straightness
                 for sb in names:
                     if sb == sa:
                         continue
                     cls_b = dict(zip(tracks[sb]["track_id"], tracks[sb]["class"]))
                     for pid, b in arrays[sb].items():
-                        if cls_b.get(pid) != "aircraft" and not (
-                                straight and b[2].get("straightness", 0.0)
-                                >= cfg.min_straightness):
-                            continue
+                        size_route = cls_b.get(pid) == "aircraft" or (
+                            straight and b[2].get("straightness", 0.0) >= cfg.min_straightness)
                         ok, frac, info = _pair(a, b, np.asarray(sites_enu[sa], float),
-                                               np.asarray(sites_enu[sb], float), cfg)
+                                               np.asarray(sites_enu[sb], float), cfg,
+                                               size_route=size_route)
                         if ok and (best is None or frac > best[2]):
                             best = (sb, pid, frac, info)
                 if best is None:
