@@ -160,3 +160,28 @@ def test_nearly_parallel_rays_meeting_far_away_are_not_an_aircraft():
                                        ConfirmConfig(min_convergence_deg=0.5,
                                                      max_speed_mps=5000.0))
     assert len(notes) == 2
+
+
+def test_a_circling_aircraft_qualifies_by_speed_a_slow_big_pair_by_size_only_if_straight():
+    """Two "other" tracks that do not go straight: a light aircraft circling at 70 m/s is
+    confirmed (speed route); a slow large object (a tall tree's swaying crown seen from both
+    sites, 1 m/s) is not (the size route needs straight tracks or an aircraft partner)."""
+    tt = T0 + np.arange(0.0, 12.0, 1 / 15)
+    ph = (tt - T0) * 70.0 / 250.0
+    circle = np.stack([250 * np.cos(ph), 300 + 250 * np.sin(ph), 180 + 0 * ph], -1)
+    bent = {"straightness": 0.6}
+    dets, tracks = scene([("A", 3, tt, circle, bent), ("B", 7, tt, circle, {**bent, "seed": 1})])
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert len(notes) == 2   # at 52 m/s: the straight-line fit's speed over the arc (chord)
+    assert "speed 52 m/s" in notes[0]
+    sway = np.array([200.0, 250.0, 35.0]) + 1.0 * np.stack(
+        [np.sin(tt - T0), 0 * tt, 0 * tt], -1)
+    big = {"straightness": 0.1, "size_deg": 3.0}
+    dets, tracks = scene([("A", 3, tt, sway, big), ("B", 7, tt, sway, {**big, "seed": 1})])
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert not notes
+    # the same pair straight would qualify by its size (9 m at ~300 m)
+    big["straightness"] = 0.95
+    dets, tracks = scene([("A", 3, tt, sway, big), ("B", 7, tt, sway, {**big, "seed": 1})])
+    _, _, notes = confirm_across_sites(dets, tracks, SITES)
+    assert len(notes) == 2
