@@ -8,26 +8,30 @@ body lengths per second. Two sites hundreds of metres apart see the same aircraf
 rays that meet, all along the overlap, at one point that moves like an aircraft; a bird
 near one site is not on the other site's rays, and birds seen by both move at bird speeds.
 
-For every pair of tracks at two sites (a candidate: class other, at least ``min_detections``
-detections, not a still piece; a partner: a candidate or an aircraft track) overlapping by
-``min_overlap_s``, the candidate's rays are
-triangulated with the partner's interpolated to the same stamps. The pair is one object
-when at ``min_consistent_fraction`` of the epochs both rays pass within
+For every pair of tracks at two sites (a candidate: class other, at least
+``min_detections`` detections, not a still piece, mean CNN vote at least ``min_cnn_prob``;
+a partner: a candidate or an aircraft track) overlapping by ``min_overlap_s``, the
+candidate's rays are triangulated with the partner's interpolated to the same stamps. The
+pair is one object when at ``min_consistent_fraction`` of the epochs both rays pass within
 ``max_residual_deg`` (plus the angular motion in ``clock_tolerance_s``, the sites' clocks)
 of the point, the rays converge by ``min_convergence_deg``, and the point is in front of
 both. It is an aircraft when its median height above the lowest site is at least
 ``min_height_m``, its speed (a straight-line fit over the overlap) at most
 ``max_speed_mps`` (two birds' nearly parallel rays meet far away, "moving" at hundreds of
-m/s) and at least ``min_speed_mps`` or its size (the candidate's blob size times range) at
-least ``min_size_m``; the size route only with an aircraft partner or when both tracks go
-straight (straightness at least ``min_straightness``): two "other" tracks that do not (a
-hover, a circle, a swaying crown) could be one tall tree or roof corner seen from both
-sites, while a turning light aircraft qualifies by its speed. A candidate whose CNN votes lean the other way (mean probability below
-``min_cnn_prob``) is not one, and where a third site has an aircraft track of the partner's
-object overlapping the candidate, the candidate must meet that site's rays too (two rays
-always meet somewhere in their epipolar plane; three do not). Both tracks then become aircraft (confidence 0.5 + half the consistent
-fraction), and ``confirmed_by`` in ``<site>_tracks.csv`` names the partner. A confirmed
-track can confirm another in a second round.
+m/s), and either its speed is at least ``min_speed_mps`` or its size (the candidate's blob
+size times range) at least ``min_size_m``. The size route only with an aircraft partner or
+when both tracks go straight (straightness at least ``min_straightness``): two "other"
+tracks that do not (a hover, a circle, a swaying crown) could be one tall tree or roof
+corner seen from both sites, while a turning light aircraft qualifies by its speed. Where
+a third site has an aircraft track of the partner's object overlapping the candidate, the
+candidate must meet that site's rays too (two rays always meet somewhere in their
+epipolar plane; three do not).
+
+Both tracks then become aircraft (confidence 0.5 + half the consistent fraction), and
+``confirmed_by`` in ``<site>_tracks.csv`` names the partner; a confirmed track can confirm
+another in a second round. ``identify_run`` then decides those sites again with the
+confirmed tracks as aircraft (:func:`skyfix.identify.run.identify_site`
+``force_aircraft``), so the steps after the decision apply to them.
 """
 
 from __future__ import annotations
@@ -154,7 +158,8 @@ def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig, *, size_route: bool = True):
     X = tri.point_enu[good]
     tg = tq[good] - tq[good][0]
     height = float(np.median(X[:, 2]) - min(pos_a[2], pos_b[2]))
-    v = np.array([np.polyfit(tg, X[:, c], 1)[0] for c in range(3)]) if np.ptp(tg) > 0 else np.zeros(3)
+    v = (np.array([np.polyfit(tg, X[:, c], 1)[0] for c in range(3)]) if np.ptp(tg) > 0
+         else np.zeros(3))
     speed = float(np.linalg.norm(v))
     rng_m = float(np.median(np.linalg.norm(X - pos_a, axis=-1)))
     size_deg = float(rowa.get("size_median_deg", np.nan))
