@@ -37,7 +37,7 @@ confirmed tracks as aircraft (:func:`skyfix.identify.run.identify_site`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -124,14 +124,15 @@ def _interp_rays(t_q: np.ndarray, t: np.ndarray, rays: np.ndarray, max_gap_s: fl
     return r
 
 
-def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig, *, size_route: bool = True):
-    """(is aircraft, consistent fraction, details) of candidate ``a`` with partner ``b``.
-    ``size_route``: a slow object may qualify by its size (else only by its speed)."""
+def _meet(a, b, pos_a, pos_b, cfg: ConfirmConfig):
+    """(consistent fraction, details or None) of track ``a`` (site at ``pos_a``) with track
+    ``b``: details (height_m, speed_mps, size_m, range_m of the object they meet at) when
+    they are one object (see the module docstring), else None."""
     ta, ra, rowa = a
     tb, rb, _ = b
     t0, t1 = max(ta[0], tb[0]), min(ta[-1], tb[-1])
     if t1 - t0 < cfg.min_overlap_s:
-        return False, 0.0, None
+        return 0.0, None
     sel = np.flatnonzero((ta >= t0) & (ta <= t1))
     if len(sel) > cfg.max_epochs:
         sel = sel[np.linspace(0, len(sel) - 1, cfg.max_epochs).round().astype(int)]
@@ -139,7 +140,7 @@ def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig, *, size_route: bool = True):
     r2 = _interp_rays(tq, tb, rb, 0.5)
     ok = np.isfinite(r2).all(-1)
     if ok.sum() < 10:
-        return False, 0.0, None
+        return 0.0, None
     tq, r1, r2 = tq[ok], r1[ok], r2[ok]
     origins = np.stack([pos_a, pos_b])
     tri = triangulate(origins, np.stack([r1, r2], 1), 1e-3, min_convergence_deg=0.0)
@@ -152,22 +153,27 @@ def _pair(a, b, pos_a, pos_b, cfg: ConfirmConfig, *, size_route: bool = True):
         (tri.flags & int(TriangulationFlag.BEHIND_CAMERA)) == 0)
     frac = float(good.mean())
     if frac < cfg.min_consistent_fraction or good.sum() < 10:
-        return False, frac, None
+        return frac, None
     if np.median(tri.convergence_deg[good]) < cfg.min_convergence_deg:
-        return False, frac, None
+        return frac, None
     X = tri.point_enu[good]
     tg = tq[good] - tq[good][0]
-    height = float(np.median(X[:, 2]) - min(pos_a[2], pos_b[2]))
     v = (np.array([np.polyfit(tg, X[:, c], 1)[0] for c in range(3)]) if np.ptp(tg) > 0
          else np.zeros(3))
-    speed = float(np.linalg.norm(v))
     rng_m = float(np.median(np.linalg.norm(X - pos_a, axis=-1)))
     size_deg = float(rowa.get("size_median_deg", np.nan))
-    size_m = math.radians(size_deg) * rng_m if np.isfinite(size_deg) else 0.0
-    is_air = (height >= cfg.min_height_m and speed <= cfg.max_speed_mps
-              and (speed >= cfg.min_speed_mps or (size_route and size_m >= cfg.min_size_m)))
-    return is_air, frac, {"height_m": height, "speed_mps": speed, "size_m": size_m,
-                          "range_m": rng_m}
+    return frac, {"height_m": float(np.median(X[:, 2]) - min(pos_a[2], pos_b[2])),
+                  "speed_mps": float(np.linalg.norm(v)),
+                  "size_m": math.radians(size_deg) * rng_m if np.isfinite(size_deg) else 0.0,
+                  "range_m": rng_m}
+
+
+def _is_aircraft(info: dict, cfg: ConfirmConfig, size_route: bool) -> bool:
+    """An aircraft's physics (see the module docstring). ``size_route``: a slow object may
+    qualify by its size (else only by its speed)."""
+    speed = info["speed_mps"]
+    return (info["height_m"] >= cfg.min_height_m and speed <= cfg.max_speed_mps
+            and (speed >= cfg.min_speed_mps or (size_route and info["size_m"] >= cfg.min_size_m)))
 
 
 def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) -> bool:
@@ -175,7 +181,12 @@ def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) ->
     third site that sees the partner's object (consistent with partner ``pid`` of ``sb``)
     while ``a`` does: two rays always meet somewhere in their epipolar plane, three do not."""
     b = arrays[sb][pid]
-    pb = np.asarray(sites_enu[sb], float)
+    pa, pb = np.asarray(sites_enu[sa], float), np.asarray(sites_enu[sb], float)
+
+    def one_object(x, y, px, py) -> bool:
+        info = _meet(x, y, px, py, cfg)[1]
+        return info is not None and info["speed_mps"] <= cfg.max_speed_mps
+
     for sc in names:
         if sc in (sa, sb):
             continue
@@ -187,10 +198,7 @@ def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) ->
             t0, t1 = max(a[0][0], c[0][0]), min(a[0][-1], c[0][-1])
             if t1 - t0 < cfg.min_overlap_s:
                 continue
-            same, _, _ = _pair(c, b, pc, pb, replace(cfg, min_height_m=-np.inf,
-                                                     min_speed_mps=0.0))
-            if same and not _pair(a, c, np.asarray(sites_enu[sa], float), pc,
-                                  replace(cfg, min_height_m=-np.inf, min_speed_mps=0.0))[0]:
+            if one_object(c, b, pc, pb) and not one_object(a, c, pa, pc):
                 return False
     return True
 
@@ -247,10 +255,10 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
                     for pid, b in arrays[sb].items():
                         size_route = cls_b.get(pid) == "aircraft" or (
                             straight and b[2].get("straightness", 0.0) >= cfg.min_straightness)
-                        ok, frac, info = _pair(a, b, np.asarray(sites_enu[sa], float),
-                                               np.asarray(sites_enu[sb], float), cfg,
-                                               size_route=size_route)
-                        if ok and (best is None or frac > best[2]):
+                        frac, info = _meet(a, b, np.asarray(sites_enu[sa], float),
+                                           np.asarray(sites_enu[sb], float), cfg)
+                        if (info is not None and _is_aircraft(info, cfg, size_route)
+                                and (best is None or frac > best[2])):
                             best = (sb, pid, frac, info)
                 if best is None:
                     continue
