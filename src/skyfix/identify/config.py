@@ -15,7 +15,7 @@ TOML (``--config identify.toml``, or an ``[identify]`` table in survey.toml)::
     [decision]                  # DecisionConfig fields
     min_duration_s = 1.0
 
-    [confirm]                   # ConfirmConfig fields (skyfix.identify.confirm): a track
+    [confirm]                   # ConfirmConfig fields (below; skyfix.identify.confirm): a track
     min_speed_mps = 30.0        # another site's rays meet as an aircraft is one
     enabled = true
 
@@ -41,11 +41,11 @@ from pathlib import Path
 
 from skyfix.fsutil import load_toml
 from skyfix.errors import ConfigError
-from skyfix.identify.confirm import ConfirmConfig
 from skyfix.identify.screen import BoundaryBand
 from skyfix.identify.track import TrackerConfig
 
-__all__ = ["IdentifyConfig", "DecisionConfig", "HueConfig", "load_identify_config"]
+__all__ = ["IdentifyConfig", "DecisionConfig", "HueConfig", "ConfirmConfig",
+           "load_identify_config"]
 
 
 def _positive(v, file, key, *, allow_zero=False, integer=False):
@@ -262,6 +262,48 @@ class HueConfig:
                 kw[k] = _positive(v, file, f"{where}.bins", integer=True)
             else:
                 raise ConfigError(file, f"{where}.{k}", "one of bins, threshold, window_s", k)
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class ConfirmConfig:
+    """Cross-site confirmation (:mod:`skyfix.identify.confirm`). ``enabled = false`` turns it
+    off."""
+
+    enabled: bool = True
+    min_detections: int = 30
+    min_straightness: float = 0.8
+    min_overlap_s: float = 2.0
+    max_epochs: int = 200
+    max_residual_deg: float = 0.3
+    clock_tolerance_s: float = 0.05
+    min_consistent_fraction: float = 0.8
+    min_convergence_deg: float = 2.0
+    min_height_m: float = 30.0
+    min_speed_mps: float = 30.0
+    max_speed_mps: float = 350.0
+    min_size_m: float = 4.0
+    min_cnn_prob: float = 0.5
+
+    @classmethod
+    def from_dict(cls, d: dict, file=None, where: str = "confirm") -> "ConfirmConfig":
+        known = {f.name: f for f in fields(cls)}
+        kw = {}
+        for k, v in d.items():
+            key = f"{where}.{k}"
+            if k not in known:
+                raise ConfigError(file, key, f"one of {sorted(known)}", k)
+            if k == "enabled":
+                if not isinstance(v, bool):
+                    raise ConfigError(file, key, "true or false", v)
+                kw[k] = v
+            elif k in ("min_straightness", "min_consistent_fraction", "min_cnn_prob"):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                    raise ConfigError(file, key, "a fraction in [0, 1]", v)
+                kw[k] = float(v)
+            else:
+                kw[k] = _positive(v, file, key, allow_zero=True,
+                                  integer=known[k].type in ("int", int))
         return cls(**kw)
 
 

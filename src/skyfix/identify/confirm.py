@@ -37,57 +37,13 @@ confirmed tracks as aircraft (:func:`skyfix.identify.run.identify_site`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 import pandas as pd
 
+from skyfix.identify.config import ConfirmConfig
 from skyfix.triangulate import TriangulationFlag, triangulate
 
 __all__ = ["ConfirmConfig", "confirm_across_sites"]
-
-
-@dataclass(frozen=True)
-class ConfirmConfig:
-    """Cross-site confirmation (see module docstring). ``enabled = false`` turns it off."""
-
-    enabled: bool = True
-    min_detections: int = 30
-    min_straightness: float = 0.8
-    min_overlap_s: float = 2.0
-    max_epochs: int = 200
-    max_residual_deg: float = 0.3
-    clock_tolerance_s: float = 0.05
-    min_consistent_fraction: float = 0.8
-    min_convergence_deg: float = 2.0
-    min_height_m: float = 30.0
-    min_speed_mps: float = 30.0
-    max_speed_mps: float = 350.0
-    min_size_m: float = 4.0
-    min_cnn_prob: float = 0.5
-
-    @classmethod
-    def from_dict(cls, d: dict, file=None, where: str = "confirm") -> "ConfirmConfig":
-        from skyfix.errors import ConfigError
-
-        names = {f for f in cls.__dataclass_fields__}
-        kw = {}
-        for k, v in d.items():
-            if k not in names:
-                raise ConfigError(file, f"{where}.{k}", f"one of {sorted(names)}", k)
-            if k == "enabled":
-                if not isinstance(v, bool):
-                    raise ConfigError(file, f"{where}.{k}", "true or false", v)
-                kw[k] = v
-                continue
-            integer = k in ("min_detections", "max_epochs")
-            unit = k in ("min_straightness", "min_consistent_fraction", "min_cnn_prob")
-            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
-                    or v < 0 or (integer and int(v) != v) or (unit and v > 1)):
-                raise ConfigError(file, f"{where}.{k}", "a non-negative integer" if integer
-                                  else "a non-negative number" + (" up to 1" if unit else ""), v)
-            kw[k] = int(v) if integer else float(v)
-        return cls(**kw)
 
 
 def _track_arrays(dets: pd.DataFrame, tracks: pd.DataFrame, cfg: ConfirmConfig) -> dict:
