@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
+from scipy.spatial.transform import Rotation
 from scipy.stats import chi2 as chi2_dist
 
 from skyfix.fuse.aspect import aspect_corrected_rays
@@ -216,10 +217,6 @@ def _orientation_cov(o, m, cm, site_names, t, offsets, rays, sig, valid, X, ori,
     site's rays turned by one sigma (a secant: the fit's tolerance rules out a tiny step;
     the survey-wide clock fit held) times dX/d offset. Rotations of different sites and
     axes are independent."""
-    from dataclasses import replace
-
-    from scipy.spatial.transform import Rotation
-
     G = np.nan_to_num(orientation_jacobian(o, rays, X, sig, valid=valid)) * ori[None, :, :, None]
     if cfg.estimate_clock_offsets:
         dX = {}
@@ -696,16 +693,16 @@ def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, ori, quiet: boo
     else:
         Ccorr = _correlated_cov(o, m, site_names, tk, offsets, vout[keep], rays[keep],
                                 np.sqrt(F), cfg)
-    Cclk = _clock_cov(o, m, site_names, tk, offsets, off_sigma, off_status, sig[keep],
-                      vout[keep], X, cfg)
+    # errors shared by the whole track (the clocks, the cameras' orientation): added after
+    # the smoother, which would average them away as white noise
+    Cbias = _clock_cov(o, m, site_names, tk, offsets, off_sigma, off_status, sig[keep],
+                       vout[keep], X, cfg)
     sig_ori = None
     if np.any(ori > 0):
-        # like the clock's, a camera's orientation error is one bias of the whole track:
-        # added after the smoother, which would average it away as white noise
         Cori, sig_ori = _orientation_cov(o, m, cm, site_names, tk, offsets, rays[keep],
                                          sig[keep], vout[keep], X, ori, cfg, offsets_df,
                                          n_groups)
-        Cclk = Cclk + Cori
+        Cbias = Cbias + Cori
     res = tri.residuals_rad[keep]
     nr = tri_valid[keep].sum(-1)
     rms = np.degrees(np.sqrt(np.nanmean(np.where(tri_valid[keep], res, np.nan) ** 2, axis=-1)))
@@ -736,11 +733,11 @@ def _fuse_group(m, cm, site_names, o, cfg, offsets_df, n_groups, ori, quiet: boo
             q_used = sm.q if not np.isfinite(q_used) else max(q_used, sm.q)
         # the correlated part: in the smoother's measurements (corr_time_s > 0), else
         # added in full (as if one error were shared by the whole track)
-        P[:, :3, :3] += Cclk + (Ccorr if k_corr <= 1.0 else 0.0)
+        P[:, :3, :3] += Cbias + (Ccorr if k_corr <= 1.0 else 0.0)
     else:
         P[:] = np.nan
-        P[:, :3, :3] = C + Cclk
-    ft = FusedTrack(0, m, tk, X, C + Cclk, nr, rms, tri.convergence_deg[keep], pos, vel,
+        P[:, :3, :3] = C + Cbias
+    ft = FusedTrack(0, m, tk, X, C + Cbias, nr, rms, tri.convergence_deg[keep], pos, vel,
                     P[:, :3, :3], P[:, 3:, 3:], F, q_used, n_out_rays, n_out_epochs,
                     sigma_orientation_m=sig_ori)
     return ft, offsets
