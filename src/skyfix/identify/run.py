@@ -878,6 +878,7 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
     n_workers = min(len(sites), os.cpu_count() or 1) if workers is None else min(workers,
                                                                                len(sites))
     result = {}
+    clf = None  # the model, loaded once in this process where it is used here
     if n_workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -898,7 +899,7 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
         if forced:
             # decide those sites again with the confirmed tracks as aircraft: the steps
             # after the decision (ghosts, gated path, merged blobs) then apply to them too
-            clf = Classifier(config.model, threads=config.threads)
+            clf = clf or Classifier(config.model, threads=config.threads)
             for site in forced:
                 _identify_one(out_dir, site, config, clf, forced[site], by[site])
         for note in notes:
