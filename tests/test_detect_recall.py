@@ -14,7 +14,8 @@ import pytest
 
 from skyfix.detect.config import DetectConfig
 from skyfix.detect.core import FrameDetector
-from skyfix.detect.evaluate import evaluate_detections, label_conditions, match_detections
+from skyfix.detect.evaluate import (_bin_table, evaluate_detections, label_conditions,
+                                    match_detections)
 from skyfix.detect.synthetic import SynthObject, render_frames, sky_image
 from skyfix.detect.video_detect import DETECTION_SCHEMA
 
@@ -163,6 +164,17 @@ def test_match_rule_tiny_dot_gets_the_absolute_area_allowance():
     lab, _ = match_detections(_dets([(1, 51.0, 50.0, 60.0)]).drop(columns="area_px"),
                               pd.DataFrame(labels))
     assert list(lab["det_id"]) == [-1, 0]
+
+
+def test_contrast_bins_take_the_magnitude_of_a_sky_brighter_aircraft():
+    # truth contrast is signed: a sunlit aircraft brighter than the sky is negative
+    m = pd.DataFrame({"contrast": [-12.0, 12.0, -3.0, 50.0], "det_id": [1, -1, 2, 3],
+                      "err_px": [1.0, np.nan, 2.0, 0.5], "size_px": [9.0] * 4})
+    t = _bin_table(m, "contrast", (0.0, 5.0, 20.0, math.inf), 5.0, magnitude=True)
+    assert list(t["n_truth"]) == [1, 2, 1]
+    assert list(t["recall"]) == [1.0, 0.5, 1.0]
+    # signed, as the range bins are: the negative contrasts fall in no bin
+    assert list(_bin_table(m, "contrast", (0.0, 5.0, 20.0, math.inf), 5.0)["n_truth"]) == [0, 1, 1]
 
 
 def test_label_conditions_without_mask_or_visible_fraction():

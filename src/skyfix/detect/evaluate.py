@@ -29,8 +29,9 @@ swaying part of a large object. Candidates are taken nearest first, one-to-one. 
   (``centroid_u_px, centroid_v_px`` when the labels have them, else ``u_px, v_px``); the RMS
   is over aircraft spanning >= ``min_size_px``.
 
-Recall and centroid error are binned by slant range and by the truth contrast (the paper's
-"detection limit", its issue 3), for all visible aircraft labels (the raw figure) and again
+Recall and centroid error are binned by slant range and by the magnitude of the truth
+contrast (grey levels; a sky-brighter aircraft's is negative; the paper's "detection limit",
+its issue 3), for all visible aircraft labels (the raw figure) and again
 under the issue's condition ("clear": the aircraft is not occluded at all -
 ``visible_fraction`` >= 0.999 -, its box touches no tree or ground object's box in that
 frame - against open sky -, and its centroid lies inside the detection mask that
@@ -286,9 +287,12 @@ def label_conditions(labels: pd.DataFrame, aircraft: pd.DataFrame,
     return cond
 
 
-def _bin_table(m: pd.DataFrame, col: str, edges, min_size_px: float) -> pd.DataFrame:
+def _bin_table(m: pd.DataFrame, col: str, edges, min_size_px: float, *,
+               magnitude: bool = False) -> pd.DataFrame:
     rows = []
     x = m[col].to_numpy(float) if col in m else np.full(len(m), np.nan)
+    if magnitude:
+        x = np.abs(x)
     for lo, hi in zip(edges[:-1], edges[1:]):
         sel = (x >= lo) & (x < hi)
         sub = m[sel]
@@ -405,7 +409,8 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
                         "recall": (float((clear["det_id"] >= 0).mean()) if len(clear)
                                    else float("nan"))}
     overall["incomplete"] = incomplete
+    by_contrast = _bin_table(air, "contrast", contrast_bins, min_size_px, magnitude=True)
     return DetectionEvaluation(overall, _bin_table(air, "range_m", range_bins_m, min_size_px),
-                               _bin_table(air, "contrast", contrast_bins, min_size_px), air,
+                               by_contrast, air,
                                _bin_table(clear, "range_m", range_bins_m, min_size_px),
                                incomplete)
