@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -645,6 +646,39 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     part_of_track -1 and class other.
     """
     config = config or IdentifyConfig()
+    if config.method == "paper":
+        return _identify_paper(df, config, classifier, site=site, file=file)
+    return _decide_site(_site_state(df, config, classifier, site=site, file=file), config,
+                        force_aircraft)
+
+
+@dataclass
+class _SiteState:
+    """What :func:`identify_site` (method "track") computes before its decision; none of it
+    depends on ``force_aircraft``. :func:`_decide_site` decides from it as often as needed
+    (the cross-site confirmation decides a site again with the confirmed tracks as aircraft)
+    and changes nothing in it. It holds no crops (the CNN has voted): about 200 bytes a
+    detection, where the detection table with its crops has some 3 KiB."""
+
+    site: str
+    tr: pd.DataFrame         # the tracker's output: detections without crop_png, track ids
+    still: np.ndarray        # (N,) bool: detections of still pieces
+    rays: np.ndarray         # (N, 3) unit ENU rays
+    size_rad: np.ndarray     # (N,) blob angular sizes
+    rad_px: float            # angular size of a pixel
+    feats: pd.DataFrame      # one row per track: shape features, still_piece, crosses_band
+    prob_all: np.ndarray     # (N,) CNN aircraft probabilities (NaN: not asked, unreadable)
+    votes: dict = field(default_factory=dict)  # track_id -> probabilities of its vote rows
+    threshold: float = 0.5   # the classifier's
+    band: bool = False       # the site has a boundary band
+    incomplete: list = field(default_factory=list)  # df.attrs["incomplete_videos"]
+
+
+def _tracked(df: pd.DataFrame, config: IdentifyConfig, classifier: Classifier | None,
+             site: str | None, file):
+    """The part of :func:`identify_site` both methods share: checks, the tracker, rays,
+    track features. Returns (site, band, classifier, tr, still, rays, crops, in_band,
+    feats)."""
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
         raise DataError(file, f"detection table lacks columns {missing} "
@@ -658,7 +692,6 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     tr, still = track_with_still_pieces(df.drop(columns=["crop_png"], errors="ignore"),
                                         config.tracker)
     rays = rays_of(tr)
-    t = tr["t_unix_s"].to_numpy(float)
     tid = tr["track_id"].to_numpy()
     if "crop_png" in df:
         crops = df["crop_png"].to_numpy(object)
@@ -674,129 +707,176 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     feats["still_piece"] = feats["track_id"].isin(still_ids).to_numpy(bool)
     feats["crosses_band"] = [bool(band.crossed_by(rays[np.sort(np.nonzero(tid == k)[0])]))
                              if band is not None else True for k in feats["track_id"]]
-    cls = np.full(len(df), "other", object)
-    conf = np.zeros(len(df))
-    prob_all = np.full(len(df), np.nan)
+    return site, band, classifier, tr, still, rays, crops, in_band, feats
 
-    if config.method == "paper":
-        # paper section 3.3: CNN on band detections, hue correlation spreads the label
-        rows = np.nonzero(in_band)[0]
-        prob_all[rows] = classifier.predict_proba(list(crops[rows]))
-        seed = np.nan_to_num(prob_all, nan=0.0) >= classifier.threshold
-        hists = hue_histograms(crops, config.hue.bins)
-        label = hue_screen(t, hists, seed, threshold=config.hue.threshold,
-                           window_s=config.hue.window_s)
-        cls[label] = "aircraft"
-        conf = np.where(np.isfinite(prob_all), np.where(label, prob_all, 1 - prob_all),
-                        np.where(label, config.hue.threshold, 0.5))
-        fr = []
-        for k in feats["track_id"]:
-            m = tid == k
-            fr.append(float(np.mean(label[m])))
-        feats["aircraft_fraction"] = fr
-        feats["n_votes"] = [int(np.sum(np.isfinite(prob_all[tid == k]))) for k in feats["track_id"]]
-        feats["cnn_mean_prob"] = [float(np.nanmean(prob_all[tid == k]))
-                                  if np.isfinite(prob_all[tid == k]).any() else np.nan
-                                  for k in feats["track_id"]]
-        feats["class"] = np.where(feats["aircraft_fraction"] >= 0.5, "aircraft", "other")
-        feats["confidence"] = np.where(feats["class"] == "aircraft", feats["aircraft_fraction"],
-                                       1 - feats["aircraft_fraction"])
-    else:
-        votes: dict[int, np.ndarray] = {}
-        want: list[int] = []
-        owners: list[int] = []
-        order = np.argsort(t, kind="stable")
-        tid_sorted = tid[order]
-        for k in feats["track_id"]:
-            idx = order[tid_sorted == k]
-            if config.cnn_scope == "band":
-                idx = idx[in_band[idx]]
-            sel = _vote_rows(idx, config.max_votes_per_track)
-            want += sel.tolist()
-            owners += [int(k)] * len(sel)
-        part = tr["part_of_track"].to_numpy() if "part_of_track" in tr else np.full(len(tr), -1)
-        untracked = np.nonzero((tid < 0) & (part < 0))[0]
+
+def _part_of_track(tr: pd.DataFrame) -> np.ndarray:
+    return tr["part_of_track"].to_numpy() if "part_of_track" in tr else np.full(len(tr), -1)
+
+
+def _site_state(df: pd.DataFrame, config: IdentifyConfig, classifier: Classifier | None = None,
+                *, site: str | None = None, file=None) -> _SiteState:
+    """The tracker, the features and the CNN's votes of one site (method "track"): what
+    :func:`_decide_site` decides from."""
+    site, band, classifier, tr, still, rays, crops, in_band, feats = _tracked(
+        df, config, classifier, site, file)
+    t = tr["t_unix_s"].to_numpy(float)
+    tid = tr["track_id"].to_numpy()
+    prob_all = np.full(len(df), np.nan)
+    votes: dict[int, np.ndarray] = {}
+    want: list[int] = []
+    owners: list[int] = []
+    order = np.argsort(t, kind="stable")
+    tid_sorted = tid[order]
+    for k in feats["track_id"]:
+        idx = order[tid_sorted == k]
         if config.cnn_scope == "band":
-            untracked = untracked[in_band[untracked]]
-        want_all = np.asarray(want + untracked.tolist(), np.int64)
-        if len(want_all):
-            prob_all[want_all] = classifier.predict_proba(list(crops[want_all]))
-        owners_arr = np.asarray(owners, np.int64)
-        want_arr = np.asarray(want, np.int64)
-        for k in feats["track_id"]:
-            votes[int(k)] = prob_all[want_arr[owners_arr == k]]
-        feats = decide_tracks(feats, votes, classifier.threshold, config)
-        if band is not None and config.cnn_scope == "band":
-            never = ~feats["crosses_band"].to_numpy(bool)
-            feats.loc[never, "class"] = "other"
-        if force_aircraft:
-            fm = feats["track_id"].isin(list(force_aircraft)).to_numpy()
-            feats.loc[fm, "class"] = "aircraft"
-            feats.loc[fm, "confidence"] = feats.loc[fm, "track_id"].map(force_aircraft)
-        tc = dict(zip(feats["track_id"], feats["class"]))
-        tconf = dict(zip(feats["track_id"], feats["confidence"]))
-        for k in feats["track_id"]:
-            m = tid == k
-            cls[m] = tc[k]
-            conf[m] = tconf[k]
-        for k in feats["track_id"]:  # second blobs of a tracked object take its class
-            m = part == k
-            cls[m] = tc[k]
-            conf[m] = tconf[k]
-        u = (tid < 0) & (part < 0)
-        pu = np.nan_to_num(prob_all[u], nan=0.0)
-        # (untracked_min_prob >= 1: off, untracked detections are aircraft only on the
-        # gated path of an aircraft track, below)
-        air = (pu >= config.decision.untracked_min_prob) & (config.decision.untracked_min_prob < 1)
-        cls[np.nonzero(u)[0][air]] = "aircraft"
-        conf[u] = np.where(air, pu, np.where(np.isfinite(prob_all[u]), 1 - pu, 0.5))
-        # an aircraft track that retraces another's path a moment later is its
-        # frame-difference ghost (the object in the reference frame)
-        air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
-        size_rad, rad_px = blob_size_rad(tr), rad_per_px(tr)  # the steps below change ids only
-        ghosts = lag_ghosts(t, rays, size_rad, tid, air_k, rad_px, config.decision)
-        if ghosts:
-            g = np.isin(tid, ghosts) | np.isin(part, ghosts)
-            cls[g] = "other"
-            conf[g] = 0.5
-            for k in ghosts:
-                tc[k] = "other"
-            gm = feats["track_id"].isin(ghosts).to_numpy()
-            feats.loc[gm, "class"] = "other"
-            feats.loc[gm, "confidence"] = 0.5
-        # the aircraft's gated path: blobs of other tracks (a tree it passes over, the other
-        # half of a split close pass) or none that contain its direction become its parts
-        air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
-        owner = gated_path(t, rays, size_rad, tid, air_k, config.decision)
-        take = (owner >= 0) & (tid >= 0) & np.isin(tid, air_k, invert=True)
-        take |= (owner >= 0) & (tid < 0) & ((part < 0) | np.isin(part, air_k, invert=True))
-        take &= ~still  # the clutter an aircraft track stopped on is not the aircraft
-        tid0, part0 = tid, part
-        if take.any():
-            tid = tid.copy()
-            part = part.copy()
-            tid[take] = -1
-            part[take] = owner[take]
-            cls[take] = "aircraft"
-            conf[take] = [tconf[k] for k in owner[take]]
-        dc = config.decision
-        if "area_px" in tr and air_k:
-            area = tr["area_px"].to_numpy(float)
-            # the aircraft merged with clutter: out of the track (fuse would take its
-            # centroid for the aircraft's direction), and not an image of the aircraft
-            if dc.merged_area_ratio > 0:
-                tid, part = _leave_tracks(
-                    merged_blobs(t, area, tid, part, air_k, dc.merged_area_ratio,
-                                 dc.merged_window_s), tid, part, cls, conf)
-            # the aircraft merged with a tree or a building: a larger blob off its path
-            if dc.structure_area_ratio > 0:
-                tid, part = _leave_tracks(
-                    structure_merges(t, rays, area, size_rad, tid, part, air_k,
-                                     cls == "aircraft", rad_px, dc), tid, part, cls, conf)
-        if tid is not tid0 or part is not part0:
-            tr = tr.copy()
-            tr["track_id"] = tid
-            tr["part_of_track"] = part
+            idx = idx[in_band[idx]]
+        sel = _vote_rows(idx, config.max_votes_per_track)
+        want += sel.tolist()
+        owners += [int(k)] * len(sel)
+    part = _part_of_track(tr)
+    untracked = np.nonzero((tid < 0) & (part < 0))[0]
+    if config.cnn_scope == "band":
+        untracked = untracked[in_band[untracked]]
+    want_all = np.asarray(want + untracked.tolist(), np.int64)
+    if len(want_all):
+        prob_all[want_all] = classifier.predict_proba(list(crops[want_all]))
+    owners_arr = np.asarray(owners, np.int64)
+    want_arr = np.asarray(want, np.int64)
+    for k in feats["track_id"]:
+        votes[int(k)] = prob_all[want_arr[owners_arr == k]]
+    return _SiteState(site=site, tr=tr, still=still, rays=rays, size_rad=blob_size_rad(tr),
+                      rad_px=rad_per_px(tr), feats=feats, prob_all=prob_all, votes=votes,
+                      threshold=classifier.threshold, band=band is not None,
+                      incomplete=list(df.attrs.get("incomplete_videos", [])))
+
+
+def _decide_site(state: _SiteState, config: IdentifyConfig,
+                 force_aircraft: dict[int, float] | None = None
+                 ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The decision of :func:`identify_site` (method "track") from a :class:`_SiteState`:
+    track classes, the confirmed tracks (``force_aircraft``), ghosts, the gated path, merged
+    blobs. Returns (detections, tracks) as identify_site does; ``state`` is not changed
+    (every array that a step changes is copied first)."""
+    tr, still, rays = state.tr, state.still, state.rays
+    t = tr["t_unix_s"].to_numpy(float)
+    tid = tr["track_id"].to_numpy()
+    part = _part_of_track(tr)
+    prob_all = state.prob_all
+    cls = np.full(len(tr), "other", object)
+    conf = np.zeros(len(tr))
+    feats = decide_tracks(state.feats, state.votes, state.threshold, config)  # a copy
+    if state.band and config.cnn_scope == "band":
+        never = ~feats["crosses_band"].to_numpy(bool)
+        feats.loc[never, "class"] = "other"
+    if force_aircraft:
+        fm = feats["track_id"].isin(list(force_aircraft)).to_numpy()
+        feats.loc[fm, "class"] = "aircraft"
+        feats.loc[fm, "confidence"] = feats.loc[fm, "track_id"].map(force_aircraft)
+    tc = dict(zip(feats["track_id"], feats["class"]))
+    tconf = dict(zip(feats["track_id"], feats["confidence"]))
+    for k in feats["track_id"]:
+        m = tid == k
+        cls[m] = tc[k]
+        conf[m] = tconf[k]
+    for k in feats["track_id"]:  # second blobs of a tracked object take its class
+        m = part == k
+        cls[m] = tc[k]
+        conf[m] = tconf[k]
+    u = (tid < 0) & (part < 0)
+    pu = np.nan_to_num(prob_all[u], nan=0.0)
+    # (untracked_min_prob >= 1: off, untracked detections are aircraft only on the
+    # gated path of an aircraft track, below)
+    air = (pu >= config.decision.untracked_min_prob) & (config.decision.untracked_min_prob < 1)
+    cls[np.nonzero(u)[0][air]] = "aircraft"
+    conf[u] = np.where(air, pu, np.where(np.isfinite(prob_all[u]), 1 - pu, 0.5))
+    # an aircraft track that retraces another's path a moment later is its
+    # frame-difference ghost (the object in the reference frame)
+    air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
+    size_rad, rad_px = state.size_rad, state.rad_px  # the steps below change ids only
+    ghosts = lag_ghosts(t, rays, size_rad, tid, air_k, rad_px, config.decision)
+    if ghosts:
+        g = np.isin(tid, ghosts) | np.isin(part, ghosts)
+        cls[g] = "other"
+        conf[g] = 0.5
+        for k in ghosts:
+            tc[k] = "other"
+        gm = feats["track_id"].isin(ghosts).to_numpy()
+        feats.loc[gm, "class"] = "other"
+        feats.loc[gm, "confidence"] = 0.5
+    # the aircraft's gated path: blobs of other tracks (a tree it passes over, the other
+    # half of a split close pass) or none that contain its direction become its parts
+    air_k = [int(k) for k, v in tc.items() if v == "aircraft"]
+    owner = gated_path(t, rays, size_rad, tid, air_k, config.decision)
+    take = (owner >= 0) & (tid >= 0) & np.isin(tid, air_k, invert=True)
+    take |= (owner >= 0) & (tid < 0) & ((part < 0) | np.isin(part, air_k, invert=True))
+    take &= ~still  # the clutter an aircraft track stopped on is not the aircraft
+    tid0, part0 = tid, part
+    if take.any():
+        tid = tid.copy()
+        part = part.copy()
+        tid[take] = -1
+        part[take] = owner[take]
+        cls[take] = "aircraft"
+        conf[take] = [tconf[k] for k in owner[take]]
+    dc = config.decision
+    if "area_px" in tr and air_k:
+        area = tr["area_px"].to_numpy(float)
+        # the aircraft merged with clutter: out of the track (fuse would take its
+        # centroid for the aircraft's direction), and not an image of the aircraft
+        if dc.merged_area_ratio > 0:
+            tid, part = _leave_tracks(
+                merged_blobs(t, area, tid, part, air_k, dc.merged_area_ratio,
+                             dc.merged_window_s), tid, part, cls, conf)
+        # the aircraft merged with a tree or a building: a larger blob off its path
+        if dc.structure_area_ratio > 0:
+            tid, part = _leave_tracks(
+                structure_merges(t, rays, area, size_rad, tid, part, air_k,
+                                 cls == "aircraft", rad_px, dc), tid, part, cls, conf)
+    if tid is not tid0 or part is not part0:
+        tr = tr.copy()
+        tr["track_id"] = tid
+        tr["part_of_track"] = part
+    out = tr.copy()
+    out["class"] = pd.Series(cls, index=out.index, dtype="string")
+    out["confidence"] = np.clip(conf, 0, 1)
+    if "site" not in feats:
+        feats.insert(0, "site", state.site)
+    return out, feats
+
+
+def _identify_paper(df: pd.DataFrame, config: IdentifyConfig, classifier: Classifier | None,
+                    *, site: str | None = None, file=None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """identify_site with method "paper" (paper section 3.3: the CNN on band detections,
+    hue correlation spreads the label)."""
+    site, band, classifier, tr, still, rays, crops, in_band, feats = _tracked(
+        df, config, classifier, site, file)
+    t = tr["t_unix_s"].to_numpy(float)
+    tid = tr["track_id"].to_numpy()
+    cls = np.full(len(df), "other", object)
+    prob_all = np.full(len(df), np.nan)
+    rows = np.nonzero(in_band)[0]
+    prob_all[rows] = classifier.predict_proba(list(crops[rows]))
+    seed = np.nan_to_num(prob_all, nan=0.0) >= classifier.threshold
+    hists = hue_histograms(crops, config.hue.bins)
+    label = hue_screen(t, hists, seed, threshold=config.hue.threshold,
+                       window_s=config.hue.window_s)
+    cls[label] = "aircraft"
+    conf = np.where(np.isfinite(prob_all), np.where(label, prob_all, 1 - prob_all),
+                    np.where(label, config.hue.threshold, 0.5))
+    fr = []
+    for k in feats["track_id"]:
+        m = tid == k
+        fr.append(float(np.mean(label[m])))
+    feats["aircraft_fraction"] = fr
+    feats["n_votes"] = [int(np.sum(np.isfinite(prob_all[tid == k]))) for k in feats["track_id"]]
+    feats["cnn_mean_prob"] = [float(np.nanmean(prob_all[tid == k]))
+                              if np.isfinite(prob_all[tid == k]).any() else np.nan
+                              for k in feats["track_id"]]
+    feats["class"] = np.where(feats["aircraft_fraction"] >= 0.5, "aircraft", "other")
+    feats["confidence"] = np.where(feats["class"] == "aircraft", feats["aircraft_fraction"],
+                                   1 - feats["aircraft_fraction"])
     out = tr.copy()
     out["class"] = pd.Series(cls, index=out.index, dtype="string")
     out["confidence"] = np.clip(conf, 0, 1)
@@ -879,6 +959,9 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
                                                                                len(sites))
     result = {}
     clf = None  # the model, loaded once in this process where it is used here
+    # the cross-site confirmation decides some sites again: the first pass keeps what the
+    # decision starts from (tracks, features, CNN votes; no crops), not to redo it
+    keep = survey is not None and config.method == "track" and config.confirm.enabled
     if n_workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -886,22 +969,27 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
         # one process per site: the tracker is Python per detection; spawn, as detect does
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_identify_one, [out_dir] * len(sites), sites,
-                                 [config] * len(sites)))
+                                 [config] * len(sites), [None] * len(sites),
+                                 [keep] * len(sites)))
     else:
         clf = Classifier(config.model, threads=config.threads)
-        done = [_identify_one(out_dir, site, config, clf) for site in sites]
-    for site, p, line in done:
+        done = [_identify_one(out_dir, site, config, clf, keep) for site in sites]
+    states = {}
+    for site, p, line, state in done:
         result[site] = p
+        if state is not None:
+            states[site] = state
         if progress:  # a progress line, as the other stages print theirs (not a warning)
             print(line, file=sys.stderr, flush=True)
-    if survey is not None and config.method == "track" and config.confirm.enabled:
+    del done
+    if keep:
         forced, by, notes = _confirm_run(idir, survey, sites, config)
-        if forced:
-            # decide those sites again with the confirmed tracks as aircraft: the steps
-            # after the decision (ghosts, gated path, merged blobs) then apply to them too
-            clf = clf or Classifier(config.model, threads=config.threads)
-            for site in forced:
-                _identify_one(out_dir, site, config, clf, forced[site], by[site])
+        for site in [s for s in states if s not in forced]:
+            del states[site]
+        # decide those sites again with the confirmed tracks as aircraft: the steps
+        # after the decision (ghosts, gated path, merged blobs) then apply to them too
+        for site in forced:
+            _redecide_one(out_dir, site, config, states.pop(site), forced[site], by[site])
         for note in notes:
             if progress:
                 print(f"identify: {note}", file=sys.stderr, flush=True)
@@ -938,18 +1026,41 @@ def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig):
 
 
 def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None,
-                  force_aircraft: dict[int, float] | None = None,
-                  confirmed_by: dict[int, str] | None = None):
-    """identify one site of ``out_dir``; returns (site, parquet path, summary line).
-    ``force_aircraft``: see :func:`identify_site`; ``confirmed_by``: {track_id: "site:track"}
-    for the tracks table's ``confirmed_by`` column."""
+                  keep_state: bool = False):
+    """identify one site of ``out_dir``; returns (site, parquet path, summary line, state):
+    the :class:`_SiteState` its decision started from where ``keep_state`` (method "track"),
+    else None."""
     if clf is None:
         clf = Classifier(config.model, threads=config.threads)
-    idir = out_dir / "identify"
     df = _read_site(out_dir, site)
-    incomplete = df.attrs.get("incomplete_videos", [])
-    dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site,
-                                 force_aircraft=force_aircraft)
+    if config.method == "paper":
+        dets, tracks = identify_site(df, config, clf, site=site, file=out_dir / "detect" / site)
+        state = None
+        incomplete = df.attrs.get("incomplete_videos", [])
+    else:
+        state = _site_state(df, config, clf, site=site, file=out_dir / "detect" / site)
+        del df  # the crops
+        dets, tracks = _decide_site(state, config)
+        incomplete = state.incomplete
+    p, line = _write_site(out_dir, site, dets, tracks, incomplete)
+    return site, p, line, state if keep_state else None
+
+
+def _redecide_one(out_dir: Path, site: str, config: IdentifyConfig, state: _SiteState,
+                  force_aircraft: dict[int, float], confirmed_by: dict[int, str]):
+    """decide one site again from its first pass's state with ``force_aircraft`` (see
+    :func:`identify_site`) and write it; ``confirmed_by``: {track_id: "site:track"} for the
+    tracks table's ``confirmed_by`` column. Returns (site, parquet path, summary line)."""
+    dets, tracks = _decide_site(state, config, force_aircraft)
+    p, line = _write_site(out_dir, site, dets, tracks, state.incomplete, confirmed_by)
+    return site, p, line
+
+
+def _write_site(out_dir: Path, site: str, dets: pd.DataFrame, tracks: pd.DataFrame,
+                incomplete, confirmed_by: dict[int, str] | None = None):
+    """Write OUT/identify/<site>.parquet and <site>_tracks.csv; returns (parquet path,
+    summary line)."""
+    idir = out_dir / "identify"
     if len(tracks):
         c = tracks["track_id"].map(confirmed_by or {}).astype(object)
         tracks["confirmed_by"] = c.where(c.notna(), "")
@@ -963,4 +1074,4 @@ def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None,
     line = ("identify %s: %d detections, %d tracks, %d aircraft tracks, %d aircraft detections%s"
             % (site, len(dets), len(tracks), n_air, int((dets["class"] == "aircraft").sum()),
                " (INCOMPLETE videos: %s)" % incomplete if incomplete else ""))
-    return site, p, line
+    return p, line
