@@ -158,6 +158,13 @@ class FuseConfig:
     # down-weighted to it (outliers the triangulation's test let through)
     smoother_robust: bool = True
     split_gap_s: float = 5.0
+    # stitching: two located tracks, one starting at most this long (s) after the other
+    # ends, are one object when the first, carried on at its end velocity, meets the second's
+    # start within stitch_distance_m (or 3 sigma) and both fly the same way; their site
+    # tracks are then fused as one group (a pass every site's tracker cut at the same moment,
+    # a tree crossing: smoothed alone, its short piece is off by metres). 0: off
+    stitch_gap_s: float = 2.0
+    stitch_distance_m: float = 15.0
     min_fused_epochs: int = 10
     # aspect correction (skyfix.fuse.aspect): the generic silhouette whose seen centroid
     # offsets each ray is corrected for, "jet", "prop", "helicopter", or "none" (off).

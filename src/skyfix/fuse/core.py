@@ -554,6 +554,12 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     located, offsets_df = _fuse_members(members, site_names, o, cfg,
                                         ori if cfg.aspect_model == "none" else 0 * ori,
                                         quiet=cfg.aspect_model != "none")
+    stitched = _stitch(members, located, cfg)
+    if stitched is not None:
+        members = stitched
+        located, offsets_df = _fuse_members(members, site_names, o, cfg,
+                                            ori if cfg.aspect_model == "none" else 0 * ori,
+                                            quiet=cfg.aspect_model != "none")
     # a group the first pass locates hovering: its rays without the occlusion sigma
     slow = [f is not None and np.nanmedian(np.linalg.norm(f[0].v_enu, axis=-1))
             < HOVER_SPEED_MPS for f in located]
@@ -583,8 +589,7 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         ft.track_id = tid = len(fused) + 1
         fused.append(ft)
         for s, tr in m.items():
-            ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)
-            for i in ids:
+            for i in _flat_ids(tr.track_id):
                 k = site_names.index(s)
                 assoc_rows.append({"track_id": tid, "site": s, "site_track_id": int(i),
                                    "t_start_unix_s": tr.t_start_s, "t_end_unix_s": tr.t_end_s,
@@ -596,6 +601,84 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
     return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts,
                       None if orientation_sigma_rad is None else ori)
+
+
+def _flat_ids(track_id) -> tuple:
+    """A site track's ids as one flat tuple (merge_tracks nests merged ones)."""
+    if not isinstance(track_id, tuple):
+        return (int(track_id),)
+    return tuple(i for t in track_id for i in _flat_ids(t))
+
+
+def _joins(a: FusedTrack, b: FusedTrack, cfg) -> bool:
+    """Whether located track ``b`` continues ``a`` (see ``FuseConfig.stitch_gap_s``)."""
+    ta, tb = a.t_s, b.t_s
+    gap = tb[0] - ta[-1]
+    if not (0.0 <= gap <= cfg.stitch_gap_s):
+        return False
+    pa, va, pb, vb = a.p_enu[-1], a.v_enu[-1], b.p_enu[0], b.v_enu[0]
+    if not (np.isfinite(pa).all() and np.isfinite(va).all() and np.isfinite(pb).all()
+            and np.isfinite(vb).all()):
+        return False
+    sa, sb = float(np.linalg.norm(va)), float(np.linalg.norm(vb))
+    if sa <= 0 or sb <= 0 or not 0.7 <= sb / sa <= 1 / 0.7:
+        return False
+    if va @ vb < np.cos(np.radians(20.0)) * sa * sb:
+        return False
+    miss = float(np.linalg.norm(pa + va * gap - pb))
+    sig = float(np.sqrt(np.trace(a.cov_p[-1]) + np.trace(b.cov_p[0])))
+    return miss <= max(cfg.stitch_distance_m, 3.0 * sig)
+
+
+def _stitch(members, located, cfg):
+    """Groups whose located tracks continue one another (:func:`_joins`) merged into one
+    (their site tracks joined per site, in time order), or None when none are. A site
+    whose tracks of the two groups overlap in time keeps them apart: not one object."""
+    if cfg.stitch_gap_s <= 0:
+        return None
+    idx = [i for i, f in enumerate(located) if f is not None and len(f[0].t_s)]
+    idx.sort(key=lambda i: located[i][0].t_s[0])
+    nxt = {}
+    for a_i in idx:
+        fa = located[a_i][0]
+        best = None
+        for b_i in idx:
+            if b_i == a_i or b_i in nxt.values():
+                continue
+            fb = located[b_i][0]
+            if not _joins(fa, fb, cfg):
+                continue
+            ma, mb = members[a_i], members[b_i]
+            if any(ma[s].t_s[-1] >= mb[s].t_s[0] for s in set(ma) & set(mb)):
+                continue
+            if best is None or fb.t_s[0] < located[best][0].t_s[0]:
+                best = b_i
+        if best is not None:
+            nxt[a_i] = best
+    if not nxt:
+        return None
+    heads = [i for i in idx if i not in nxt.values()]
+    out, used = [], set()
+    for h in heads:
+        chain = [h]
+        while chain[-1] in nxt:
+            chain.append(nxt[chain[-1]])
+        used.update(chain)
+        by_site: dict[str, list[RayTrack]] = {}
+        for i in chain:
+            for s, tr in members[i].items():
+                by_site.setdefault(s, []).append(tr)
+        m = {}
+        for s, parts in by_site.items():
+            parts = sorted(parts, key=lambda r: r.t_start_s)
+            tr = merge_tracks(parts)
+            m[s] = replace(tr, track_id=_flat_ids(tr.track_id)) if len(parts) > 1 else tr
+        out.append(m)
+        log.info("fuse: %d located tracks continue one another: fused as one (sites %s)",
+                 len(chain), "+".join(sorted(m)))
+    # groups not located (or empty) stay as they were
+    out += [members[i] for i in range(len(members)) if i not in used]
+    return out
 
 
 def _aspect_corrected(m, ft: FusedTrack, site_names, o, offsets, cfg
