@@ -115,3 +115,23 @@ def test_robust_smoother_down_weights_an_outlier_the_gate_would_reject():
     a = rts_smooth(t, z, R, q_epoch=np.full(len(t), 0.003))
     b = rts_smooth(t, z, R, q_epoch=np.full(len(t), 0.003), robust=True)
     assert np.abs(a.p_enu - b.p_enu).max() < 0.05
+
+
+def test_robust_smoother_does_not_lose_a_turn_its_process_noise_did_not_expect(monkeypatch):
+    # a 15 m/s^2 turn from epoch 200 under a process noise set for straight flight: every
+    # innovation of the turn is beyond the gate; down-weighting them all would let the
+    # filter coast straight on, ever farther from the measurements (a circuit's track in
+    # BENCHMARKS "Stitching", 483 m off); after ROBUST_MAX_RUN_S of them it takes them in
+    import skyfix.fuse.smooth as sm
+
+    t, p, z, R = _track(seed=7, sigma=0.3, turn_from=200)
+    q = np.full(len(t), 0.003)
+    plain = rts_smooth(t, z, R, q_epoch=q)
+    rob = rts_smooth(t, z, R, q_epoch=q, robust=True)
+    e_plain = np.linalg.norm(plain.p_enu - p, axis=1)
+    e_rob = np.linalg.norm(rob.p_enu - p, axis=1)
+    assert e_rob[250:].max() < 2.0 * e_plain[250:].max() + 1.0, (e_rob.max(), e_plain.max())
+    monkeypatch.setattr(sm, "ROBUST_MAX_RUN_S", np.inf)
+    lost = rts_smooth(t, z, R, q_epoch=q, robust=True)
+    e_lost = np.linalg.norm(lost.p_enu - p, axis=1)
+    assert e_lost[250:].max() > 10 * e_rob[250:].max(), (e_lost.max(), e_rob.max())

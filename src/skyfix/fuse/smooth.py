@@ -21,6 +21,10 @@ import numpy as np
 __all__ = ["SmoothResult", "rts_smooth", "local_process_noise"]
 
 D2_CAP = 16.27   # chi-square(3) quantile 0.999
+# the robust filter's down-weighting stops after this long (s) of consecutive gated epochs:
+# a run that long is the motion model failing (a turn under a small process noise), not
+# outliers, and down-weighting it would let the filter drift away for good
+ROBUST_MAX_RUN_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -61,7 +65,8 @@ def _filter(t, z, R, q, v_sigma0, d2_cap: float = np.inf, robust: bool = False):
     epoch (E, K) (0 at the first), its squared Mahalanobis distance capped at ``d2_cap``.
     ``robust``: an epoch whose innovation's squared distance d2 exceeds ``d2_cap`` has its
     measurement covariance scaled by d2 / d2_cap (a Huber-type weight), so that it moves
-    the state as a measurement on that gate would."""
+    the state as a measurement on that gate would; not beyond ``ROBUST_MAX_RUN_S`` of
+    consecutive such epochs (the model, not the measurements, is then wrong)."""
     E = len(t)
     q = np.asarray(q, float)
     qe = np.broadcast_to(q, (E, q.shape[-1]))
@@ -77,6 +82,7 @@ def _filter(t, z, R, q, v_sigma0, d2_cap: float = np.inf, robust: bool = False):
     Ps_f = np.empty((E, K, 6, 6))
     ll = np.zeros((E, K))
     I6 = np.eye(6)
+    run0 = np.full(K, np.nan)   # time of the first epoch of the current gated run
     for k in range(E):
         if k:
             F, Q = _FQ(t[k] - t[k - 1], qe[k])
@@ -93,6 +99,9 @@ def _filter(t, z, R, q, v_sigma0, d2_cap: float = np.inf, robust: bool = False):
         if robust:
             d2 = np.einsum("ki,kij,kj->k", nu, Sinv, nu)
             w = np.maximum(1.0, d2 / d2_cap)
+            gated = w > 1
+            run0 = np.where(gated, np.where(np.isnan(run0), t[k], run0), np.nan)
+            w = np.where(gated & (t[k] - run0 > ROBUST_MAX_RUN_S), 1.0, w)
             if np.any(w > 1):
                 Rk = Rk * w[:, None, None]
                 S = P[:, :3, :3] + Rk
