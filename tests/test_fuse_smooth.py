@@ -121,7 +121,8 @@ def test_robust_smoother_does_not_lose_a_turn_its_process_noise_did_not_expect(m
     # a 15 m/s^2 turn from epoch 200 under a process noise set for straight flight: every
     # innovation of the turn is beyond the gate; down-weighting them all would let the
     # filter coast straight on, ever farther from the measurements (a circuit's track in
-    # BENCHMARKS "Low signal-to-noise blobs and tree pieces", 483 m off); after ROBUST_MAX_RUN_S of them it takes them in
+    # BENCHMARKS "Low signal-to-noise blobs and tree pieces", 483 m off); after
+    # ROBUST_MAX_RUN_S of them it takes them in
     import skyfix.fuse.smooth as sm
 
     t, p, z, R = _track(seed=7, sigma=0.3, turn_from=200)
