@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from skyfix.errors import ConfigError
-from skyfix.fuse import FuseConfig, fuse_tracks, tracks_from_table
-from skyfix.fuse.core import _flat_ids, _joins
+from skyfix.fuse import FuseConfig, RayTrack, fuse_tracks, tracks_from_table
+from skyfix.fuse.tracks import merge_tracks
+from skyfix.fuse.core import _joins
 from skyfix.fuse.synthetic import T0_UNIX_S, SceneSpec, make_scene
 
 from test_fuse import APPROACH, ATSUGI_SITES, truth_at
@@ -88,9 +89,15 @@ def test_a_gap_longer_than_stitch_gap_keeps_the_pieces_apart():
     assert len(_fuse(spec, tables, cams).tracks) == 2
 
 
-def test_flat_ids_and_config():
-    assert _flat_ids(3) == (3,)
-    assert _flat_ids((1, (2, 3), 4)) == (1, 2, 3, 4)
+def test_merged_ids_stay_flat_and_config():
+    def piece(ids, t0):
+        t = T0_UNIX_S + t0 + np.arange(3.0)
+        return RayTrack("A", ids, t, np.tile([0.0, 0.0, 1.0], (3, 1)), 1e-4, 0.0, 1e-3, 1e-4)
+
+    assert merge_tracks([piece(3, 0.0)]).track_id == 3
+    joined = merge_tracks([piece(1, 0.0), merge_tracks([piece(2, 5.0), piece(3, 10.0)]),
+                           piece(4, 15.0)])
+    assert joined.track_id == (1, 2, 3, 4)
     assert FuseConfig.from_dict({"stitch_gap_s": 0}).stitch_gap_s == 0.0
     with pytest.raises(ConfigError, match="stitch_gap_s"):
         FuseConfig.from_dict({"stitch_gap_s": -1})

@@ -589,7 +589,8 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
         ft.track_id = tid = len(fused) + 1
         fused.append(ft)
         for s, tr in m.items():
-            for i in _flat_ids(tr.track_id):
+            ids = tr.track_id if isinstance(tr.track_id, tuple) else (tr.track_id,)
+            for i in ids:
                 k = site_names.index(s)
                 assoc_rows.append({"track_id": tid, "site": s, "site_track_id": int(i),
                                    "t_start_unix_s": tr.t_start_s, "t_end_unix_s": tr.t_end_s,
@@ -601,13 +602,6 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     counts = {n: sum(1 for tr in tracks if tr.site == n) for n in site_names}
     return FuseResult(fused, offsets_df, pairs, assoc, list(site_names), o, counts,
                       None if orientation_sigma_rad is None else ori)
-
-
-def _flat_ids(track_id) -> tuple:
-    """A site track's ids as one flat tuple (merge_tracks nests merged ones)."""
-    if not isinstance(track_id, tuple):
-        return (int(track_id),)
-    return tuple(i for t in track_id for i in _flat_ids(t))
 
 
 def _joins(a: FusedTrack, b: FusedTrack, cfg) -> bool:
@@ -668,11 +662,8 @@ def _stitch(members, located, cfg):
         for i in chain:
             for s, tr in members[i].items():
                 by_site.setdefault(s, []).append(tr)
-        m = {}
-        for s, parts in by_site.items():
-            parts = sorted(parts, key=lambda r: r.t_start_s)
-            tr = merge_tracks(parts)
-            m[s] = replace(tr, track_id=_flat_ids(tr.track_id)) if len(parts) > 1 else tr
+        m = {s: merge_tracks(sorted(parts, key=lambda r: r.t_start_s))
+             for s, parts in by_site.items()}
         out.append(m)
         log.info("fuse: %d located tracks continue one another: fused as one (sites %s)",
                  len(chain), "+".join(sorted(m)))

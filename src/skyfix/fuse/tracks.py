@@ -384,11 +384,13 @@ def _blob_size_px(g: pd.DataFrame) -> np.ndarray | None:
 
 
 def merge_tracks(parts: list[RayTrack]) -> RayTrack:
-    """One RayTrack from fragments of the same object at one site (by time)."""
+    """One RayTrack from fragments of the same object at one site (by time); its
+    ``track_id`` is the flat tuple of the fragments' ids (merged fragments included)."""
     if len(parts) == 1:
         return parts[0]
-    return RayTrack(parts[0].site, tuple(int(p.track_id) if not isinstance(p.track_id, tuple)
-                                         else p.track_id for p in parts),
+    return RayTrack(parts[0].site, tuple(int(i) for p in parts for i in
+                                         (p.track_id if isinstance(p.track_id, tuple)
+                                          else (p.track_id,))),
                     np.concatenate([p.t_s for p in parts]),
                     np.concatenate([p.rays_enu for p in parts]),
                     np.concatenate([p.sigma_rad for p in parts]),
