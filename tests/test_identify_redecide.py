@@ -4,7 +4,6 @@ force_aircraft gives, and the state stays as it was."""
 
 import copy
 import math
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -16,22 +15,14 @@ import pytest
 import skyfix.identify.run as run
 from skyfix.identify import IdentifyConfig, identify_run, identify_site
 from skyfix.identify.classify import Classifier
-from skyfix.identify.synthetic import synthetic_detections
 
-CROPS = Path(__file__).parent / "data" / "identify_crops"
+from test_identify_run import CROPS, held_out_crop_scene
 
 
 @pytest.fixture(scope="module")
 def scene():
     """Synthetic detections with held-out simulator crops of the true class."""
-    df = synthetic_detections(11, duration_s=20, fps=5, n_aircraft=2, n_birds=3, n_insects=1,
-                              clutter_per_frame=0.2)
-    rng = np.random.default_rng(2)
-    pool = {c: [p.read_bytes() for p in sorted((CROPS / c).glob("*.png"))]
-            for c in ("aircraft", "other")}
-    df["crop_png"] = [pool[c][rng.integers(len(pool[c]))] for c in
-                      np.where(df.truth_class == "aircraft", "aircraft", "other")]
-    return df.drop(columns=["object_id", "truth_class"])
+    return held_out_crop_scene().drop(columns=["object_id", "truth_class"])
 
 
 @pytest.fixture(scope="module")

@@ -18,9 +18,9 @@ from skyfix.identify.synthetic import make_crop_set, synthetic_detections
 CROPS = Path(__file__).parent / "data" / "identify_crops"
 
 
-@pytest.fixture(scope="module")
-def scene():
-    """A synthetic scene whose crops are held-out simulator crops of the true class."""
+def held_out_crop_scene() -> pd.DataFrame:
+    """A synthetic scene whose crops are held-out simulator crops of the true class (with
+    its truth columns ``object_id``, ``truth_class``)."""
     df = synthetic_detections(11, duration_s=20, fps=5, n_aircraft=2, n_birds=3, n_insects=1,
                               clutter_per_frame=0.2)
     rng = np.random.default_rng(2)
@@ -29,6 +29,11 @@ def scene():
     df["crop_png"] = [pool[c][rng.integers(len(pool[c]))] for c in
                       np.where(df.truth_class == "aircraft", "aircraft", "other")]
     return df
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return held_out_crop_scene()
 
 
 def _check_contract(dets, df):
