@@ -292,6 +292,12 @@ def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     """Row-major (ys, xs) of the ``_BAND_PX`` border band of an (hh, ww) ROI, its plane
     design matrix ``[1, x, y]`` (float64) and its normal matrix ``A.T @ A`` (for
     :func:`_plane`), cached per ROI shape (ROIs repeat shapes a lot)."""
+    return _band_entry(hh, ww)[:4]
+
+
+def _band_entry(hh: int, ww: int) -> tuple:
+    """:func:`_band`'s cached (ys, xs, A, AtA) and the band's flat indices ``ys * ww + xs``
+    (one ``take`` on the ROI instead of a 2-D fancy index)."""
     key = (hh, ww)
     hit = _BAND_CACHE.get(key)
     if hit is None:
@@ -310,7 +316,7 @@ def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
             band[:, :b] = band[:, -b:] = True
             ys, xs = np.nonzero(band)
         A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
-        hit = (ys, xs, A, A.T @ A)
+        hit = (ys, xs, A, A.T @ A, ys * ww + xs)
         if len(_BAND_CACHE) > 4096:
             _BAND_CACHE.clear()
         _BAND_CACHE[key] = hit
@@ -1337,25 +1343,27 @@ class FrameDetector:
         g8 = gray[Y0:Y1, X0:X1]
         mv = self.mask[Y0:Y1, X0:X1]
         hh, ww = g8.shape
-        bys, bxs, bA, bAtA = _band(hh, ww)
+        cur = g8.astype(np.float32)
+        _, _, bA, bAtA, bflat = _band_entry(hh, ww)
         # the usual case: no masked pixel in the ROI (then every mask test below is true)
         full = self._unmasked(X0, Y0, X1, Y1)
-        inside = None if full else mv[bys, bxs] > 0
-        if full or np.count_nonzero(inside) == len(bys):  # the whole band is unmasked
-            ys, xs, A, AtA = bys, bxs, bA, bAtA
+        inside = None if full else mv.take(bflat) > 0
+        if full or np.count_nonzero(inside) == len(bflat):  # the whole band is unmasked
+            flat, A, AtA = bflat, bA, bAtA
         elif np.count_nonzero(inside) >= 6:
-            ys, xs, A = bys[inside], bxs[inside], bA[inside]
+            flat, A = bflat[inside], bA[inside]
             AtA = None
         else:
             ring = (mv > 0) & ~self._inner(hh, ww, X0, Y0, x0, y0, x1, y1)
             if ring.sum() < 6:
                 return None
-            ys, xs = np.nonzero(ring)
+            flat = np.flatnonzero(ring)  # row-major, as np.nonzero
+            ys, xs = np.divmod(flat, ww)
             A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
             AtA = None
-        # grey levels in float64 (float32 before: the same values, exactly; the fit and
+        # grey levels in float64 (the same values as float32, exactly; the fit and
         # residuals are float64 either way, without the mixed-type casts)
-        vals = g8[ys, xs].astype(np.float64)
+        vals = cur.take(flat).astype(np.float64)
         # local sky: least-squares plane on the ring, once refitted without outliers
         coef = _plane(A, vals, AtA)
         r = vals - A @ coef
@@ -1381,7 +1389,7 @@ class FrameDetector:
         bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
         sky_b = np.empty((by1 - by0, bx1 - bx0), np.float32)
         np.add(row[None, bx0:bx1], col[by0:by1, None], out=sky_b, casting="unsafe")
-        a_b = cv2.absdiff(g8[by0:by1, bx0:bx1].astype(np.float32), sky_b)
+        a_b = cv2.absdiff(cur[by0:by1, bx0:bx1], sky_b)
         # at least one pixel at 1.5x the noise threshold (4.5 sigma)
         if full:  # the largest |frame - sky| is the peak (thr >= 0: the test is the same)
             peak = float(a_b.max())
@@ -1390,7 +1398,6 @@ class FrameDetector:
             peak = float(a_b[allowed_b].max()) if allowed_b.any() else 0.0
         if peak <= 1.5 * thr:
             return None
-        cur = g8.astype(np.float32)
         sky = np.empty((hh, ww), np.float32)
         np.add(row[None, :], col[:, None], out=sky, casting="unsafe")
         a = cv2.absdiff(cur, sky)
@@ -1409,14 +1416,16 @@ class FrameDetector:
         small = ((hh + 1) // 2) * ((ww + 1) // 2) < 65535
         ltype = cv2.CV_16U if small else cv2.CV_32S
         n, lab = cv2.connectedComponents(seed, connectivity=8, ltype=ltype)
-        lut = np.zeros(n, np.uint8)
-        lut[lab[by0:by1, bx0:bx1].ravel()] = 1  # the seed pieces that reach into the box
-        lut[0] = 0
-        if not lut.any():
-            return None
+        # the peak pixel lies in the box and in the seed (peak > 1.5 thr > 0), so its piece
+        # reaches into the box: one piece (n == 2, the usual case) is the whole seed
+        if n > 2:
+            lut = np.zeros(n, np.uint8)
+            lut[lab[by0:by1, bx0:bx1].ravel()] = 1  # the seed pieces that reach into the box
+            lut[0] = 0
         # every seed piece reaches into the box (the usual case): dilate the seed itself
         # (0/1 images: the dilation is 0/1 too, viewed as bool without a compare pass)
-        grown = cv2.dilate(seed if lut[1:].all() else np.take(lut, lab), _K3).view(bool)
+        grown = cv2.dilate(seed if n == 2 or lut[1:].all() else np.take(lut, lab),
+                           _K3).view(bool)
         obj = (grown & allowed).view(np.uint8)
         min_px = max(2, cfg.min_area_px)
         if n == 2:

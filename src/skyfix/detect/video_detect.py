@@ -206,9 +206,21 @@ def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) ->
         "occluded_frac": pa.array(rows.occ, pa.float32()),
         "azimuth_deg": pa.array(az_deg), "elevation_deg": pa.array(el_deg),
         "ray_e": pa.array(rays[:, 0]), "ray_n": pa.array(rays[:, 1]), "ray_u": pa.array(rays[:, 2]),
-        "crop_png": pa.array(rows.png, pa.binary()),
+        "crop_png": _binary_array(rows.png),
     }
     return pa.Table.from_pydict(cols, schema=DETECTION_SCHEMA)
+
+
+def _binary_array(items: list[bytes]) -> pa.Array:
+    """``pa.array(items, pa.binary())`` built from one joined buffer and its offsets: the
+    same array at about half the cost (no per-object conversion of the PNG crops)."""
+    n = len(items)
+    offsets = np.zeros(n + 1, np.int64)
+    np.cumsum(np.fromiter(map(len, items), np.int64, n), out=offsets[1:])
+    if offsets[-1] >= 2 ** 31:  # pragma: no cover - binary's int32 offsets: pyarrow's way
+        return pa.array(items, pa.binary())
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets.astype(np.int32)),
+                                                  pa.py_buffer(b"".join(items))])
 
 
 def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
