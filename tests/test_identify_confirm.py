@@ -1,5 +1,6 @@
 """Cross-site confirmation (skyfix.identify.confirm): a dot one site calls "other" that
-another site's rays meet, as an object with an aircraft's physics, is an aircraft."""
+another site's rays meet, as an object with an aircraft's physics, is an aircraft; a weak
+aircraft track that no other site's track meets is not."""
 
 import math
 
@@ -9,7 +10,7 @@ import pytest
 
 from skyfix.errors import ConfigError
 from skyfix.identify.config import IdentifyConfig
-from skyfix.identify.confirm import ConfirmConfig, confirm_across_sites
+from skyfix.identify.confirm import ConfirmConfig, confirm_across_sites, unsupported_tracks
 
 T0 = 1_700_000_000.0
 SITES = {"A": np.array([0.0, 0.0, 1.5]), "B": np.array([450.0, 80.0, 1.5]),
@@ -185,3 +186,47 @@ def test_a_circling_aircraft_qualifies_by_speed_a_slow_big_pair_by_size_only_if_
     dets, tracks = scene([("A", 3, tt, sway, big), ("B", 7, tt, sway, {**big, "seed": 1})])
     _, _, notes = confirm_across_sites(dets, tracks, SITES)
     assert len(notes) == 2
+
+
+def _weak(tracks, site, tid, conf):
+    t = tracks[site]
+    m = t["track_id"] == tid
+    t.loc[m, "class"] = "aircraft"
+    t.loc[m, "confidence"] = conf
+    return tracks
+
+
+def test_a_weak_aircraft_track_no_other_site_meets_becomes_other():
+    """A bird near site A decided aircraft at 0.55: B's aircraft track is on the aircraft,
+    not on A's rays, so nothing supports A's track; the same track decided at 0.7 stays."""
+    P = light_aircraft(T)
+    Q = np.array([30.0, 40.0, 50.0]) + (T - T0)[:, None] * np.array([-8.0, 6.0, 0.5])
+    dets, tracks = scene([("A", 3, T, Q, {}), ("B", 7, T, P, {"seed": 1, "cls": "aircraft"})])
+    tracks = _weak(tracks, "A", 3, 0.55)
+    out, notes = unsupported_tracks(dets, tracks, SITES)
+    assert out == {"A": [3]}
+    assert len(notes) == 1 and "site A track 3: other" in notes[0] and "0.55" in notes[0]
+    assert not unsupported_tracks(dets, _weak(tracks, "A", 3, 0.7), SITES)[0]
+    off = ConfirmConfig(weak_confidence=0.0)
+    assert not unsupported_tracks(dets, _weak(tracks, "A", 3, 0.55), SITES, off)[0]
+    # one site: no other site to support or not
+    assert not unsupported_tracks({"A": dets["A"]}, {"A": tracks["A"]}, SITES)[0]
+
+
+def test_a_weak_aircraft_track_another_site_meets_stays():
+    """The light aircraft decided at 0.52 at A: B's track of it (aircraft, or an "other"
+    candidate) meets A's rays at an aircraft's height and speed."""
+    P = light_aircraft(T)
+    for cls_b in ("aircraft", "other"):
+        dets, tracks = scene([("A", 3, T, P, {}), ("B", 7, T, P, {"seed": 1, "cls": cls_b})])
+        tracks = _weak(tracks, "A", 3, 0.52)
+        assert unsupported_tracks(dets, tracks, SITES) == ({}, [])
+
+
+def test_a_weak_track_too_short_to_test_has_no_support():
+    P = light_aircraft(T)
+    short = T[:20]   # 1.3 s, under min_detections and min_overlap_s
+    dets, tracks = scene([("A", 3, short, P[:20], {}),
+                          ("B", 7, T, P, {"seed": 1, "cls": "aircraft"})])
+    tracks = _weak(tracks, "A", 3, 0.58)
+    assert unsupported_tracks(dets, tracks, SITES)[0] == {"A": [3]}

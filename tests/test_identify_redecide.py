@@ -122,6 +122,7 @@ def test_the_decision_from_the_state_equals_a_fresh_identify_site(scene, clf, wh
 @pytest.mark.parametrize("workers", [1, 2])
 def test_identify_run_writes_the_confirmed_site_as_a_fresh_forced_run(tmp_path, scene, clf,
                                                                      monkeypatch, workers):
+    """Site A with two confirmed tracks, site B with an unsupported aircraft track."""
     out = tmp_path / "OUT"
     for site in ("A", "B"):
         d = out / "detect" / site
@@ -133,11 +134,12 @@ def test_identify_run_writes_the_confirmed_site_as_a_fresh_forced_run(tmp_path, 
     _, tracks = identify_site(scene, cfg, clf, site="A")
     forced = _forced(tracks)
     by = {k: f"B:{i}" for i, k in enumerate(forced)}
+    weak = [int(tracks.loc[tracks["class"] == "aircraft", "track_id"].iloc[0])]
     calls = []
 
     def confirm(idir, survey, sites, config):  # what the cross-site confirmation found
         calls.append(sorted(p.name for p in idir.iterdir()))
-        return {"A": forced}, {"A": by}, []
+        return {"A": forced}, {"A": by}, {"B": weak}, []
 
     monkeypatch.setattr(run, "_confirm_run", confirm)
     survey = SimpleNamespace(sites=[SimpleNamespace(name="A"), SimpleNamespace(name="B")],
@@ -147,10 +149,10 @@ def test_identify_run_writes_the_confirmed_site_as_a_fresh_forced_run(tmp_path, 
     # what the re-decision wrote before it reused the first pass: a fresh run, forced
     ref = tmp_path / "REF"
     (ref / "identify").mkdir(parents=True)
-    for site, f, b in (("A", forced, by), ("B", None, None)):
+    for site, f, b, o in (("A", forced, by, ()), ("B", None, None, weak)):
         df = run._read_site(out, site)
-        run._write_site(ref, site, *identify_site(df, cfg, clf, site=site, force_aircraft=f),
-                        [], b)
+        run._write_site(ref, site, *identify_site(df, cfg, clf, site=site, force_aircraft=f,
+                                                  force_other=o), [], b, o)
         pd.testing.assert_frame_equal(pq.read_table(out / "identify" / f"{site}.parquet")
                                       .to_pandas(),
                                       pq.read_table(ref / "identify" / f"{site}.parquet")
@@ -160,3 +162,9 @@ def test_identify_run_writes_the_confirmed_site_as_a_fresh_forced_run(tmp_path, 
     a = pd.read_csv(out / "identify" / "A_tracks.csv").set_index("track_id")
     for k in forced:
         assert a.loc[k, "class"] == "aircraft" and a.loc[k, "confirmed_by"] == by[k]
+    b = pd.read_csv(out / "identify" / "B_tracks.csv").set_index("track_id")
+    assert b.loc[weak[0], "class"] == "other" and b.loc[weak[0], "confidence"] == 0.5
+    assert b["unsupported"].sum() == 1 and b.loc[weak[0], "unsupported"]
+    assert not a["unsupported"].any()
+    dets_b = pq.read_table(out / "identify" / "B.parquet").to_pandas()
+    assert (dets_b.loc[dets_b["track_id"] == weak[0], "class"] == "other").all()

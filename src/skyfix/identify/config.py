@@ -284,6 +284,9 @@ class ConfirmConfig:
     max_speed_mps: float = 350.0
     min_size_m: float = 4.0
     min_cnn_prob: float = 0.5
+    # an aircraft track decided with a confidence under this that no other site's track
+    # meets as one object with an aircraft's physics becomes "other" (0: off)
+    weak_confidence: float = 0.6
 
     @classmethod
     def from_dict(cls, d: dict, file=None, where: str = "confirm") -> "ConfirmConfig":
@@ -297,7 +300,8 @@ class ConfirmConfig:
                 if not isinstance(v, bool):
                     raise ConfigError(file, key, "true or false", v)
                 kw[k] = v
-            elif k in ("min_straightness", "min_consistent_fraction", "min_cnn_prob"):
+            elif k in ("min_straightness", "min_consistent_fraction", "min_cnn_prob",
+                       "weak_confidence"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
                     raise ConfigError(file, key, "a fraction in [0, 1]", v)
                 kw[k] = float(v)

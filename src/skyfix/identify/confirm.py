@@ -32,6 +32,14 @@ Both tracks then become aircraft (confidence 0.5 + half the consistent fraction)
 another in a second round. ``identify_run`` then decides those sites again with the
 confirmed tracks as aircraft (:func:`skyfix.identify.run.identify_site`
 ``force_aircraft``), so the steps after the decision apply to them.
+
+The other way round (:func:`unsupported_tracks`): an aircraft track that its site decided
+with a confidence under ``weak_confidence`` and that no other site's track (aircraft or
+candidate) meets as one object with an aircraft's physics becomes "other" (``unsupported``
+in ``<site>_tracks.csv``; ``force_other``). Such a track is a marginal call of one camera
+(a tree crown's top swaying at the horizon, a bird) that the other sites' rays do not
+support, and it could not be located either. A track too short for the test (under
+``min_detections``) has no support.
 """
 
 from __future__ import annotations
@@ -43,7 +51,7 @@ import pandas as pd
 from skyfix.identify.config import ConfirmConfig
 from skyfix.triangulate import TriangulationFlag, triangulate
 
-__all__ = ["ConfirmConfig", "confirm_across_sites"]
+__all__ = ["ConfirmConfig", "confirm_across_sites", "unsupported_tracks"]
 
 
 def _track_arrays(dets: pd.DataFrame, tracks: pd.DataFrame, cfg: ConfirmConfig) -> dict:
@@ -245,3 +253,44 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
         if not changed:
             break
     return dets, tracks, notes
+
+
+def unsupported_tracks(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.DataFrame],
+                       sites_enu: dict[str, np.ndarray], config: ConfirmConfig | None = None
+                       ) -> tuple[dict[str, list[int]], list[str]]:
+    """Weak aircraft tracks that no other site supports (see the module docstring).
+
+    Parameters are those of :func:`confirm_across_sites` (its output, so that a confirmed
+    track supports). Returns ({site: [track_id]}, notes): the tracks to decide "other",
+    one note per track. Nothing with ``weak_confidence`` 0, confirmation off, or fewer
+    than two sites.
+    """
+    cfg = config or ConfirmConfig()
+    out: dict[str, list[int]] = {}
+    notes: list[str] = []
+    if not cfg.enabled or cfg.weak_confidence <= 0 or len(dets) < 2:
+        return out, notes
+    arrays = {s: _track_arrays(dets[s], tracks[s], cfg) for s in dets if s in tracks}
+    names = [s for s in arrays if s in sites_enu]
+    if len(names) < 2:
+        return out, notes
+    for sa in names:
+        t = tracks[sa]
+        weak = t[(t["class"] == "aircraft") & (t["confidence"] < cfg.weak_confidence)]
+        pa = np.asarray(sites_enu[sa], float)
+        for tid, conf in zip(weak["track_id"].astype(int), weak["confidence"].astype(float)):
+            a = arrays[sa].get(tid)
+            if a is not None and any(
+                    _supports(a, b, pa, np.asarray(sites_enu[sb], float), cfg)
+                    for sb in names if sb != sa for b in arrays[sb].values()):
+                continue
+            out.setdefault(sa, []).append(tid)
+            notes.append(f"site {sa} track {tid}: other (aircraft at confidence {conf:.2f}, "
+                         f"under {cfg.weak_confidence:g}, and no other site's track meets it)")
+    return out, notes
+
+
+def _supports(a, b, pos_a, pos_b, cfg: ConfirmConfig) -> bool:
+    """Whether track ``b`` meets track ``a`` as one object with an aircraft's physics."""
+    info = _meet(a, b, pos_a, pos_b, cfg)[1]
+    return info is not None and _is_aircraft(info, cfg, size_route=True)

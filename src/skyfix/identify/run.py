@@ -15,6 +15,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import pandas as pd
@@ -622,8 +623,8 @@ def _leave_tracks(mask: np.ndarray, tid: np.ndarray, part: np.ndarray, cls: np.n
 
 def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
                   classifier: Classifier | None = None, *, site: str | None = None,
-                  file=None, force_aircraft: dict[int, float] | None = None
-                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
+                  file=None, force_aircraft: dict[int, float] | None = None,
+                  force_other: Iterable[int] = ()) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Track, classify and decide one site's detections.
 
     Parameters
@@ -635,6 +636,9 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     force_aircraft : {track_id: confidence} decided aircraft whatever their score (tracks
         that another site confirmed, :mod:`skyfix.identify.confirm`); the steps after the
         decision (ghosts, the gated path, merged blobs) then treat them as aircraft
+    force_other : track ids decided other (confidence 0.5) whatever their score: weak
+        aircraft tracks that no other site supports (:func:`skyfix.identify.confirm.
+        unsupported_tracks`)
 
     Returns
     -------
@@ -649,7 +653,7 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
     if config.method == "paper":
         return _identify_paper(df, config, classifier, site=site, file=file)
     return _decide_site(_site_state(df, config, classifier, site=site, file=file), config,
-                        force_aircraft)
+                        force_aircraft, force_other)
 
 
 @dataclass
@@ -753,10 +757,11 @@ def _site_state(df: pd.DataFrame, config: IdentifyConfig, classifier: Classifier
 
 
 def _decide_site(state: _SiteState, config: IdentifyConfig,
-                 force_aircraft: dict[int, float] | None = None
-                 ) -> tuple[pd.DataFrame, pd.DataFrame]:
+                 force_aircraft: dict[int, float] | None = None,
+                 force_other: Iterable[int] = ()) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The decision of :func:`identify_site` (method "track") from a :class:`_SiteState`:
-    track classes, the confirmed tracks (``force_aircraft``), ghosts, the gated path, merged
+    track classes, the confirmed tracks (``force_aircraft``), the unsupported ones
+    (``force_other``), ghosts, the gated path, merged
     blobs. Returns (detections, tracks) as identify_site does; ``state`` is not changed
     (every array that a step changes is copied first)."""
     tr, still, rays = state.tr, state.still, state.rays
@@ -774,6 +779,9 @@ def _decide_site(state: _SiteState, config: IdentifyConfig,
         fm = feats["track_id"].isin(list(force_aircraft)).to_numpy()
         feats.loc[fm, "class"] = "aircraft"
         feats.loc[fm, "confidence"] = feats.loc[fm, "track_id"].map(force_aircraft)
+    fo = feats["track_id"].isin(list(force_other)).to_numpy()
+    feats.loc[fo, "class"] = "other"
+    feats.loc[fo, "confidence"] = 0.5
     tc = dict(zip(feats["track_id"], feats["class"]))
     tconf = dict(zip(feats["track_id"], feats["confidence"]))
     for k in feats["track_id"]:
@@ -983,13 +991,16 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
             print(line, file=sys.stderr, flush=True)
     del done
     if keep:
-        forced, by, notes = _confirm_run(idir, survey, sites, config)
-        for site in [s for s in states if s not in forced]:
+        forced, by, unsupported, notes = _confirm_run(idir, survey, sites, config)
+        again = [s for s in sites if s in forced or s in unsupported]
+        for site in [s for s in states if s not in again]:
             del states[site]
-        # decide those sites again with the confirmed tracks as aircraft: the steps
-        # after the decision (ghosts, gated path, merged blobs) then apply to them too
-        for site in forced:
-            _redecide_one(out_dir, site, config, states.pop(site), forced[site], by[site])
+        # decide those sites again with the confirmed tracks as aircraft (and the
+        # unsupported ones as other): the steps after the decision (ghosts, gated path,
+        # merged blobs) then apply to them too
+        for site in again:
+            _redecide_one(out_dir, site, config, states.pop(site), forced.get(site, {}),
+                          by.get(site, {}), unsupported.get(site, ()))
         for note in notes:
             if progress:
                 print(f"identify: {note}", file=sys.stderr, flush=True)
@@ -998,11 +1009,12 @@ def identify_run(out_dir: str | Path, survey=None, *, config: IdentifyConfig | d
 
 def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig):
     """Cross-site confirmation (:mod:`skyfix.identify.confirm`) on the written tables of
-    ``sites``. Returns ({site: {track_id: confidence}} of the confirmed tracks, {site:
-    {track_id: "site:track"}}, notes)."""
+    ``sites``, then the weak aircraft tracks no other site supports. Returns ({site:
+    {track_id: confidence}} of the confirmed tracks, {site: {track_id: "site:track"}},
+    {site: [track_id]} of the unsupported tracks, notes)."""
     import pyarrow.parquet as pq
 
-    from skyfix.identify.confirm import confirm_across_sites
+    from skyfix.identify.confirm import confirm_across_sites, unsupported_tracks
 
     pos = {s.name: np.asarray(s.position_enu, float) for s in survey.sites}
     dets, tracks = {}, {}
@@ -1013,8 +1025,9 @@ def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig):
         dets[site] = pq.read_table(p).to_pandas()
         tracks[site] = pd.read_csv(tp)
     if len(dets) < 2:
-        return {}, {}, []
-    _, new_tracks, notes = confirm_across_sites(dets, tracks, pos, config.confirm)
+        return {}, {}, {}, []
+    new_dets, new_tracks, notes = confirm_across_sites(dets, tracks, pos, config.confirm)
+    unsupported, notes2 = unsupported_tracks(new_dets, new_tracks, pos, config.confirm)
     forced, by = {}, {}
     for site, t in new_tracks.items():
         cb = t["confirmed_by"].astype(object)
@@ -1022,7 +1035,7 @@ def _confirm_run(idir: Path, survey, sites: list[str], config: IdentifyConfig):
         if len(c):
             forced[site] = dict(zip(c["track_id"].astype(int), c["confidence"].astype(float)))
             by[site] = dict(zip(c["track_id"].astype(int), c["confirmed_by"].astype(str)))
-    return forced, by, notes
+    return forced, by, unsupported, notes + notes2
 
 
 def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None,
@@ -1047,23 +1060,28 @@ def _identify_one(out_dir: Path, site: str, config: IdentifyConfig, clf=None,
 
 
 def _redecide_one(out_dir: Path, site: str, config: IdentifyConfig, state: _SiteState,
-                  force_aircraft: dict[int, float], confirmed_by: dict[int, str]):
-    """decide one site again from its first pass's state with ``force_aircraft`` (see
-    :func:`identify_site`) and write it; ``confirmed_by``: {track_id: "site:track"} for the
-    tracks table's ``confirmed_by`` column. Returns (site, parquet path, summary line)."""
-    dets, tracks = _decide_site(state, config, force_aircraft)
-    p, line = _write_site(out_dir, site, dets, tracks, state.incomplete, confirmed_by)
+                  force_aircraft: dict[int, float], confirmed_by: dict[int, str],
+                  force_other: Iterable[int] = ()):
+    """decide one site again from its first pass's state with ``force_aircraft`` and
+    ``force_other`` (see :func:`identify_site`) and write it; ``confirmed_by``: {track_id:
+    "site:track"} for the tracks table's ``confirmed_by`` column (``force_other`` are its
+    ``unsupported`` ones). Returns (site, parquet path, summary line)."""
+    dets, tracks = _decide_site(state, config, force_aircraft, force_other)
+    p, line = _write_site(out_dir, site, dets, tracks, state.incomplete, confirmed_by,
+                          force_other)
     return site, p, line
 
 
 def _write_site(out_dir: Path, site: str, dets: pd.DataFrame, tracks: pd.DataFrame,
-                incomplete, confirmed_by: dict[int, str] | None = None):
+                incomplete, confirmed_by: dict[int, str] | None = None,
+                unsupported: Iterable[int] = ()):
     """Write OUT/identify/<site>.parquet and <site>_tracks.csv; returns (parquet path,
     summary line)."""
     idir = out_dir / "identify"
     if len(tracks):
         c = tracks["track_id"].map(confirmed_by or {}).astype(object)
         tracks["confirmed_by"] = c.where(c.notna(), "")
+        tracks["unsupported"] = tracks["track_id"].isin(list(unsupported))
     p = idir / f"{site}.parquet"
     _write_parquet(dets, p, complete=not incomplete)
     tp = idir / f"{site}_tracks.csv"
