@@ -37,8 +37,9 @@ class FuseConfig:
     # (< 100 m, 180 px blobs), ~1 % at 100-250 m, ~3 % (0.3-0.4 px) beyond; 0.08 (the
     # figure before that detection change) made sigma_m 4-10x the actual error. 0.03 ->
     # 0.02 (2026-12-13): ten atsugi seeds, four of them never used for tuning, 3D within
-    # 500 m 1.07 -> 0.82 m mean, within 1000 m 1.60 -> 1.27 m; no other survey worse
-    # (BENCHMARKS.md `## locate`, "Held-out seeds")
+    # 500 m 1.07 -> 0.82 m mean, within 1000 m 1.60 -> 1.27 m; none of 12 other surveys
+    # worse by more than 0.11 m; the 13-scene robustness sweep neutral (mean 1.61 -> 1.58 m,
+    # MPEG-4 2.62 -> 3.01 m) (BENCHMARKS.md `## locate`, "Held-out seeds")
     sigma_size_fraction: float = 0.02
     # correlation time of that centroid wander (the smoother's weighting of it). Measured:
     # the autocorrelation of the centroid error against truth is ~0.5 at 0.33 s on the close
