@@ -250,7 +250,7 @@ def test_band_cache_matches_the_border_band():
     from skyfix.detect.core import _band
 
     for hh, ww in [(12, 12), (13, 40), (60, 7), (5, 5), (4, 9), (3, 30)]:
-        ys, xs, A, AtA = _band(hh, ww)
+        ys, xs, A, AtA, flat = _band(hh, ww)
         band = np.zeros((hh, ww), bool)
         band[:2] = band[-2:] = True
         band[:, :2] = band[:, -2:] = True
@@ -258,6 +258,7 @@ def test_band_cache_matches_the_border_band():
         assert np.array_equal(ys, ey) and np.array_equal(xs, ex)
         assert np.array_equal(A, np.stack([np.ones(len(ex)), ex, ey], 1))
         assert np.array_equal(AtA, A.T @ A)
+        assert np.array_equal(flat, ys * ww + xs)
 
 
 def test_plane_closed_form_matches_lstsq():
@@ -266,7 +267,7 @@ def test_plane_closed_form_matches_lstsq():
 
     rng = np.random.default_rng(3)
     for hh, ww in [(12, 12), (40, 17), (150, 210)]:
-        ys, xs, A, AtA = _band(hh, ww)
+        ys, xs, A, AtA, _ = _band(hh, ww)
         z = 80 + 0.3 * xs - 0.7 * ys + rng.normal(0, 2, len(xs))
         ref = np.linalg.lstsq(A, z, rcond=None)[0]
         assert np.allclose(_plane(A, z, AtA), ref, rtol=0, atol=1e-9)

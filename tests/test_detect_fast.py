@@ -27,7 +27,7 @@ def _object_reference(det, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
     cur = gray[Y0:Y1, X0:X1].astype(np.float32)
     m = det.mask[Y0:Y1, X0:X1] > 0
     hh, ww = cur.shape
-    bys, bxs, bA, bAtA = _band(hh, ww)
+    bys, bxs, bA, bAtA, _ = _band(hh, ww)
     inside = m[bys, bxs]
     n_ring = int(np.count_nonzero(inside))
     if n_ring == len(bys):

@@ -288,16 +288,12 @@ _ARANGE_F32 = np.arange(2048, dtype=np.float32)  # ROI coordinates (larger ROIs:
 _BAND_CACHE: dict[tuple[int, int], tuple] = {}
 
 
-def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                      np.ndarray]:
     """Row-major (ys, xs) of the ``_BAND_PX`` border band of an (hh, ww) ROI, its plane
-    design matrix ``[1, x, y]`` (float64) and its normal matrix ``A.T @ A`` (for
-    :func:`_plane`), cached per ROI shape (ROIs repeat shapes a lot)."""
-    return _band_entry(hh, ww)[:4]
-
-
-def _band_entry(hh: int, ww: int) -> tuple:
-    """:func:`_band`'s cached (ys, xs, A, AtA) and the band's flat indices ``ys * ww + xs``
-    (one ``take`` on the ROI instead of a 2-D fancy index)."""
+    design matrix ``[1, x, y]`` (float64), its normal matrix ``A.T @ A`` (for
+    :func:`_plane`) and its flat indices ``ys * ww + xs`` (one ``take`` on the ROI instead
+    of a 2-D fancy index), cached per ROI shape (ROIs repeat shapes a lot)."""
     key = (hh, ww)
     hit = _BAND_CACHE.get(key)
     if hit is None:
@@ -1344,7 +1340,7 @@ class FrameDetector:
         mv = self.mask[Y0:Y1, X0:X1]
         hh, ww = g8.shape
         cur = g8.astype(np.float32)
-        _, _, bA, bAtA, bflat = _band_entry(hh, ww)
+        _, _, bA, bAtA, bflat = _band(hh, ww)
         # the usual case: no masked pixel in the ROI (then every mask test below is true)
         full = self._unmasked(X0, Y0, X1, Y1)
         inside = None if full else mv.take(bflat) > 0
