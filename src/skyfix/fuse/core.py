@@ -551,15 +551,13 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
     members = [extent_consistency(m, site_names, o, cfg) for m in members]
     # a second (aspect) pass repeats the first's messages about groups it cannot locate
     # a first pass before the aspect correction only sets the views: no orientation term
-    located, offsets_df = _fuse_members(members, site_names, o, cfg,
-                                        ori if cfg.aspect_model == "none" else 0 * ori,
-                                        quiet=cfg.aspect_model != "none")
+    ori1 = ori if cfg.aspect_model == "none" else 0 * ori
+    quiet1 = cfg.aspect_model != "none"
+    located, offsets_df = _fuse_members(members, site_names, o, cfg, ori1, quiet=quiet1)
     stitched = _stitch(members, located, cfg)
     if stitched is not None:
         members = stitched
-        located, offsets_df = _fuse_members(members, site_names, o, cfg,
-                                            ori if cfg.aspect_model == "none" else 0 * ori,
-                                            quiet=cfg.aspect_model != "none")
+        located, offsets_df = _fuse_members(members, site_names, o, cfg, ori1, quiet=quiet1)
     # a group the first pass locates hovering: its rays without the occlusion sigma
     slow = [f is not None and np.nanmedian(np.linalg.norm(f[0].v_enu, axis=-1))
             < HOVER_SPEED_MPS for f in located]
@@ -604,6 +602,10 @@ def fuse_tracks(tracks: list[RayTrack], site_names: list[str], sites_enu,
                       None if orientation_sigma_rad is None else ori)
 
 
+STITCH_SPEED_RATIO = 0.7   # two stitched tracks' speeds agree within this factor (both ways)
+STITCH_ANGLE_DEG = 20.0    # ... and their directions within this angle
+
+
 def _joins(a: FusedTrack, b: FusedTrack, cfg) -> bool:
     """Whether located track ``b`` continues ``a`` (see ``FuseConfig.stitch_gap_s``)."""
     ta, tb = a.t_s, b.t_s
@@ -615,9 +617,9 @@ def _joins(a: FusedTrack, b: FusedTrack, cfg) -> bool:
             and np.isfinite(vb).all()):
         return False
     sa, sb = float(np.linalg.norm(va)), float(np.linalg.norm(vb))
-    if sa <= 0 or sb <= 0 or not 0.7 <= sb / sa <= 1 / 0.7:
+    if sa <= 0 or sb <= 0 or not STITCH_SPEED_RATIO <= sb / sa <= 1 / STITCH_SPEED_RATIO:
         return False
-    if va @ vb < np.cos(np.radians(20.0)) * sa * sb:
+    if va @ vb < np.cos(np.radians(STITCH_ANGLE_DEG)) * sa * sb:
         return False
     miss = float(np.linalg.norm(pa + va * gap - pb))
     sig = float(np.sqrt(np.trace(a.cov_p[-1]) + np.trace(b.cov_p[0])))
