@@ -659,8 +659,9 @@ def identify_site(df: pd.DataFrame, config: IdentifyConfig | None = None,
 @dataclass
 class _SiteState:
     """What :func:`identify_site` (method "track") computes before its decision; none of it
-    depends on ``force_aircraft``. :func:`_decide_site` decides from it as often as needed
-    (the cross-site confirmation decides a site again with the confirmed tracks as aircraft)
+    depends on ``force_aircraft`` or ``force_other``. :func:`_decide_site` decides from it as
+    often as needed (the cross-site confirmation decides a site again with the confirmed
+    tracks as aircraft and the unsupported ones as other)
     and changes nothing in it. It holds no crops (the CNN has voted): about 200 bytes a
     detection, where the detection table with its crops has some 3 KiB."""
 
