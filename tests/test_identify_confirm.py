@@ -128,6 +128,10 @@ def test_confirm_config_from_toml_keys():
         IdentifyConfig.from_dict({"confirm": {"min_spead_mps": 25}})
     with pytest.raises(ConfigError, match="confirm.min_cnn_prob"):
         IdentifyConfig.from_dict({"confirm": {"min_cnn_prob": 1.5}})
+    off = IdentifyConfig.from_dict({"confirm": {"weak_confidence": 0}})
+    assert off.confirm.weak_confidence == 0
+    with pytest.raises(ConfigError, match="confirm.weak_confidence"):
+        IdentifyConfig.from_dict({"confirm": {"weak_confidence": 1.2}})
     with pytest.raises(ConfigError, match="confirm.enabled"):
         IdentifyConfig.from_dict({"confirm": {"enabled": 1}})
 
