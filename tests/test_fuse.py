@@ -516,6 +516,9 @@ def test_fuse_config_errors_name_the_key():
         FuseConfig.from_dict({"max_gap_s": "x"}, "survey.toml")
     with pytest.raises(ConfigError, match="fuse.smoother"):
         FuseConfig.from_dict({"smoother": "kalman"})
+    with pytest.raises(ConfigError, match="fuse.refine_reference.*'refused' or 'triangulated'"):
+        FuseConfig.from_dict({"refine_reference": "joint"}, "survey.toml")
+    assert FuseConfig.from_dict({"refine_reference": "triangulated"}).refine_reference == "triangulated"
     assert FuseConfig.from_dict({"reference_site": "mean", "epoch_step_s": 0.1}).epoch_step_s == 0.1
 
 

@@ -1,7 +1,5 @@
 """locate's fuse refines a bumped site's heading/tilt from the other sites (3+ sites only)."""
 
-import math
-
 import numpy as np
 import pytest
 import pyarrow as pa
@@ -25,11 +23,14 @@ def _truth(t):
     return np.where((t < T0 + 35)[:, None], a, b)
 
 
-def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | None = None):
+def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | None = None,
+          clock_s: dict | None = None, tilt: dict | None = None, passes: int = 2):
     """Survey whose camera.toml says heading 0; site tables from the cameras as they are
     (``bumped[name]`` degrees of heading off); rays computed through the written camera,
     as the detect stage does. ``stated[name]``: (heading_sigma_deg, tilt_sigma_deg) written
-    in that site's camera.toml."""
+    in that site's camera.toml. ``clock_s[name]``: that site's clock offset (stamp = true
+    time + offset); ``tilt[name]``: (tilt_deg, tilt_azimuth_deg) of its actual camera;
+    ``passes``: 1 for the first pass only."""
     rng = np.random.default_rng(seed)
     written = Camera(Equidistant(4.807, 479.5, 479.5), 960, 960, heading_deg=0.0)
     lines = ['name = "t"', "[origin]", f"lat_deg = {ORIGIN.lat_deg}",
@@ -50,15 +51,18 @@ def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | 
     out = tmp_path / "OUT"
     (out / "identify").mkdir(parents=True)
     t = np.concatenate([T0 + np.arange(0.0, 30.0, 1 / 15), T0 + np.arange(40.0, 70.0, 1 / 15)])
+    t = t[:t.size // 2] if passes == 1 else t
     P = _truth(t)
     for s in survey.sites:
-        actual = written.with_orientation(bumped.get(s.name, 0.0))
+        actual = written.with_orientation(bumped.get(s.name, 0.0),
+                                          *(tilt or {}).get(s.name, (0.0, 0.0)))
         u, v = actual.enu_to_pixel(P - s.position_enu)
         u = u + rng.normal(0, 0.3, u.size)
         v = v + rng.normal(0, 0.3, v.size)
         ray = written.pixel_to_ray_enu(u, v)
         n = t.size
-        pq.write_table(pa.table({"t_unix_s": t, "u_px": u, "v_px": v, "ray_e": ray[:, 0],
+        stamp = t + (clock_s or {}).get(s.name, 0.0)
+        pq.write_table(pa.table({"t_unix_s": stamp, "u_px": u, "v_px": v, "ray_e": ray[:, 0],
                                  "ray_n": ray[:, 1], "ray_u": ray[:, 2],
                                  "track_id": np.where(t < T0 + 35, 1, 2), "class": ["aircraft"] * n,
                                  "confidence": np.full(n, 0.99)}),
@@ -146,7 +150,10 @@ def test_insane_correction_reported_not_applied(tmp_path):
     assert "site C: orientation correction NOT applied" in s and "refine_max_deg" in s
 
 
-def test_reference_site_bumped_clock_held(tmp_path):
+def test_reference_site_bumped_stays_the_reference(tmp_path):
+    """The bumped site is the clock reference. Its reference points come from the other two
+    fused alone, in their own clock, so its clock against theirs is fitted with the heading;
+    on the survey's clock it stays the reference (offset 0)."""
     out, survey = build(tmp_path, {"A": 1.5})
     fuse_run(out, survey)
     cam = load_camera_toml(out / "fuse" / "A.camera.refined.toml")
@@ -155,4 +162,34 @@ def test_reference_site_bumped_clock_held(tmp_path):
 
     o = pd.read_csv(out / "fuse" / "orientation.csv")
     row = o[o.applied].iloc[0]
-    assert row.site == "A" and row.offset_s == 0.0 and np.isnan(row.corr_heading_offset)
+    assert row.site == "A" and row.offset_s == 0.0 and np.isfinite(row.corr_heading_offset)
+    clocks = pd.read_csv(out / "fuse" / "clock_offsets.csv").set_index("site")
+    assert bool(clocks.loc["A", "reference"]) and clocks.loc["A", "offset_s"] == 0.0
+    assert (clocks.offset_s.abs() < 0.005).all()   # the truth has no clock offsets
+
+
+def test_one_pass_bump_refit_to_the_others_fused_alone(tmp_path):
+    """One straight pass, C bumped (1.5 deg heading, 1 deg tilt) and clocks off (B -40 ms,
+    C -15 ms). The joint fit drags the clocks; points triangulated with those clocks
+    (``refine_reference = "triangulated"``) carry the drag into C's reference, so C's
+    clock stays >5 ms off and the track ~1 m. Refitted to A and B fused alone, C's
+    orientation and every clock come back."""
+    clock = {"B": -0.040, "C": -0.015}
+    kw = dict(clock_s=clock, tilt={"C": (1.0, 45.0)}, passes=1)
+    runs = {}
+    for mode in ("refused", "triangulated"):
+        out, survey = build(tmp_path / mode, {"C": 1.5}, **kw)
+        traj = fuse_run(out, survey, config={"refine_reference": mode})
+        import pandas as pd
+
+        off = pd.read_csv(out / "fuse" / "clock_offsets.csv").set_index("site").offset_s
+        runs[mode] = (_rms_3d(traj), load_camera_toml(out / "fuse" / "C.camera.refined.toml"),
+                      off)
+    err, cam, off = runs["refused"]
+    assert abs(cam.heading_deg - 1.5) < 0.05
+    assert abs(cam.tilt_deg - 1.0) < 0.05 and abs(cam.tilt_azimuth_deg - 45.0) < 5.0
+    for site, truth in clock.items():
+        assert abs(off[site] - truth) < 0.003
+    assert err < 0.5
+    err_t, _, off_t = runs["triangulated"]
+    assert abs(off_t["C"] - clock["C"]) > 0.005 and err_t > 2 * err

@@ -35,7 +35,7 @@ from skyfix.calibrate._io import read_numeric_csv, read_table
 from skyfix.calibrate.orientation import ObservationSet, fit_orientation
 from skyfix.errors import DataError, SkyfixError
 
-__all__ = ["SiteCheck", "CheckDetail", "check_run", "check_run_detail"]
+__all__ = ["SiteCheck", "CheckDetail", "check_run", "check_run_detail", "pair_detections"]
 
 
 @dataclass
@@ -98,6 +98,50 @@ def _camera_of(site, out: Path):
     raise SkyfixError(f"site {site.name}: camera.toml has no center_px and {p} is missing")
 
 
+def pair_detections(det: dict, cam, pos_enu: np.ndarray, tracks: list, offset_s: float, *,
+                    gate_px: float = 40.0, max_gap_s: float = 2.0) -> dict:
+    """Pair one site's detections with located tracks (the nearest in the image).
+
+    Parameters
+    ----------
+    det : ``t_unix_s`` (site stamps, s), ``u_px``, ``v_px`` arrays of the detections
+    cam : the site's :class:`skyfix.camera.Camera`; ``pos_enu`` its ENU position (m)
+    tracks : ``(track_id, t_s, p_enu)`` per located track: reference-clock times (s) and
+        (n, 3) ENU points (m), sorted by time
+    offset_s : the site's clock offset (stamp = reference time + offset)
+    gate_px : largest distance (px) between a detection and its track's projection
+    max_gap_s : a track is not interpolated across a gap longer than this (s)
+
+    Returns
+    -------
+    dict with the paired detections' ``t`` (reference clock, s), ``u``, ``v`` (px), ``k``
+    (index into ``tracks``), ``p`` (the track's ENU point there, m), ``ray`` (ENU unit rays),
+    ``cam`` and ``pos`` (see :class:`CheckDetail`).
+    """
+    t_ref = det["t_unix_s"] - offset_s
+    u, v = det["u_px"], det["v_px"]
+    best_d = np.full(u.size, np.inf)
+    best_p = np.full((u.size, 3), np.nan)
+    best_k = np.full(u.size, -1)
+    for ti, (_, tt, pp) in enumerate(tracks):
+        if tt.size < 2:
+            continue
+        j = np.clip(np.searchsorted(tt, t_ref), 1, tt.size - 1)
+        inside = (t_ref >= tt[0]) & (t_ref <= tt[-1]) & ((tt[j] - tt[j - 1]) <= max_gap_s)
+        if not inside.any():
+            continue
+        p = np.stack([np.interp(t_ref, tt, pp[:, k]) for k in range(3)], -1)
+        pu, pv = cam.enu_to_pixel(p - pos_enu)
+        dist = np.where(inside, np.hypot(pu - u, pv - v), np.inf)
+        better = dist < best_d
+        best_d[better] = dist[better]
+        best_p[better] = p[better]
+        best_k[better] = ti
+    m = best_d <= gate_px
+    return dict(t=t_ref[m], u=u[m], v=v[m], p=best_p[m], k=best_k[m], cam=cam,
+                ray=cam.pixel_to_ray_enu(u[m], v[m]), pos=pos_enu)
+
+
 @dataclass
 class CheckDetail:
     """Result of :func:`check_run_detail`: the per-site checks and what they were made of.
@@ -129,26 +173,29 @@ def check_run(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: floa
 def check_run_detail(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_s: float = 2.0,
                      rms_threshold_deg: float = 1.0, bias_threshold_deg: float = 0.15,
                      min_points: int = 20, cameras: dict | None = None,
-                     offsets: dict | None = None) -> CheckDetail:
+                     offsets: dict | None = None, tracks: list | None = None) -> CheckDetail:
     """:func:`check_run` with the paired detections and references (:class:`CheckDetail`).
 
     ``cameras``: optional ``{site: Camera}`` used instead of the survey's (a refined one);
-    ``offsets``: optional ``{site: offset_s}`` replacing those of fuse/clock_offsets.csv.
+    ``offsets``: optional ``{site: offset_s}`` replacing those of fuse/clock_offsets.csv;
+    ``tracks``: optional located tracks replacing OUT/trajectory.csv, as ``(track_id, t_s,
+    p_enu)`` (:func:`pair_detections`).
     """
     out = Path(out)
     cameras = cameras or {}
-    traj_path = out / "trajectory.csv"
-    if not traj_path.is_file():
-        raise SkyfixError(f"{traj_path} not found: run 'skyfix locate' first")
-    from skyfix.trajectory import read_trajectory_csv
-
-    traj = read_trajectory_csv(traj_path)
     offsets = {**_clock_offsets(out), **(offsets or {})}
-    tracks = []
-    for tid, g in traj.groupby("track_id"):
-        g = g.sort_values("t_unix_s")
-        tracks.append((int(tid), g["t_unix_s"].to_numpy(float),
-                       g[["east_m", "north_m", "up_m"]].to_numpy(float)))
+    if tracks is None:
+        traj_path = out / "trajectory.csv"
+        if not traj_path.is_file():
+            raise SkyfixError(f"{traj_path} not found: run 'skyfix locate' first")
+        from skyfix.trajectory import read_trajectory_csv
+
+        traj = read_trajectory_csv(traj_path)
+        tracks = []
+        for tid, g in traj.groupby("track_id"):
+            g = g.sort_values("t_unix_s")
+            tracks.append((int(tid), g["t_unix_s"].to_numpy(float),
+                           g[["east_m", "north_m", "up_m"]].to_numpy(float)))
     # 1. pair every site's aircraft detections with the located trajectories
     matched = {}
     for site in survey.sites:
@@ -156,28 +203,9 @@ def check_run_detail(out: str | Path, survey, *, gate_px: float = 40.0, max_gap_
         if det is None or not det["t_unix_s"].size or not tracks:
             continue
         cam = cameras.get(site.name) or _camera_of(site, out)
-        t_ref = det["t_unix_s"] - offsets.get(site.name, 0.0)
-        u, v = det["u_px"], det["v_px"]
-        best_d = np.full(u.size, np.inf)
-        best_p = np.full((u.size, 3), np.nan)
-        best_k = np.full(u.size, -1)
-        for ti, (_, tt, pp) in enumerate(tracks):
-            if tt.size < 2:
-                continue
-            j = np.clip(np.searchsorted(tt, t_ref), 1, tt.size - 1)
-            inside = (t_ref >= tt[0]) & (t_ref <= tt[-1]) & ((tt[j] - tt[j - 1]) <= max_gap_s)
-            if not inside.any():
-                continue
-            p = np.stack([np.interp(t_ref, tt, pp[:, k]) for k in range(3)], -1)
-            pu, pv = cam.enu_to_pixel(p - site.position_enu)
-            dist = np.where(inside, np.hypot(pu - u, pv - v), np.inf)
-            better = dist < best_d
-            best_d[better] = dist[better]
-            best_p[better] = p[better]
-            best_k[better] = ti
-        m = best_d <= gate_px
-        matched[site.name] = dict(t=t_ref[m], u=u[m], v=v[m], p=best_p[m], k=best_k[m], cam=cam,
-                                  ray=cam.pixel_to_ray_enu(u[m], v[m]), pos=site.position_enu)
+        matched[site.name] = pair_detections(det, cam, site.position_enu, tracks,
+                                             offsets.get(site.name, 0.0), gate_px=gate_px,
+                                             max_gap_s=max_gap_s)
     # 2. with three or more sites, locate each site's detections from the OTHER sites only
     # (leave one site out), so a bumped camera cannot pull the reference toward itself
     loo = len([s for s in matched.values() if s["t"].size >= min_points]) >= 3

@@ -139,10 +139,15 @@ class FuseConfig:
     # reported, not applied
     refine_max_sigma_deg: float = 0.2
     # also the lens centre (prior sigma refine_center_sigma_px about the current centre), used
-    # only where fit_orientation finds it separable from the tilt. Off: on aircraft passes it
-    # rarely is, and where the test passed it still traded off with the tilt (synthetic
-    # three-site case, tests/test_fuse_orientation.py: tilt 0.17 deg off with it, 0.01 without)
-    refine_center: bool = False
+    # only where fit_orientation finds it separable from the tilt (on three_sites seeds 1, 3
+    # and 11 it was, within 0.4 px of the truth; on seeds 0 and 4 it was held)
+    refine_center: bool = True
+    # the points a suspect site's orientation is refitted to: "refused", the other sites fused
+    # again without it, their clocks estimated without it too, and each hypothesis scored by
+    # fusing the whole survey again with it (docs/fuse.md); "triangulated", the other sites'
+    # rays triangulated with the clock offsets of the fusion that included it (faster, but a
+    # bumped site's dragged clocks enter its own reference: BENCHMARKS.md, locate)
+    refine_reference: str = "refused"
     refine_center_sigma_px: float = 3.0
     # smoothing
     smoother: str = "rts"
@@ -210,6 +215,9 @@ class FuseConfig:
             elif key == "smoother":
                 if value not in ("rts", "none"):
                     raise ConfigError(file, full, "'rts' or 'none'", value)
+            elif key == "refine_reference":
+                if value not in ("refused", "triangulated"):
+                    raise ConfigError(file, full, "'refused' or 'triangulated'", value)
             elif key == "aspect_model":
                 if value not in ("jet", "prop", "helicopter", "none"):
                     raise ConfigError(file, full, "'jet', 'prop', 'helicopter' or 'none'", value)

@@ -87,6 +87,8 @@ class FuseResult:
     sites_enu: np.ndarray
     n_site_tracks: dict = field(default_factory=dict)
     orientation_sigma_rad: np.ndarray | None = None  # (N, 3) as given to fuse_tracks
+    log_records: list = field(default_factory=list)  # held while it was a trial fusion
+    #                                                  (skyfix.fuse.orientation)
 
 
 def triangulate_robust(origins, rays, sigma, valid, config: FuseConfig

@@ -21,9 +21,11 @@ clocks are no longer dragged), up to ``refine_max_passes`` times.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -84,11 +86,21 @@ class OrientationRefinement:
              f"{self.sigma_tilt_e_deg:.3f}, north {self.tilt_n_deg:+.3f} +- "
              f"{self.sigma_tilt_n_deg:.3f}); ray RMS {self.rms_before_deg:.3f} -> "
              f"{self.rms_after_deg:.3f} deg over {self.n} detections")
-        if math.isfinite(self.corr_heading_offset):
+        if math.isfinite(self.corr_heading_offset) and self.extra.get("is_reference"):
+            s += (f"; fitted jointly with its clock against the other sites' (+- "
+                  f"{1e3 * self.sigma_offset_s:.1f} ms, correlation with heading "
+                  f"{self.corr_heading_offset:+.2f}; it stays the clock reference)")
+        elif math.isfinite(self.corr_heading_offset):
             s += (f"; fitted jointly with its clock offset ({1e3 * self.offset_s:+.1f} +- "
                   f"{1e3 * self.sigma_offset_s:.1f} ms, correlation with heading "
                   f"{self.corr_heading_offset:+.2f})")
         s += f"; gate (calibrate check flags): {self.check_reason}."
+        scored = self.extra.get("scored", {})
+        if not self.applied and len(scored) > 1:
+            s += (" Hypotheses scored (all sites' consistency with each refitted, now "
+                  f"{self.extra.get('consistency_before_deg', math.nan):.3f} deg): "
+                  + ", ".join(f"{k} {v:.3f}" for k, v in sorted(scored.items(),
+                                                                key=lambda kv: kv[1])) + ".")
         if self.applied:
             s += (f" Rays recomputed through fuse/{self.site}.camera.refined.toml: RECALIBRATE "
                   "this camera (skyfix calibrate) or copy that file to its camera.toml.")
@@ -215,6 +227,88 @@ def consistency_deg(det) -> float:
     return math.sqrt(sq / n) if n else math.nan
 
 
+class _Held(logging.Handler):
+    """Holds the log records of a trial fusion instead of showing them."""
+
+    def __init__(self):
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+@contextlib.contextmanager
+def _held_log():
+    """Hold what the hypothesis fusions log (an unobservable clock, an unlocated pair): it is
+    about a trial, not the run. Yields the held records, to be replayed (``log.handle``)
+    should that fusion become the run's."""
+    h = _Held()
+    handlers, propagate = log.handlers[:], log.propagate
+    log.handlers, log.propagate = [h], False
+    try:
+        yield h.records
+    finally:
+        log.handlers, log.propagate = handlers, propagate
+
+
+def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict,
+                   all_tracks: list) -> tuple[dict, float, float] | None:
+    """A site's detections paired with the aircraft that the OTHER sites alone locate.
+
+    The other sites' tracks are fused again without ``site`` (their clocks estimated
+    without it too), so that neither a bumped camera's rays nor the clock offsets they drag
+    enter its reference. Returns ``(S, offset0_s, base_s)``: ``S`` the paired detections
+    (:func:`skyfix.calibrate.check.pair_detections`, times in the clock of the fusion's
+    reference site), the site's offset against that clock (s, from ``offsets``), and that
+    clock's own offset in ``offsets`` (stamp = survey reference time + base_s). None when
+    fewer than two other sites remain or they locate nothing.
+    """
+    from skyfix.calibrate.check import _camera_of, _site_detections, pair_detections
+    from skyfix.fuse.core import fuse_tracks
+    from skyfix.fuse.run import orientation_sigma
+
+    idx = [k for k, s in enumerate(survey.sites) if s.name != site]
+    if len(idx) < 2:
+        return None
+    names = [survey.sites[k].name for k in idx]
+    others = [t for t in all_tracks if t.site != site]
+    det = _site_detections(Path(out_dir), site)
+    if not others or det is None or not det["t_unix_s"].size:
+        return None
+    with _held_log():
+        res = fuse_tracks(others, names, survey.sites_enu[idx], cfg,
+                          orientation_sigma(survey, out_dir, cameras)[idx])
+    if not res.tracks:
+        return None
+    ref_rows = res.offsets[res.offsets.reference.astype(bool)]
+    base_s = offsets.get(str(ref_rows.site.iloc[0]), 0.0) if len(ref_rows) else 0.0
+    offset0_s = offsets.get(site, 0.0) - base_s
+    tracks = [(ft.track_id, ft.t_s, ft.p_enu) for ft in res.tracks]
+    sobj = next(s for s in survey.sites if s.name == site)
+    cam = cameras.get(site) or _camera_of(sobj, Path(out_dir))
+    S = pair_detections(det, cam, sobj.position_enu, tracks, offset0_s)
+    return (S, offset0_s, base_s) if S["t"].size else None
+
+
+def _refused_check(out_dir, survey, cfg, cameras: dict):
+    """The check of the survey fused again with ``cameras`` (every clock estimated again),
+    and that fusion (:class:`skyfix.fuse.core.FuseResult`, what it logged held in its
+    ``log_records``)."""
+    from skyfix.calibrate.check import check_run_detail
+    from skyfix.fuse.core import fuse_tracks
+    from skyfix.fuse.run import load_site_tracks, orientation_sigma
+
+    with _held_log() as records:
+        res = fuse_tracks(load_site_tracks(out_dir, survey, cfg, cameras),
+                          [s.name for s in survey.sites], survey.sites_enu, cfg,
+                          orientation_sigma(survey, out_dir, cameras))
+    res.log_records = records
+    offsets = {str(s): float(o) for s, o in zip(res.offsets.site, res.offsets.offset_s)}
+    return check_run_detail(out_dir, survey, cameras=cameras, offsets=offsets,
+                            tracks=[(ft.track_id, ft.t_s, ft.p_enu) for ft in res.tracks]), res
+
+
 def find_refinement(out_dir, survey, cfg, reference_site: str | None,
                     cameras: dict) -> OrientationRefinement | None:
     """Check run ``out_dir`` (written) and refine the site whose correction explains most.
@@ -232,6 +326,7 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
     when nothing passes.
     """
     from skyfix.calibrate.check import check_run_detail
+    from skyfix.fuse.run import load_site_tracks
 
     if len(survey.sites) < 3:
         return None
@@ -246,7 +341,10 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
     if not flagged and not cameras:
         return None   # the gate: no site's residuals carry a significant bias
     base = consistency_deg(det)
-    best = None
+    refused = cfg.refine_reference == "refused"
+    all_tracks = load_site_tracks(out_dir, survey, cfg, cameras) if refused else None
+    center = cfg.refine_center_sigma_px if cfg.refine_center else None
+    hyps = []
     for r in det.results:
         S = det.matched.get(r.site)
         if not r.n or S is None or "p_loo" not in S:
@@ -256,45 +354,93 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
         off = det.offsets.get(r.site, 0.0)
         is_ref = reference_site is not None and r.site == reference_site
         try:
-            ref = refine_site_orientation(
-                S, S["p_loo"], off, fit_offset=not is_ref, site=r.site,
-                center_sigma_px=cfg.refine_center_sigma_px if cfg.refine_center else None)
-            d2 = check_run_detail(out_dir, survey, cameras={**cameras, r.site: ref.camera},
-                                  offsets={r.site: ref.offset_s})
+            loo = (_loo_reference(out_dir, survey, cfg, cameras, r.site, det.offsets, all_tracks)
+                   if refused else None)
+            if loo is not None:
+                # its clock against the fusion of the others, whose reference clock need
+                # not be the survey's: always fitted, then put back on the survey's clock
+                S2, off2, base_s = loo
+                ref = refine_site_orientation(S2, S2["p"], off2, fit_offset=True,
+                                              site=r.site, center_sigma_px=center)
+                ref.offset_s = 0.0 if is_ref else ref.offset_s + base_s
+            else:
+                ref = refine_site_orientation(S, S["p_loo"], off, fit_offset=not is_ref,
+                                              site=r.site, center_sigma_px=center)
         except SkyfixError as exc:
             log.warning("site %s: orientation refit failed: %s", r.site, exc)
             continue
-        ref.extra.update(consistency_before_deg=base, consistency_after_deg=consistency_deg(d2))
-        log.info("orientation hypothesis %s: consistency %.3f -> %.3f deg", r.site, base,
-                 ref.extra["consistency_after_deg"])
-        if best is None or ref.extra["consistency_after_deg"] < best.extra["consistency_after_deg"]:
-            best = ref
-    if best is None:
+        ref.reason = _gate_reason(ref, cfg)
+        ref.extra.update(consistency_before_deg=base, is_reference=is_ref)
+        hyps.append(ref)
+    if not hyps:
         return None
-    ref = best
+    # score: the pooled consistency of all sites with the hypothesis applied. "refused":
+    # the whole survey fused again with it (every clock estimated again). A correction below
+    # the gate is not scored there: it leaves the sites as they are (its score would be the
+    # current consistency, which an applied one must beat by 1 %). One too large or too
+    # uncertain is: should it explain the most, nothing is applied
+    for ref in hyps:
+        if refused and ref.extra["gate"] == "small":
+            continue
+        cams = {**cameras, ref.site: ref.camera}
+        try:
+            if refused:
+                d2, ref.extra["fused"] = _refused_check(out_dir, survey, cfg, cams)
+            else:
+                d2 = check_run_detail(out_dir, survey, cameras=cams,
+                                      offsets={ref.site: ref.offset_s})
+        except SkyfixError as exc:
+            log.warning("site %s: orientation hypothesis not scored: %s", ref.site, exc)
+            ref.reason = f"not scored: {exc}"
+            continue
+        ref.extra["consistency_after_deg"] = consistency_deg(d2)
+        log.info("orientation hypothesis %s: consistency %.3f -> %.3f deg", ref.site, base,
+                 ref.extra["consistency_after_deg"])
+    scored = [h for h in hyps if "consistency_after_deg" in h.extra]
+    if scored:
+        ref = min(scored, key=lambda h: h.extra["consistency_after_deg"])
+    else:   # none passes the gate: report the most significant
+        ref = max(hyps, key=lambda h: h.extra["significance"])
+    for h in hyps:
+        if h is not ref:
+            h.extra.pop("fused", None)
+    ref.extra["scored"] = {h.site: h.extra["consistency_after_deg"] for h in scored}
     ref.check_reason = "; ".join(f"{f.site}: {f.reason}" for f in flagged) or "refit pass"
-    big = max(abs(ref.delta_heading_deg),
-              math.hypot(ref.tilt_e_deg - ref.extra["tilt_before_e_deg"],
-                         ref.tilt_n_deg - ref.extra["tilt_before_n_deg"]))
-    dt = math.hypot(ref.tilt_e_deg - ref.extra["tilt_before_e_deg"],
-                    ref.tilt_n_deg - ref.extra["tilt_before_n_deg"])
-    sig = max(abs(ref.delta_heading_deg) / max(ref.sigma_heading_deg, 1e-9),
-              dt / max(ref.sigma_tilt_e_deg, ref.sigma_tilt_n_deg, 1e-9))
-    min_deg = 0.15   # check.py's bias threshold, in every pass: smaller ones did not help
-    worst_sigma = max(ref.sigma_heading_deg, ref.sigma_tilt_e_deg, ref.sigma_tilt_n_deg)
-    if big > cfg.refine_max_deg:
-        ref.reason = f"correction {big:.2f} deg exceeds fuse.refine_max_deg = {cfg.refine_max_deg}"
-    elif not worst_sigma <= cfg.refine_max_sigma_deg:
-        ref.reason = (f"too uncertain: sigma {worst_sigma:.3f} deg > fuse.refine_max_sigma_deg"
-                      f" = {cfg.refine_max_sigma_deg} (too few detections seen by the others)")
-    elif big < min_deg or sig < 3:
-        ref.reason = (f"correction {big:.3f} deg at {sig:.1f} sigma: below the gate "
-                      f"({min_deg} deg at 3 sigma)")
-    elif not ref.extra["consistency_after_deg"] < 0.99 * base:
-        ref.reason = (f"the refit does not make the sites more consistent ({base:.3f} -> "
-                      f"{ref.extra['consistency_after_deg']:.3f} deg)")
-    else:
-        ref.applied = True
+    if not ref.reason:
+        after = ref.extra["consistency_after_deg"]
+        if not after < 0.99 * base:
+            ref.reason = (f"the refit does not make the sites more consistent ({base:.3f} -> "
+                          f"{after:.3f} deg)")
+        else:
+            ref.applied = True
     if not ref.applied:
         ref.camera = None
+        ref.extra.pop("fused", None)
     return ref
+
+
+def _gate_reason(ref: OrientationRefinement, cfg) -> str:
+    """Why a refit may not be applied ("" when it passes): too large, too uncertain, or
+    below check.py's bias threshold (0.15 deg) at 3 sigma. Stores its significance and the
+    gate's kind ("", "large", "uncertain", "small") in ``ref.extra``."""
+    dt = math.hypot(ref.tilt_e_deg - ref.extra["tilt_before_e_deg"],
+                    ref.tilt_n_deg - ref.extra["tilt_before_n_deg"])
+    big = max(abs(ref.delta_heading_deg), dt)
+    sig = max(abs(ref.delta_heading_deg) / max(ref.sigma_heading_deg, 1e-9),
+              dt / max(ref.sigma_tilt_e_deg, ref.sigma_tilt_n_deg, 1e-9))
+    ref.extra["significance"] = sig
+    min_deg = 0.15   # check.py's bias threshold, in every pass: smaller ones did not help
+    worst_sigma = max(ref.sigma_heading_deg, ref.sigma_tilt_e_deg, ref.sigma_tilt_n_deg)
+    ref.extra["gate"] = ""
+    if big > cfg.refine_max_deg:
+        ref.extra["gate"] = "large"
+        return f"correction {big:.2f} deg exceeds fuse.refine_max_deg = {cfg.refine_max_deg}"
+    if not worst_sigma <= cfg.refine_max_sigma_deg:
+        ref.extra["gate"] = "uncertain"
+        return (f"too uncertain: sigma {worst_sigma:.3f} deg > fuse.refine_max_sigma_deg"
+                f" = {cfg.refine_max_sigma_deg} (too few detections seen by the others)")
+    if big < min_deg or sig < 3:
+        ref.extra["gate"] = "small"
+        return (f"correction {big:.3f} deg at {sig:.1f} sigma: below the gate "
+                f"({min_deg} deg at 3 sigma)")
+    return ""

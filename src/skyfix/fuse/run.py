@@ -280,9 +280,13 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
         if not r.applied:
             break
         cameras[r.site] = r.camera
-        tracks = load_site_tracks(out_dir, survey, cfg, cameras)
-        result = fuse_tracks(tracks, names, survey.sites_enu, cfg,
-                             orientation_sigma(survey, out_dir, cameras))
+        result = r.extra.pop("fused", None)   # the fusion that scored it, when it made one
+        for rec in result.log_records if result is not None else ():
+            log.handle(rec)
+        if result is None:
+            tracks = load_site_tracks(out_dir, survey, cfg, cameras)
+            result = fuse_tracks(tracks, names, survey.sites_enu, cfg,
+                                 orientation_sigma(survey, out_dir, cameras))
         traj = write_outputs(out_dir, survey, result, time.perf_counter() - t0)
         if abs(r.delta_heading_deg) < 3 * r.sigma_heading_deg and max(
                 abs(r.tilt_e_deg - r.extra["tilt_before_e_deg"]),
@@ -309,8 +313,12 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
                    "consistency_after_deg": r.extra.get("consistency_after_deg", np.nan)}
                   for i, r in enumerate(refinements)]).to_csv(
         fdir / "orientation.csv", index=False, float_format="%.6f")
+    # a site never refined whose only hypothesis, after another site's refinement, was a
+    # correction below the gate is consistent with the others: no warning line for it
+    quiet = {r.site for r in refinements if not r.applied and r.extra.get("gate") == "small"
+             and cameras and r.site not in cameras}
     notes = [_refinement_note(site, [r for r in refinements if r.site == site], cameras)
-             for site in dict.fromkeys(r.site for r in refinements)]
+             for site in dict.fromkeys(r.site for r in refinements) if site not in quiet]
     for n in notes:
         log.warning("%s", n)
     # the last pass wrote every output: only the summary gains the notes
