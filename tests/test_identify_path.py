@@ -93,3 +93,20 @@ def test_size_ratio_keeps_tiny_blobs_off_a_huge_aircrafts_path():
     rays2 = np.vstack([rays[:2], _ray(10, 30.5), _ray(10, 29.5)])
     assert gated_path(t2, rays2, size, tid, [5], on).tolist() == [-1, -1, -1, 5]
     assert gated_path(t2, rays2, size, tid, [5], off).tolist() == [-1, -1, 5, 5]
+
+
+def test_a_bird_beside_a_close_aircraft_is_not_its_part():
+    """A close aircraft (18 deg blob) whose track ended, its next blob untracked and 6 deg
+    behind the extrapolated direction (the pass curves); a bird 11 deg from the aircraft but
+    nearer the prediction. Both pass the gate (half the aircraft's size is in its radius);
+    only the blob of the aircraft's size is the aircraft, and the bird does not touch it
+    (atsugi seed 12, site A frames 460-471: 10 bird detections labelled aircraft)."""
+    t = np.r_[np.arange(11) / 10, 1.1, 1.1]
+    rays = np.vstack([_ray(10 * ti, 20) for ti in t[:11]] + [_ray(4.5, 20), _ray(16, 20)])
+    size = np.radians(np.r_[np.full(11, 18.0), 18.0, 0.6])
+    tid = np.r_[np.full(11, 5), -1, -1]
+    owner = gated_path(t, rays, size, tid, [5], DecisionConfig())
+    assert owner[-2:].tolist() == [5, -1]
+    # a second blob that touches the aircraft's (a split image) stays its part
+    rays2 = np.vstack([rays[:12], _ray(12.0, 20)])
+    assert gated_path(t, rays2, size, tid, [5], DecisionConfig())[-2:].tolist() == [5, 5]

@@ -198,6 +198,45 @@ def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2 * np.arcsin(np.clip(np.linalg.norm(a - b, axis=-1) / 2, 0, 1))
 
 
+def _beside_best(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
+                 dist_rad: np.ndarray, size_ref_rad, margin_rad: float,
+                 floor_rad: float) -> np.ndarray:
+    """Of the blobs a gated path claims in one frame, those that are one image with the
+    object.
+
+    The gate's radius grows with half the object's own size (a close aircraft is tens of
+    degrees across), so a bird or a branch that far from its centroid passes it. The object
+    is the claimed blob whose size is nearest the track's (``size_ref_rad``; ties: the one
+    nearest the predicted direction, which on a curving close pass can lie nearer a bird
+    than the aircraft); another blob is a part of its image only where the two touch:
+    their directions within half the sum of their sizes plus ``margin_rad``.
+
+    Parameters
+    ----------
+    t_unix_s : (M,) times of the claimed blobs (equal times: one frame)
+    rays : (M, 3) their unit ENU rays; ``size_rad`` (M,) their angular sizes
+    dist_rad : (M,) their angles to the predicted direction
+    size_ref_rad : the track's blob size there, scalar or (M,)
+    floor_rad : sizes below it count as it
+
+    Returns
+    -------
+    (M,) bool: which to keep.
+    """
+    keep = np.ones(len(t_unix_s), bool)
+    if len(t_unix_s) < 2:
+        return keep
+    ref = np.broadcast_to(np.maximum(size_ref_rad, floor_rad), keep.shape)
+    misfit = np.abs(np.log(np.maximum(size_rad, floor_rad) / ref))
+    _, inv, counts = np.unique(t_unix_s, return_inverse=True, return_counts=True)
+    for g in np.nonzero(counts > 1)[0]:
+        idx = np.nonzero(inv == g)[0]
+        b = idx[np.lexsort((dist_rad[idx], misfit[idx]))[0]]
+        near = _angle(rays[idx], rays[b][None, :]) <= 0.5 * (size_rad[idx] + size_rad[b]) + margin_rad
+        keep[idx] = near
+    return keep
+
+
 def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                track_id: np.ndarray, tracks, config) -> np.ndarray:
     """Detections of other tracks (or none) whose blob contains a track's direction.
@@ -248,7 +287,7 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
         # inside the span: interpolate between the track's own detections
         lo, hi = np.searchsorted(ts, tk[0], "left"), np.searchsorted(ts, tk[-1], "right")
         cand = order[lo:hi]
-        cand = cand[(track_id[cand] != k) & (owner[cand] < 0)]
+        cand = cand[track_id[cand] != k]   # those another path claimed count as the nearest
         if len(cand):
             j = np.clip(np.searchsorted(tk, t[cand]), 1, len(tk) - 1)
             step = np.maximum(tk[j] - tk[j - 1], 1e-9)
@@ -261,8 +300,13 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                               np.radians(c.extend_max_deg))
             r = sig + grow + 0.5 * ps
             # across a longer gap the interpolation is no better than an extrapolation
-            ok = (_angle(rays[cand], pred) <= r) & (step <= c.extend_coast_s) \
-                & size_ok(size_rad[cand], ps)
+            d = _angle(rays[cand], pred)
+            ok = (d <= r) & (step <= c.extend_coast_s) & size_ok(size_rad[cand], ps)
+            # in a frame without a detection of its own, the nearest claimed blob is the object
+            gap = ok & ~np.isin(t[cand], tk)
+            ok[gap] = _beside_best(t[cand[gap]], rays[cand[gap]], size_rad[cand[gap]], d[gap],
+                                   ps[gap], sig, floor)
+            ok &= owner[cand] < 0
             owner[cand[ok]] = k
         # beyond the ends: extrapolate at the fitted rate
         for forward in (True, False):
@@ -301,7 +345,7 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                 if len(others) and np.any(np.isclose(others, ft[i], rtol=0, atol=1e-6)):
                     break
                 rr = rows[inv == i]
-                rr = rr[(track_id[rr] != k) & (owner[rr] < 0)]
+                rr = rr[track_id[rr] != k]
                 if not len(rr):
                     continue
                 pred = _unit(p0 + v * (ft[i] - end))
@@ -309,7 +353,11 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                 if grow > np.radians(c.extend_max_deg):
                     break  # the prediction no longer says where the object is
                 r = sig + grow + 0.5 * s_end
-                ok = (_angle(rays[rr], pred[None, :]) <= r) & size_ok(size_rad[rr], s_end)
+                d = _angle(rays[rr], pred[None, :])
+                ok = (d <= r) & size_ok(size_rad[rr], s_end)
+                ok[ok] = _beside_best(t[rr[ok]], rays[rr[ok]], size_rad[rr[ok]], d[ok], s_end,
+                                      sig, floor)
+                ok &= owner[rr] < 0   # one another path claimed may still be the nearest
                 if ok.any():
                     owner[rr[ok]] = k
                     last = dt
