@@ -8,13 +8,20 @@ each site's aircraft detections with the aircraft located from the OTHER sites a
 site whose residuals carry a significant bias (``bias > 0.15 deg`` at more than 3 standard
 errors over independent seconds; see docs/calibrate.md "## check"). That is the gate here.
 
-For the most significant flagged site the heading and tilt are fitted
+Every site is then a hypothesis (:func:`find_refinement`). With ``refine_reference =
+"refused"`` (the default) the other sites are fused again without it, their clocks
+estimated without it too (:func:`_loo_reference`), and its heading and tilt (and the lens
+centre where separable, ``refine_center``) are fitted
 (:func:`skyfix.calibrate.orientation.fit_orientation`) to its detections' pixels against the
-directions to the other sites' points, jointly with the site's clock offset (the reference
-points are shifted along their track by the trial offset), unless the site is the clock
-reference, whose clock stays fixed. Their correlation is reported. A correction larger than
-``refine_max_deg`` is reported, not applied. Applied: the site's rays are recomputed from
-``u_px, v_px`` through the refined :class:`skyfix.camera.Camera`, the fuse runs again, and
+directions to the points they locate, jointly with its clock offset against their clock
+(the points are shifted along their track by the trial offset; the correlation is
+reported). With ``"triangulated"`` the points are the other sites' rays triangulated with
+the joint fit's clock offsets, which the bumped camera has dragged. Each hypothesis that
+could be applied is scored by the pooled consistency of all sites with it, the survey fused
+again with it (``"refused"``); the best is applied when it passes the gate (at least 0.15
+deg at 3 sigma, below ``refine_max_deg``, sigmas below ``refine_max_sigma_deg``) and makes
+the sites more consistent. Applied: the site's rays are recomputed from ``u_px, v_px``
+through the refined :class:`skyfix.camera.Camera`, the scoring fusion becomes the run's, and
 the check is repeated (a second site, or a second pass on the same site once the others'
 clocks are no longer dragged), up to ``refine_max_passes`` times.
 """
@@ -253,7 +260,8 @@ def _held_log():
 
 
 def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict,
-                   all_tracks: list) -> tuple[dict, float, float] | None:
+                   all_tracks: list, cache: dict | None = None
+                   ) -> tuple[dict, float, float] | None:
     """A site's detections paired with the aircraft that the OTHER sites alone locate.
 
     The other sites' tracks are fused again without ``site`` (their clocks estimated
@@ -262,7 +270,9 @@ def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict
     (:func:`skyfix.calibrate.check.pair_detections`, times in the clock of the fusion's
     reference site), the site's offset against that clock (s, from ``offsets``), and that
     clock's own offset in ``offsets`` (stamp = survey reference time + base_s). None when
-    fewer than two other sites remain or they locate nothing.
+    fewer than two other sites remain or they locate nothing. ``cache``: fusions of the
+    other sites by the cameras they were made with (a later pass that refined only this
+    site fuses the others as before).
     """
     from skyfix.calibrate.check import _camera_of, _site_detections, pair_detections
     from skyfix.fuse.core import fuse_tracks
@@ -276,9 +286,16 @@ def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict
     det = _site_detections(Path(out_dir), site)
     if not others or det is None or not det["t_unix_s"].size:
         return None
-    with _held_log():
-        res = fuse_tracks(others, names, survey.sites_enu[idx], cfg,
-                          orientation_sigma(survey, out_dir, cameras)[idx])
+    from skyfix.camera import camera_to_toml
+
+    key = (site, tuple(sorted((n, camera_to_toml(c)) for n, c in cameras.items() if n != site)))
+    res = None if cache is None else cache.get(key)
+    if res is None:
+        with _held_log():
+            res = fuse_tracks(others, names, survey.sites_enu[idx], cfg,
+                              orientation_sigma(survey, out_dir, cameras)[idx])
+        if cache is not None:
+            cache[key] = res
     if not res.tracks:
         return None
     ref_rows = res.offsets[res.offsets.reference.astype(bool)]
@@ -310,20 +327,24 @@ def _refused_check(out_dir, survey, cfg, cameras: dict):
 
 
 def find_refinement(out_dir, survey, cfg, reference_site: str | None,
-                    cameras: dict) -> OrientationRefinement | None:
+                    cameras: dict, loo_cache: dict | None = None
+                    ) -> OrientationRefinement | None:
     """Check run ``out_dir`` (written) and refine the site whose correction explains most.
 
     The gate (first pass): :func:`skyfix.calibrate.check.check_run_detail` flags a site (a
     significant ray bias against the other sites' located aircraft). Every site with a
     leave-one-out reference is then a hypothesis: its heading, tilt and clock are refitted
-    against the other sites' points, and the pooled consistency of ALL sites
-    (:func:`consistency_deg`, the other sites' references recomputed with the refitted rays)
-    scored; the best hypothesis wins if it improves on the cameras as they are. (check.py's
-    own suspect, the most significant bias, can name a good site whose reference contains the
-    bumped one.) Later passes (``cameras``: sites refined so far) need no flag for those
-    sites, only a correction of at least 0.02 deg at 3 sigma that improves the consistency
-    (a site not yet refined still needs the flag). Returns None
-    when nothing passes.
+    against the other sites (fused again without it, ``refine_reference = "refused"``, or
+    their rays triangulated, ``"triangulated"``), and the pooled consistency of ALL sites
+    (:func:`consistency_deg`) scored with the refitted camera, after fusing the survey again
+    with it (``"refused"``; then only for hypotheses not below the gate). The best-scoring
+    hypothesis is applied if it passes :func:`_gate_reason` and improves on the cameras as
+    they are by 1 %. (check.py's own suspect, the most significant bias, can name a good
+    site whose reference contains the bumped one.) Later passes (``cameras``: sites refined
+    so far) need no flag for those sites (a site not yet refined still needs the flag).
+    Returns None when there is no hypothesis; the returned refinement's ``applied`` says
+    whether it passed, its ``extra["fused"]`` the scoring fusion of an applied one.
+    ``loo_cache``: a dict kept over the passes (:func:`_loo_reference`).
     """
     from skyfix.calibrate.check import check_run_detail
     from skyfix.fuse.run import load_site_tracks
@@ -354,8 +375,8 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
         off = det.offsets.get(r.site, 0.0)
         is_ref = reference_site is not None and r.site == reference_site
         try:
-            loo = (_loo_reference(out_dir, survey, cfg, cameras, r.site, det.offsets, all_tracks)
-                   if refused else None)
+            loo = (_loo_reference(out_dir, survey, cfg, cameras, r.site, det.offsets, all_tracks,
+                                  loo_cache) if refused else None)
             if loo is not None:
                 # its clock against the fusion of the others, whose reference clock need
                 # not be the survey's: always fitted, then put back on the survey's clock

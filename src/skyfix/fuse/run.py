@@ -268,12 +268,12 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
     from skyfix.camera import camera_to_toml
     from skyfix.fuse.orientation import find_refinement
 
-    cameras, refinements = {}, []
+    cameras, refinements, loo_cache = {}, [], {}
     traj = write_outputs(out_dir, survey, result, time.perf_counter() - t0)
     for _ in range(cfg.refine_max_passes):
         ref_rows = result.offsets[result.offsets.status == "reference"]
         ref_site = str(ref_rows.site.iloc[0]) if len(ref_rows) else None
-        r = find_refinement(out_dir, survey, cfg, ref_site, cameras)
+        r = find_refinement(out_dir, survey, cfg, ref_site, cameras, loo_cache)
         if r is None:
             break
         refinements.append(r)
