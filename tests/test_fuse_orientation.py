@@ -193,3 +193,29 @@ def test_one_pass_bump_refit_to_the_others_fused_alone(tmp_path):
     assert err < 0.5
     err_t, _, off_t = runs["triangulated"]
     assert abs(off_t["C"] - clock["C"]) > 0.005 and err_t > 2 * err
+
+
+def test_trial_fusions_that_fail_do_not_stop_the_run(tmp_path, monkeypatch):
+    """Trial fusions that raise (here all but the first call of the patched function): the
+    refit falls back to the triangulated reference, the hypotheses go unscored, nothing is
+    applied, and the run's outputs are those without refinement."""
+    import skyfix.fuse.core as core
+
+    out, survey = build(tmp_path, {"C": 1.5})
+    plain = fuse_run(out, survey, config={"refine_orientation": False})
+    real = core.fuse_tracks
+    calls = {"n": 0}
+
+    def failing(tracks, names, *a, **k):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            raise np.linalg.LinAlgError("singular matrix")
+        return real(tracks, names, *a, **k)
+
+    monkeypatch.setattr(core, "fuse_tracks", failing)
+    traj = fuse_run(out, survey)
+    assert calls["n"] > 1
+    np.testing.assert_allclose(traj[["east_m", "north_m", "up_m"]],
+                               plain[["east_m", "north_m", "up_m"]])
+    assert not list((out / "fuse").glob("*.refined.toml"))
+    assert "not scored" in (out / "fuse" / "orientation.csv").read_text()

@@ -234,6 +234,11 @@ def consistency_deg(det) -> float:
     return math.sqrt(sq / n) if n else math.nan
 
 
+# what a trial fusion of part of the survey may raise where the whole survey fused: a
+# hypothesis then falls back (reference) or goes unscored, and the run goes on
+_TRIAL_ERRORS = (SkyfixError, ValueError, np.linalg.LinAlgError)
+
+
 class _Held(logging.Handler):
     """Holds the log records of a trial fusion instead of showing them."""
 
@@ -291,9 +296,13 @@ def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict
     key = (site, tuple(sorted((n, camera_to_toml(c)) for n, c in cameras.items() if n != site)))
     res = None if cache is None else cache.get(key)
     if res is None:
-        with _held_log():
-            res = fuse_tracks(others, names, survey.sites_enu[idx], cfg,
-                              orientation_sigma(survey, out_dir, cameras)[idx])
+        try:
+            with _held_log():
+                res = fuse_tracks(others, names, survey.sites_enu[idx], cfg,
+                                  orientation_sigma(survey, out_dir, cameras)[idx])
+        except _TRIAL_ERRORS as exc:   # the others alone do not fuse: triangulated instead
+            log.info("site %s: the other sites fused without it failed (%s)", site, exc)
+            return None
         if cache is not None:
             cache[key] = res
     if not res.tracks:
@@ -410,7 +419,7 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
             else:
                 d2 = check_run_detail(out_dir, survey, cameras=cams,
                                       offsets={ref.site: ref.offset_s})
-        except SkyfixError as exc:
+        except _TRIAL_ERRORS as exc:
             log.warning("site %s: orientation hypothesis not scored: %s", ref.site, exc)
             ref.reason = f"not scored: {exc}"
             continue
