@@ -281,12 +281,13 @@ def fuse_run(out_dir: str | Path, survey: Survey, *, config=None) -> pd.DataFram
             break
         cameras[r.site] = r.camera
         result = r.extra.pop("fused", None)   # the fusion that scored it, when it made one
-        for rec in result.log_records if result is not None else ():
-            log.handle(rec)
         if result is None:
             tracks = load_site_tracks(out_dir, survey, cfg, cameras)
             result = fuse_tracks(tracks, names, survey.sites_enu, cfg,
                                  orientation_sigma(survey, out_dir, cameras))
+        else:   # what it logged while it was a trial, now the run's
+            for rec in result.log_records:
+                log.handle(rec)
         traj = write_outputs(out_dir, survey, result, time.perf_counter() - t0)
         if abs(r.delta_heading_deg) < 3 * r.sigma_heading_deg and max(
                 abs(r.tilt_e_deg - r.extra["tilt_before_e_deg"]),

@@ -302,7 +302,8 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
             # across a longer gap the interpolation is no better than an extrapolation
             d = _angle(rays[cand], pred)
             ok = (d <= r) & (step <= c.extend_coast_s) & size_ok(size_rad[cand], ps)
-            # in a frame without a detection of its own, the nearest claimed blob is the object
+            # in a frame without a detection of its own: the claimed blob of the track's size
+            # is the object, and the others must touch it
             gap = ok & ~np.isin(t[cand], tk)
             ok[gap] = _beside_best(t[cand[gap]], rays[cand[gap]], size_rad[cand[gap]], d[gap],
                                    ps[gap], sig, floor)
