@@ -110,3 +110,53 @@ def test_a_bird_beside_a_close_aircraft_is_not_its_part():
     # a second blob that touches the aircraft's (a split image) stays its part
     rays2 = np.vstack([rays[:12], _ray(12.0, 20)])
     assert gated_path(t, rays2, size, tid, [5], DecisionConfig())[-2:].tolist() == [5, 5]
+
+
+def _pixel_table(rows):
+    """Detections from (frame, u, v, w, h, area) at 10 fps; rays from a tangent plane at the
+    zenith (1/275 rad a pixel), boxes centred on (u, v)."""
+    import pandas as pd
+
+    f, u, v, w, h, a = (np.asarray(c, float) for c in zip(*rows))
+    r = np.column_stack([(u - 480) / 275, -(v - 480) / 275, np.ones(len(u))])
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    return pd.DataFrame({
+        "site": "A", "video": "seg-0001.mp4", "frame_index": f.astype(int),
+        "t_unix_s": 1.7e9 + f / 10, "det_id": np.arange(len(u)), "u_px": u, "v_px": v,
+        "bbox_x_px": np.round(u - w / 2).astype(int), "bbox_y_px": np.round(v - h / 2).astype(int),
+        "bbox_w_px": w.astype(int), "bbox_h_px": h.astype(int), "area_px": a,
+        "contrast": 40.0, "occluded_frac": 0.0, "ray_e": r[:, 0], "ray_n": r[:, 1],
+        "ray_u": r[:, 2]})
+
+
+def test_inside_larger_blob():
+    df = _pixel_table([(0, 300, 300, 60, 20, 500), (0, 320, 305, 3, 2, 6),   # inside
+                       (0, 340, 300, 3, 2, 6),                                 # beyond its box
+                       (1, 320, 305, 3, 2, 6)])                                # another frame
+    from skyfix.identify.run import inside_larger_blob
+
+    assert inside_larger_blob(df).tolist() == [False, True, False, False]
+
+
+def test_a_bird_inside_a_close_aircrafts_box_is_not_its_part():
+    """A close aircraft (60 x 20 px box, 500 px) crossing at 3 px a frame, and a bird (6 px)
+    inside its box 25 px from its centroid for ten frames: the detector measured the bird on
+    its own (clear of the aircraft's pixels, skyfix.detect.core._covers), so it is no part of
+    the aircraft's image (atsugi seed 0, site A frames 373 and 437-438)."""
+    from unittest import mock
+
+    from skyfix.identify import run
+    from skyfix.identify.config import IdentifyConfig
+
+    rows = [(i, 200 + 3 * i, 300, 60, 20, 500) for i in range(40)]
+    rows += [(i, 225 + 3 * i + 0.2 * (i - 15), 306, 3, 2, 6) for i in range(15, 25)]
+    df = _pixel_table(rows)
+    cfg = IdentifyConfig()
+    off = run.identify_site(df, cfg, site="A", force_aircraft={0: 0.9})[0]
+    bird = df["area_px"].to_numpy() < 10
+    with mock.patch.object(run, "inside_larger_blob", lambda d: np.zeros(len(d), bool)):
+        old = run.identify_site(df, cfg, site="A", force_aircraft={0: 0.9})[0]
+    air = off["class"].to_numpy() == "aircraft"
+    assert air[~bird].mean() > 0.9
+    assert (old["class"].to_numpy()[bird] == "aircraft").any()   # the old rule took it
+    assert not air[bird].any()

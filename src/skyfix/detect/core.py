@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -221,6 +221,9 @@ class Blob:
     sky_sigma: float = 0.0   # noise sigma of the local sky fit (grey levels)
     peak: float = 0.0        # peak |frame - sky| of the object (grey levels)
     occluded_frac: float = 0.0  # fraction of its outer ring that is static structure (0-1)
+    # a large object's pixels: (X0, Y0, bool mask) at full resolution (None: its box is its
+    # extent); a tree crown's box holds open sky, where an aircraft is still measured
+    pixels: tuple | None = field(default=None, repr=False, compare=False)
 
 
 def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray | None:
@@ -441,10 +444,35 @@ def _roi_from_work(m: np.ndarray, win: tuple[slice, slice], X0: int, Y0: int, hh
     return out
 
 
+def _near_pixels(o: Blob, x0: int, y0: int, x1: int, y1: int, margin: int) -> bool:
+    """Whether a pixel of ``o`` lies within ``margin`` px of the full-resolution box
+    [x0, x1) x [y0, y1) (for an object without ``pixels``: its box does)."""
+    if o.pixels is None:
+        return (o.x - margin < x1 and x0 < o.x + o.w + margin
+                and o.y - margin < y1 and y0 < o.y + o.h + margin)
+    X0, Y0, m = o.pixels
+    h, w = m.shape
+    a0, b0 = max(0, x0 - margin - X0), max(0, y0 - margin - Y0)
+    a1, b1 = min(w, x1 + margin - X0), min(h, y1 + margin - Y0)
+    return a0 < a1 and b0 < b1 and bool(m[b0:b1, a0:a1].any())
+
+
+def _covers(o: Blob, x0: int, y0: int, x1: int, y1: int, margin: int) -> bool:
+    """Whether object ``o`` covers the full-resolution box [x0, x1) x [y0, y1): the box lies
+    inside ``o``'s box and, for a large object (``pixels``), one of its pixels lies within
+    ``margin`` px of the box (a branch of the tree it measured, not the sky beside it)."""
+    return (o.x <= x0 and o.y <= y0 and x1 <= o.x + o.w and y1 <= o.y + o.h
+            and (o.pixels is None or _near_pixels(o, x0, y0, x1, y1, margin)))
+
+
 def _overlap(a: Blob, b: Blob) -> bool:
-    """Boxes overlap (with a 2 px margin)."""
-    return (a.x - 2 < b.x + b.w and b.x - 2 < a.x + a.w
-            and a.y - 2 < b.y + b.h and b.y - 2 < a.y + a.h)
+    """Boxes overlap (with a 2 px margin); a large object's box counts only where its
+    pixels are (an aircraft in the sky inside a tree crown's box does not overlap it)."""
+    if not (a.x - 2 < b.x + b.w and b.x - 2 < a.x + a.w
+            and a.y - 2 < b.y + b.h and b.y - 2 < a.y + a.h):
+        return False
+    return ((a.pixels is None or _near_pixels(a, b.x, b.y, b.x + b.w, b.y + b.h, 2))
+            and (b.pixels is None or _near_pixels(b, a.x, a.y, a.x + a.w, a.y + a.h, 2)))
 
 
 def _same(a: Blob, b: Blob) -> bool:
@@ -830,8 +858,9 @@ class FrameDetector:
                 self._static_refs = None
                 return []
             # large changed regions first: the smaller pieces of one object (the swaying
-            # branches of a tree) then fall inside its box and are not measured again (a
-            # stable sort: equal areas keep the regions' order)
+            # branches of a tree) then fall inside its box, next to its pixels, and are not
+            # measured again; a region in the open sky of a tree crown's box (an aircraft
+            # passing it) is (_covers; a stable sort: equal areas keep the regions' order)
             todo = sorted(zip(bx0, by0, bx1, by1, range(len(bx0))),
                           key=lambda b: (b[0] - b[2]) * (b[3] - b[1]))
             # static clutter (see _region_clutter) is not measured; its changed box covers the
@@ -841,8 +870,7 @@ class FrameDetector:
             todo.reverse()
             while todo:
                 x0, y0, x1, y1, k = todo.pop()
-                if any(o.x <= x0 * s and o.y <= y0 * s and x1 * s <= o.x + o.w
-                       and y1 * s <= o.y + o.h for o in out):
+                if any(_covers(o, x0 * s, y0 * s, x1 * s, y1 * s, cfg.join_px) for o in out):
                     continue
                 if suppress and k >= 0:
                     big, mostly = self._region_clutter(k)
@@ -949,8 +977,7 @@ class FrameDetector:
             bx0, by0, bx1, by1 = int(x0[i]), int(y0[i]), int(x1[i]), int(y1[i])
             # what the short lag found, and what the hold measures (or knows as static
             # clutter) in this frame, are not measured again
-            if any(o.x - 2 < bx1 * s and bx0 * s < o.x + o.w + 2 and o.y - 2 < by1 * s
-                   and by0 * s < o.y + o.h + 2 for o in held):
+            if any(_near_pixels(o, bx0 * s, by0 * s, bx1 * s, by1 * s, 2) for o in held):
                 continue
             if not self._long_present(small, ref, bx0, by0, bx1, by1, T):
                 continue
@@ -1331,8 +1358,11 @@ class FrameDetector:
         else:
             contrast = float(dd.max())
         occ = self._occlusion(obj, allowed, d, X0, Y0, T, s, bx0, by0, bx1, by1)
+        # a large object's pixels, for the regions inside its box (_covers)
+        pix = ((X0 + bx0, Y0 + by0, obj[by0:by1 + 1, bx0:bx1 + 1].astype(bool))
+               if area > cfg.hold_max_area_px else None)
         return Blob(u, v, X0 + bx0, Y0 + by0, bw, bh, float(area), contrast,
-                    float(sky_sigma), a_peak, occ)
+                    float(sky_sigma), a_peak, occ, pix)
 
     def _object(self, gray, X0, Y0, X1, Y1, x0, y0, x1, y1):
         cfg = self.config

@@ -30,7 +30,8 @@ from skyfix.identify.track import (blob_size_rad, rad_per_px, rays_of, track_fea
 log = logging.getLogger(__name__)
 
 __all__ = ["identify_site", "identify_run", "decide_tracks", "gated_path", "merged_blobs",
-           "shape_features", "structure_merges", "lag_ghosts", "REQUIRED_COLUMNS"]
+           "inside_larger_blob", "shape_features", "structure_merges", "lag_ghosts",
+           "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("t_unix_s", "ray_e", "ray_n", "ray_u")
 
@@ -363,6 +364,31 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
                     owner[rr[ok]] = k
                     last = dt
     return owner
+
+
+def inside_larger_blob(df: pd.DataFrame) -> np.ndarray:
+    """(N,) bool: detections whose box lies inside the box of a larger detection of the same
+    frame (same video and frame index; boxes from ``bbox_*_px``, areas from ``area_px``).
+
+    The detector measures such a blob on its own only where it is clear of the larger
+    object's pixels (:func:`skyfix.detect.core._covers`): a bird in the open sky of a close
+    aircraft's box, an aircraft in a tree crown's box, not a piece of the larger object.
+    """
+    cols = ["video", "frame_index", "bbox_x_px", "bbox_y_px", "bbox_w_px", "bbox_h_px",
+            "area_px"]
+    out = np.zeros(len(df), bool)
+    if len(df) < 2 or any(c not in df.columns for c in cols):
+        return out
+    d = df[cols].reset_index(drop=True)
+    d["row"] = np.arange(len(d))
+    # each frame's pairs (a frame holds ~5-15 blobs: the self-merge stays small)
+    m = d.merge(d, on=["video", "frame_index"], suffixes=("", "_o"))
+    inner = ((m["area_px_o"] > m["area_px"]) & (m["bbox_x_px_o"] <= m["bbox_x_px"])
+             & (m["bbox_y_px_o"] <= m["bbox_y_px"])
+             & (m["bbox_x_px"] + m["bbox_w_px"] <= m["bbox_x_px_o"] + m["bbox_w_px_o"])
+             & (m["bbox_y_px"] + m["bbox_h_px"] <= m["bbox_y_px_o"] + m["bbox_h_px_o"]))
+    out[m.loc[inner, "row"].to_numpy()] = True
+    return out
 
 
 def merged_blobs(t_unix_s: np.ndarray, area_px: np.ndarray, track_id: np.ndarray,
@@ -892,6 +918,15 @@ def _decide_site(state: _SiteState, config: IdentifyConfig,
             tid, part = _leave_tracks(
                 structure_merges(t, rays, area, size_rad, tid, part, air_k,
                                  cls == "aircraft", rad_px, dc), tid, part, cls, conf)
+    if air_k:
+        # a blob inside a larger blob's box that the detector measured on its own is a
+        # separate object (a bird in a close aircraft's box), not a part of the aircraft
+        inner = (part >= 0) & (tid < 0) & (cls == "aircraft") & inside_larger_blob(tr)
+        if inner.any():
+            part = part.copy()
+            part[inner] = -1
+            cls[inner] = "other"
+            conf[inner] = 0.5
     if tid is not tid0 or part is not part0:
         tr = tr.copy()
         tr["track_id"] = tid
