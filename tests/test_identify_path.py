@@ -136,6 +136,8 @@ def test_inside_larger_blob():
     from skyfix.identify.run import inside_larger_blob
 
     assert inside_larger_blob(df).tolist() == [False, True, False, False]
+    assert inside_larger_blob(df, np.array([0, 2, 3])).tolist() == [False] * 4
+    assert inside_larger_blob(df, np.array([1])).tolist() == [False, True, False, False]
 
 
 def test_a_bird_inside_a_close_aircrafts_box_is_not_its_part():
@@ -154,7 +156,7 @@ def test_a_bird_inside_a_close_aircrafts_box_is_not_its_part():
     cfg = IdentifyConfig()
     off = run.identify_site(df, cfg, site="A", force_aircraft={0: 0.9})[0]
     bird = df["area_px"].to_numpy() < 10
-    with mock.patch.object(run, "inside_larger_blob", lambda d: np.zeros(len(d), bool)):
+    with mock.patch.object(run, "inside_larger_blob", lambda d, rows=None: np.zeros(len(d), bool)):
         old = run.identify_site(df, cfg, site="A", force_aircraft={0: 0.9})[0]
     air = off["class"].to_numpy() == "aircraft"
     assert air[~bird].mean() > 0.9

@@ -366,9 +366,10 @@ def gated_path(t_unix_s: np.ndarray, rays: np.ndarray, size_rad: np.ndarray,
     return owner
 
 
-def inside_larger_blob(df: pd.DataFrame) -> np.ndarray:
+def inside_larger_blob(df: pd.DataFrame, rows: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: detections whose box lies inside the box of a larger detection of the same
-    frame (same video and frame index; boxes from ``bbox_*_px``, areas from ``area_px``).
+    frame (same video and frame index; boxes from ``bbox_*_px``, areas from ``area_px``);
+    with ``rows`` (positions in ``df``) only those are tested, the others are False.
 
     The detector measures such a blob on its own only where it is clear of the larger
     object's pixels (:func:`skyfix.detect.core._covers`): a bird in the open sky of a close
@@ -381,8 +382,11 @@ def inside_larger_blob(df: pd.DataFrame) -> np.ndarray:
         return out
     d = df[cols].reset_index(drop=True)
     d["row"] = np.arange(len(d))
-    # each frame's pairs (a frame holds ~5-15 blobs: the self-merge stays small)
-    m = d.merge(d, on=["video", "frame_index"], suffixes=("", "_o"))
+    q = d if rows is None else d.iloc[np.asarray(rows, np.int64)]
+    if not len(q):
+        return out
+    # the tested rows against every blob of their frame
+    m = q.merge(d, on=["video", "frame_index"], suffixes=("", "_o"))
     inner = ((m["area_px_o"] > m["area_px"]) & (m["bbox_x_px_o"] <= m["bbox_x_px"])
              & (m["bbox_y_px_o"] <= m["bbox_y_px"])
              & (m["bbox_x_px"] + m["bbox_w_px"] <= m["bbox_x_px_o"] + m["bbox_w_px_o"])
@@ -921,7 +925,8 @@ def _decide_site(state: _SiteState, config: IdentifyConfig,
     if air_k:
         # a blob inside a larger blob's box that the detector measured on its own is a
         # separate object (a bird in a close aircraft's box), not a part of the aircraft
-        inner = (part >= 0) & (tid < 0) & (cls == "aircraft") & inside_larger_blob(tr)
+        inner = (part >= 0) & (tid < 0) & (cls == "aircraft")
+        inner &= inside_larger_blob(tr, np.flatnonzero(inner))
         if inner.any():
             part = part.copy()
             part[inner] = -1
