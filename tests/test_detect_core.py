@@ -411,3 +411,24 @@ def test_extended_object_touching_static_structure_keeps_its_own_centroid():
     # centroid ~20 px
     old = _wing_over_building(0.0)
     assert old.mean() > 10.0, old
+
+
+def test_band_cache_stays_within_its_byte_budget():
+    """Thousands of ROI shapes (a tree-filled 10-minute video) keep the band cache within
+    ``_BAND_CACHE_MAX_BYTES``, and a band built again after a clear is the same."""
+    from skyfix.detect import core
+
+    first = [a.copy() for a in core._band(40, 70)]
+    built = 0
+    for hh in range(5, 97):
+        for ww in range(5, 97):
+            built += sum(a.nbytes for a in core._band(hh, ww))
+    assert built > 2 * core._BAND_CACHE_MAX_BYTES  # the budget was needed
+    cached = sum(a.nbytes for hit in core._BAND_CACHE.values() for a in hit)
+    assert cached == core._band_cache_bytes
+    assert 0.5 * core._BAND_CACHE_MAX_BYTES < cached <= core._BAND_CACHE_MAX_BYTES
+    assert (96, 96) in core._BAND_CACHE and (40, 70) not in core._BAND_CACHE  # LRU order
+    for a, b in zip(core._band(40, 70), first):
+        np.testing.assert_array_equal(a, b)
+    big = core._band(150, 170)  # a large ROI: built, not cached
+    assert (150, 170) not in core._BAND_CACHE and len(big[0]) == 2 * 2 * (150 + 170) - 16

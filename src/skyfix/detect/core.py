@@ -289,6 +289,12 @@ def _median_inplace(p: np.ndarray) -> float:
 _BAND_PX = 2
 _ARANGE_F32 = np.arange(2048, dtype=np.float32)  # ROI coordinates (larger ROIs: np.arange)
 _BAND_CACHE: dict[tuple[int, int], tuple] = {}
+# the cache's budget: a tree-filled 10-minute video meets thousands of ROI shapes, large ones
+# ~80 KB each (a limit of 4096 shapes let it reach ~100 MB: peak RSS ~600 MB); ROIs over
+# _BAND_CACHE_MAX_PX pixels are not cached
+_BAND_CACHE_MAX_BYTES = 32 * 2**20
+_BAND_CACHE_MAX_PX = 96 * 96
+_band_cache_bytes = 0
 
 
 def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
@@ -296,10 +302,15 @@ def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     """Row-major (ys, xs) of the ``_BAND_PX`` border band of an (hh, ww) ROI, its plane
     design matrix ``[1, x, y]`` (float64), its normal matrix ``A.T @ A`` (for
     :func:`_plane`) and its flat indices ``ys * ww + xs`` (one ``take`` on the ROI instead
-    of a 2-D fancy index), cached per ROI shape (ROIs repeat shapes a lot)."""
+    of a 2-D fancy index), cached per ROI shape up to ``_BAND_CACHE_MAX_PX`` pixels (small
+    ROIs repeat shapes a lot) within ``_BAND_CACHE_MAX_BYTES``, the least recently used
+    shapes dropped first."""
+    global _band_cache_bytes
     key = (hh, ww)
-    hit = _BAND_CACHE.get(key)
-    if hit is None:
+    hit = _BAND_CACHE.pop(key, None)
+    if hit is not None:
+        _BAND_CACHE[key] = hit  # the most recently used last (the oldest go first)
+    else:
         b = _BAND_PX
         if hh > 2 * b and ww > 2 * b:  # built directly: rows 0..b-1, the sides, the last b
             full = np.arange(ww)
@@ -316,9 +327,14 @@ def _band(hh: int, ww: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
             ys, xs = np.nonzero(band)
         A = np.stack([np.ones(len(xs)), xs, ys], 1).astype(np.float64)
         hit = (ys, xs, A, A.T @ A, ys * ww + xs)
-        if len(_BAND_CACHE) > 4096:
-            _BAND_CACHE.clear()
+        if hh * ww > _BAND_CACHE_MAX_PX:
+            return hit  # rare shapes whose fit costs far more than this
+        nbytes = sum(a.nbytes for a in hit)
+        while _BAND_CACHE and _band_cache_bytes + nbytes > _BAND_CACHE_MAX_BYTES:
+            old = _BAND_CACHE.pop(next(iter(_BAND_CACHE)))
+            _band_cache_bytes -= sum(a.nbytes for a in old)
         _BAND_CACHE[key] = hit
+        _band_cache_bytes += nbytes
     return hit
 
 
