@@ -484,10 +484,7 @@ def _covers(o: Blob, x0: int, y0: int, x1: int, y1: int, margin: int) -> bool:
 def _overlap(a: Blob, b: Blob) -> bool:
     """Boxes overlap (with a 2 px margin); a large object's box counts only where its
     pixels are (an aircraft in the sky inside a tree crown's box does not overlap it)."""
-    if not (a.x - 2 < b.x + b.w and b.x - 2 < a.x + a.w
-            and a.y - 2 < b.y + b.h and b.y - 2 < a.y + a.h):
-        return False
-    return ((a.pixels is None or _near_pixels(a, b.x, b.y, b.x + b.w, b.y + b.h, 2))
+    return (_near_pixels(a, b.x, b.y, b.x + b.w, b.y + b.h, 2)
             and (b.pixels is None or _near_pixels(b, a.x, a.y, a.x + a.w, a.y + a.h, 2)))
 
 
