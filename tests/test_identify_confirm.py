@@ -76,7 +76,8 @@ def test_off_by_config_and_one_site_only():
     assert not notes
 
 
-@pytest.mark.parametrize("what", ["bird", "static", "low", "cnn_says_no", "not_the_same"])
+@pytest.mark.parametrize("what", ["bird", "static", "low", "cnn_says_no", "not_the_same",
+                                  "flitting"])
 def test_what_is_not_confirmed(what):
     if what == "bird":     # seen by both, but 15 m/s and under a metre across
         P = np.array([200.0, 50.0, 60.0]) + (T - T0)[:, None] * np.array([12.0, 9.0, 0.0])
@@ -90,6 +91,11 @@ def test_what_is_not_confirmed(what):
     elif what == "cnn_says_no":
         P = light_aircraft(T)
         parts = [("A", 3, T, P, {"cnn": 0.3}), ("B", 7, T, P, {"seed": 1, "cnn": 0.3})]
+    elif what == "flitting":  # rays that meet at aircraft speed, but B's track doubles
+        # back (straightness 0.2: a bird flitting; A's is a treeline tail): no fast object
+        P = light_aircraft(T)
+        parts = [("A", 3, T, P, {"straightness": 0.57}),
+                 ("B", 7, T, P, {"seed": 1, "straightness": 0.2})]
     else:                   # A sees a bird near itself, B the aircraft: rays do not meet
         P = light_aircraft(T)
         Q = np.array([30.0, 40.0, 50.0]) + (T - T0)[:, None] * np.array([-8.0, 6.0, 0.5])
@@ -119,6 +125,26 @@ def test_a_third_site_rejects_an_object_only_in_the_partners_epipolar_plane():
     dets3, tracks3 = scene([("A", 3, T, P, {})] + base)
     _, nt3, notes3 = confirm_across_sites(dets3, tracks3, SITES)
     assert nt3["A"].set_index("track_id").loc[3, "class"] == "aircraft"
+
+
+
+def test_a_third_site_a_degree_off_does_not_reject_the_aircraft():
+    """C's camera is tilted 1.2 deg (not in its camera.toml: the fuse stage finds and refines
+    it later). B's candidate and A's aircraft track are the aircraft; C's aircraft track
+    meets A's rays, and B's at only ~74 % of the epochs (under ``min_consistent_fraction``):
+    not a different object, so it does not veto."""
+    from scipy.spatial.transform import Rotation
+
+    P = light_aircraft(T)
+    dets, tracks = scene([("A", 3, T, P, {"cls": "aircraft"}), ("B", 7, T, P, {"seed": 1}),
+                          ("C", 9, T, P, {"seed": 2, "cls": "aircraft"})])
+    axis = np.array([math.sin(math.radians(30.0)), math.cos(math.radians(30.0)), 0.0])
+    R = Rotation.from_rotvec(math.radians(1.2) * axis).as_matrix()
+    cols = ["ray_e", "ray_n", "ray_u"]
+    dets["C"][cols] = dets["C"][cols].to_numpy() @ R.T
+    _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    row = nt["B"].set_index("track_id").loc[7]
+    assert row["class"] == "aircraft" and row["confirmed_by"] == "A:3", notes
 
 
 def test_confirm_config_from_toml_keys():

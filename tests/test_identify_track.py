@@ -74,6 +74,27 @@ def test_gap_bridged_up_to_max_gap(gap_s, n_tracks):
     assert (out.track_id >= 0).all()
 
 
+
+def test_two_still_pieces_far_apart_are_not_joined_across_a_gap():
+    """A tree crown's blob for 0.5 s, then 2.4 s later another crown's, 12 deg away (what
+    a helicopter passing over a treeline leaves): the gap's gate would allow the jump (its
+    accelerations grow with the gap), but a still object does not travel."""
+    def still(az_deg, el_deg, t):
+        az, el = math.radians(az_deg), math.radians(el_deg)
+        return np.repeat([[math.cos(el) * math.sin(az), math.cos(el) * math.cos(az),
+                           math.sin(el)]], len(t), 0)
+    t1 = np.arange(0.0, 0.5, 0.1)
+    t2 = np.arange(2.9, 4.0, 0.1)
+    df = _table({1: (t1, still(200.0, 20.0, t1)), 2: (t2, still(208.0, 28.0, t2))})
+    out = track_detections(df, TrackerConfig(max_gap_s=3.0))
+    assert out.groupby("object_id").track_id.first().nunique() == 2
+    # a moving object across the same gap is still one track (test above; and here)
+    t = np.arange(0, 8, 0.1)
+    ray = _great_circle(t, 4.0, 5.0, 200.0, start_el_deg=25.0)
+    keep = ~((t >= 2.0) & (t < 4.4))
+    out = track_detections(_table({1: (t[keep], ray[keep])}), TrackerConfig(max_gap_s=3.0))
+    assert out.track_id.nunique() == 1
+
 def test_synthetic_scenes_with_clutter_beat_the_nearest_neighbour_baseline():
     kf_sw = nn_sw = 0
     for seed in range(3):

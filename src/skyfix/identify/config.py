@@ -273,6 +273,9 @@ class ConfirmConfig:
     enabled: bool = True
     min_detections: int = 30
     min_straightness: float = 0.8
+    # the speed route needs both tracks at least this straight: a fast object cannot double
+    # back within seconds (a bird's flitting track, 0.2, meeting a treeline tail's)
+    min_fast_straightness: float = 0.4
     min_overlap_s: float = 2.0
     max_epochs: int = 200
     max_residual_deg: float = 0.3
@@ -300,8 +303,8 @@ class ConfirmConfig:
                 if not isinstance(v, bool):
                     raise ConfigError(file, key, "true or false", v)
                 kw[k] = v
-            elif k in ("min_straightness", "min_consistent_fraction", "min_cnn_prob",
-                       "weak_confidence"):
+            elif k in ("min_straightness", "min_fast_straightness", "min_consistent_fraction",
+                       "min_cnn_prob", "weak_confidence"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
                     raise ConfigError(file, key, "a fraction in [0, 1]", v)
                 kw[k] = float(v)

@@ -18,14 +18,18 @@ of the point, the rays converge by ``min_convergence_deg``, and the point is in 
 both. It is an aircraft when its median height above the lowest site is at least
 ``min_height_m``, its speed (a straight-line fit over the overlap) at most
 ``max_speed_mps`` (two birds' nearly parallel rays meet far away, "moving" at hundreds of
-m/s), and either its speed is at least ``min_speed_mps`` or its size (the candidate's blob
-size times range) at least ``min_size_m``. The size route only with an aircraft partner or
+m/s), and either its speed is at least ``min_speed_mps`` (with both tracks' straightness at
+least ``min_fast_straightness``: a fast object cannot double back within seconds, a bird's
+flitting track can) or its size (the candidate's blob size times range) at least
+``min_size_m``. The size route only with an aircraft partner or
 when both tracks go straight (straightness at least ``min_straightness``): two "other"
 tracks that do not (a hover, a circle, a swaying crown) could be one tall tree or roof
 corner seen from both sites, while a turning light aircraft qualifies by its speed. Where
 a third site has an aircraft track of the partner's object overlapping the candidate, the
-candidate must meet that site's rays too (two rays always meet somewhere in their
-epipolar plane; three do not).
+candidate must not clearly miss that site's rays (consistent at under half of
+``min_consistent_fraction``: two rays always meet somewhere in their epipolar plane; three
+do not). Not clearly: a third camera a degree off, which the fuse stage refines later,
+still meets the aircraft at 60-80 % of the epochs.
 
 Both tracks then become aircraft (confidence 0.5 + half the consistent fraction), and
 ``confirmed_by`` in ``<site>_tracks.csv`` names the partner; a confirmed track can confirm
@@ -132,12 +136,15 @@ def _meet(a, b, pos_a, pos_b, cfg: ConfirmConfig):
                   "range_m": rng_m}
 
 
-def _is_aircraft(info: dict, cfg: ConfirmConfig, size_route: bool) -> bool:
+def _is_aircraft(info: dict, cfg: ConfirmConfig, size_route: bool,
+                 speed_route: bool = True) -> bool:
     """An aircraft's physics (see the module docstring). ``size_route``: a slow object may
-    qualify by its size (else only by its speed)."""
+    qualify by its size; ``speed_route``: a fast one by its speed (both tracks straight
+    enough, ``min_fast_straightness``)."""
     speed = info["speed_mps"]
     return (info["height_m"] >= cfg.min_height_m and speed <= cfg.max_speed_mps
-            and (speed >= cfg.min_speed_mps or (size_route and info["size_m"] >= cfg.min_size_m)))
+            and ((speed_route and speed >= cfg.min_speed_mps)
+                 or (size_route and info["size_m"] >= cfg.min_size_m)))
 
 
 def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) -> bool:
@@ -151,6 +158,12 @@ def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) ->
         info = _meet(x, y, px, py, cfg)[1]
         return info is not None and info["speed_mps"] <= cfg.max_speed_mps
 
+    def misses(x, y, px, py) -> bool:
+        # clearly another object: under half the consistent fraction. A site whose camera
+        # is a degree off (found and refined only by the fuse stage) still meets the
+        # aircraft at 60-80 % of the epochs; another object's rays at none
+        return _meet(x, y, px, py, cfg)[0] < 0.5 * cfg.min_consistent_fraction
+
     for sc in names:
         if sc in (sa, sb):
             continue
@@ -162,7 +175,7 @@ def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) ->
             t0, t1 = max(a[0][0], c[0][0]), min(a[0][-1], c[0][-1])
             if t1 - t0 < cfg.min_overlap_s:
                 continue
-            if one_object(c, b, pc, pb) and not one_object(a, c, pa, pc):
+            if one_object(c, b, pc, pb) and misses(a, c, pa, pc):
                 return False
     return True
 
@@ -212,6 +225,7 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
                 # crown) could be one tall tree or roof corner seen from both sites; a fast
                 # one (a turning light aircraft) qualifies by its speed
                 straight = a[2].get("straightness", 0.0) >= cfg.min_straightness
+                fast_a = a[2].get("straightness", 0.0) >= cfg.min_fast_straightness
                 for sb in names:
                     if sb == sa:
                         continue
@@ -221,7 +235,9 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
                             straight and b[2].get("straightness", 0.0) >= cfg.min_straightness)
                         frac, info = _meet(a, b, np.asarray(sites_enu[sa], float),
                                            np.asarray(sites_enu[sb], float), cfg)
-                        if (info is not None and _is_aircraft(info, cfg, size_route)
+                        speed_route = fast_a and (b[2].get("straightness", 0.0)
+                                                  >= cfg.min_fast_straightness)
+                        if (info is not None and _is_aircraft(info, cfg, size_route, speed_route)
                                 and (best is None or frac > best[2])):
                             best = (sb, pid, frac, info)
                 if best is None:

@@ -544,7 +544,10 @@ class Tracker:
         For pieces A (ends at tA) and B (starts at tB, 0 < tB - tA <= max_gap_s), A's last
         filtered state is predicted forward and B's backward-filtered first state backward
         to the middle of the gap; positions and velocities must agree within the 4-dof
-        chi-square gate ``stitch_chi2``. Pairs are chosen by linear_sum_assignment.
+        chi-square gate ``stitch_chi2``; two pieces that are both nearly still (at the faster
+        one's speed the gap covers under a third of the jump between them, a jump over
+        ``5 sigma_meas_deg + 1`` deg) are not joined. Pairs are chosen by
+        linear_sum_assignment.
         """
         c = self.config
         ids, counts = np.unique(assoc[:, 1], return_counts=True)
@@ -624,7 +627,14 @@ class Tracker:
         S = J @ (ka.P + kb.P) @ J.transpose(0, 2, 1) + 1e-12 * np.eye(4)
         sol = np.linalg.solve(S, r[:, :, None])[:, :, 0]
         d2 = (r[:, None, :] @ sol[:, :, None])[:, 0, 0]
-        for j in np.nonzero(front & (d2 <= c.stitch_chi2))[0]:
+        # two still pieces far apart are two objects (a tree crown, then another one): at
+        # both of their speeds the gap covers under a third of the jump between them, which
+        # the accelerations the gate allows over a long gap would otherwise bridge
+        fr = np.stack([first_ray[pieces[ib]] for ib in pb_i])
+        jump = np.arccos(np.clip(np.einsum("ij,ij->i", end_p[pa_i], fr), -1.0, 1.0))
+        still = (3.0 * np.maximum(np.linalg.norm(va, axis=1), np.linalg.norm(vb, axis=1))
+                 * (tb - ta) < jump) & (jump > math.radians(5 * c.sigma_meas_deg + 1.0))
+        for j in np.nonzero(front & (d2 <= c.stitch_chi2) & ~still)[0]:
             cost[pa_i[j], pb_i[j]] = float(d2[j]) + math.log(np.linalg.det(S[j]))
         if not (cost < _BIG).any():
             return {}
