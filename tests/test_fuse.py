@@ -519,6 +519,9 @@ def test_fuse_config_errors_name_the_key():
     with pytest.raises(ConfigError, match="fuse.refine_reference.*'refused' or 'triangulated'"):
         FuseConfig.from_dict({"refine_reference": "joint"}, "survey.toml")
     assert FuseConfig.from_dict({"refine_reference": "triangulated"}).refine_reference == "triangulated"
+    assert FuseConfig().refine_min_gain == 0.03
+    with pytest.raises(ConfigError, match=r"fuse.refine_min_gain.*fraction in \[0, 1\)"):
+        FuseConfig.from_dict({"refine_min_gain": 1.0}, "survey.toml")
     assert FuseConfig.from_dict({"reference_site": "mean", "epoch_step_s": 0.1}).epoch_step_s == 0.1
 
 

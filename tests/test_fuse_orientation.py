@@ -150,6 +150,17 @@ def test_insane_correction_reported_not_applied(tmp_path):
     assert "site C: orientation correction NOT applied" in s and "refine_max_deg" in s
 
 
+
+def test_a_correction_that_gains_too_little_is_reported_not_applied(tmp_path):
+    """``refine_min_gain``: the refit must make all sites this much more consistent. A 1.5
+    deg bump's refit gains far more than the default 3 % (applied, test above); asking
+    for a 99 % gain, it is reported and not applied."""
+    out, survey = build(tmp_path, {"C": 1.5})
+    fuse_run(out, survey, config={"refine_min_gain": 0.99})
+    assert not list((out / "fuse").glob("*.refined.toml"))
+    s = (out / "summary.txt").read_text()
+    assert "site C: orientation correction NOT applied" in s and "refine_min_gain = 0.99" in s
+
 def test_reference_site_bumped_stays_the_reference(tmp_path):
     """The bumped site is the clock reference. Its reference points come from the other two
     fused alone, in their own clock, so its clock against theirs is fitted with the heading;

@@ -138,6 +138,10 @@ class FuseConfig:
     # ... and one whose heading or tilt sigma (over independent seconds) exceeds this is
     # reported, not applied
     refine_max_sigma_deg: float = 0.2
+    # ... and it must make all sites' pooled consistency better by this fraction: level
+    # cameras refitted after a bumped one was refined gained 1.0-1.8 % (0.17-0.19 deg
+    # "corrections" of what the bumped one's refit left), the bumped ones 27-75 %
+    refine_min_gain: float = 0.03
     # also the lens centre (prior sigma refine_center_sigma_px about the current centre), used
     # only where fit_orientation finds it separable from the tilt (on three_sites seeds 1, 3
     # and 11 it was, within 0.4 px of the truth; on seeds 0 and 4 it was held)
@@ -215,6 +219,10 @@ class FuseConfig:
             elif key == "smoother":
                 if value not in ("rts", "none"):
                     raise ConfigError(file, full, "'rts' or 'none'", value)
+            elif key == "refine_min_gain":
+                if not _is_num(value) or not 0 <= value < 1:
+                    raise ConfigError(file, full, "a fraction in [0, 1)", value)
+                value = float(value)
             elif key == "refine_reference":
                 if value not in ("refused", "triangulated"):
                     raise ConfigError(file, full, "'refused' or 'triangulated'", value)

@@ -348,9 +348,10 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
     (:func:`consistency_deg`) scored with the refitted camera, after fusing the survey again
     with it (``"refused"``; then only for hypotheses not below the gate). The best-scoring
     hypothesis is applied if it passes :func:`_gate_reason` and improves on the cameras as
-    they are by 1 %. (check.py's own suspect, the most significant bias, can name a good
-    site whose reference contains the bumped one.) Later passes (``cameras``: sites refined
-    so far) need no flag for those sites (a site not yet refined still needs the flag).
+    they are by ``refine_min_gain``. (check.py's own suspect, the most significant bias, can
+    name a good site whose reference contains the bumped one.) Later passes (``cameras``:
+    sites refined so far) need no flag for those sites (a site not yet refined still needs
+    the flag).
     Returns None when there is no hypothesis; the returned refinement's ``applied`` says
     whether it passed, its ``extra["fused"]`` the scoring fusion of an applied one.
     ``loo_cache``: a dict kept over the passes (:func:`_loo_reference`).
@@ -407,7 +408,7 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
     # score: the pooled consistency of all sites with the hypothesis applied. "refused":
     # the whole survey fused again with it (every clock estimated again). A correction below
     # the gate is not scored there: it leaves the sites as they are (its score would be the
-    # current consistency, which an applied one must beat by 1 %). One too large or too
+    # current consistency, which an applied one must beat by refine_min_gain). One too large or too
     # uncertain is: should it explain the most, nothing is applied
     for ref in hyps:
         if refused and ref.extra["gate"] == "small":
@@ -438,8 +439,9 @@ def find_refinement(out_dir, survey, cfg, reference_site: str | None,
     ref.check_reason = "; ".join(f"{f.site}: {f.reason}" for f in flagged) or "refit pass"
     if not ref.reason:
         after = ref.extra["consistency_after_deg"]
-        if not after < 0.99 * base:
-            ref.reason = (f"the refit does not make the sites more consistent ({base:.3f} -> "
+        if not after < (1.0 - cfg.refine_min_gain) * base:
+            ref.reason = (f"the refit does not make the sites more consistent by "
+                          f"fuse.refine_min_gain = {cfg.refine_min_gain:g} ({base:.3f} -> "
                           f"{after:.3f} deg)")
         else:
             ref.applied = True
