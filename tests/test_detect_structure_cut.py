@@ -77,8 +77,8 @@ def test_structure_cut_leaves_a_free_object_alone():
 
 
 def test_structure_cut_is_a_bool_in_the_config():
-    assert DetectConfig().structure_cut is False
-    assert DetectConfig.from_dict({"structure_cut": True}).structure_cut is True
+    assert DetectConfig().structure_cut is True   # the default since 2026-12-13
+    assert DetectConfig.from_dict({"structure_cut": False}).structure_cut is False
     with pytest.raises(ConfigError, match="structure_cut"):
         DetectConfig.from_dict({"structure_cut": 1})
 
@@ -122,3 +122,53 @@ def test_held_pieces_keep_the_moving_part():
     one[2:6, 2:12] = False
     out = FrameDetector._drop_held_pieces(one, removed, held, changed)
     assert (out == one).all()
+
+
+def _cut(piece: np.ndarray, *, piece_held: bool = False):
+    """``FrameDetector._static_cut`` on a 64 x 64 ROI: a static block (rows 48-63, dark in
+    the frame and in both lag references, reaching the ROI's bottom border) joined to
+    ``piece`` (bool, full resolution), which changed: dark now, sky in the references
+    (``piece_held``: dark in the references too, but a different dark: a swaying crown)."""
+    det = FrameDetector(np.full((H, W), 255, np.uint8), DetectConfig(structure_cut=True))
+    s = det.s
+    block = np.zeros((64, 64), bool)
+    block[48:] = True
+    obj = block | piece
+    work = (64 // s, 64 // s)
+    cur_w = np.full(work, 150, np.uint8)
+    ref = np.full(work, 150, np.uint8)
+    cur_w[48 // s:] = ref[48 // s:] = 100
+    ys, xs = np.nonzero(piece)
+    cur_w[ys // s, xs // s] = 100
+    if piece_held:
+        ref[ys // s, xs // s] = 125
+    d = np.zeros(work, np.uint8)
+    d[ys // s, xs // s] = 50
+    det._static_refs = (cur_w, ref, ref.copy())
+    sky = np.full((64, 64), 150.0, np.float32)
+    return obj, det._static_cut(obj, sky, 10.0, 0, 0, 3, d, 10.0)
+
+
+def test_structure_cut_keeps_a_solid_piece():
+    piece = np.zeros((64, 64), bool)
+    piece[30:40, 20:32] = True   # 120 px: over 5 % of the 1144 px object
+    obj, out = _cut(piece)
+    assert np.array_equal(out, piece)
+
+
+def test_structure_cut_that_leaves_crumbs_measures_nothing():
+    # what a jet 80 % hidden behind a tree block leaves after the cut: scattered changed
+    # pixels 10-20 px beside its visible part, whose centroid is nobody's
+    piece = np.zeros((64, 64), bool)
+    piece[40, 4:60:8] = True     # 7 single pixels
+    obj, out = _cut(piece)
+    assert out.shape == obj.shape and not out.any()
+
+
+def test_structure_cut_that_leaves_only_what_was_there_before_keeps_the_object():
+    # a hovering helicopter is as static as the tree block it hovers by: the cut takes it
+    # and leaves the crown's swaying part, which the references held (not sky)
+    piece = np.zeros((64, 64), bool)
+    piece[30:40, 20:32] = True
+    obj, out = _cut(piece, piece_held=True)
+    assert np.array_equal(out, obj)

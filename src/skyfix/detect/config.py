@@ -101,13 +101,13 @@ class DetectConfig:
         (a tree block or roof the aircraft passes): its work pixels that look the same in the
         current frame and both lag references (within the object threshold) while those
         differ from the sky plane, in pieces that reach the ROI's border or the mask; then
-        what the cut left of the same structure (a swaying crown the references held).
-        Atsugi seed 4: clear centroid RMS within 250 m 9.46 -> 4.08 px, 3D within 500 m
-        1.83 -> 0.60 m; seed 1's recall within 250-500 m 95 -> 100 %. False, the default
-        for now: identification and fusion react to the changed blobs on other surveys
-        (the demo 3D within 500 m 0.35 -> 0.59 m, three_sites seed 1 within 1000 m
-        3.4 -> 12.5 m, three_sites seed 4 identify recall 98.9 -> 91.6 %; BENCHMARKS.md,
-        "Structure cut, round 2").
+        what the cut left of the same structure (a swaying crown the references held). Where
+        the cut leaves crumbs (its largest piece under 5 % of the object: a jet mostly hidden
+        behind a tree block) nothing is measured; where what is left lies mostly where both
+        references held non-sky (a hovering helicopter is static too) the object stays as
+        it was. True, the default since 2026-12-13: ten atsugi seeds' mean 3D within 500 m
+        0.81 -> 0.56 m, seed 1's recall within 250-500 m 95 -> 100 % (BENCHMARKS.md
+        `## detect`, "Structure cut on by default").
     clutter_frames : static-clutter map: per ``join_px`` cell of the image, a count of the
         frames in which the difference changed there, decaying with this time constant
         (frames; 0: off). A cell that changed in more than ``clutter_fraction`` of the
@@ -153,7 +153,7 @@ class DetectConfig:
     static_px: float = 0.5
     static_frames: int = 30
     static_gap_px: float = 0.0
-    structure_cut: bool = False
+    structure_cut: bool = True
     clutter_frames: int = 300
     clutter_fraction: float = 0.5
     clutter_suppress: bool = True

@@ -55,6 +55,9 @@ _K3 = np.ones((3, 3), np.uint8)
 _K7 = np.ones((7, 7), np.uint8)
 OCC_RING_PX = 2  # outer ring of a blob tested for static structure (_occlusion)
 OCC_NEAR_PX = 2  # ... where no changed pixel of the difference lies within this (full-res px)
+# the structure cut keeps its result only when its largest piece holds at least this
+# fraction of the object it cut (else it left crumbs of the structure: _static_cut)
+CUT_MIN_PIECE_FRACTION = 0.05
 _K5 = np.ones((2 * OCC_RING_PX + 1, 2 * OCC_RING_PX + 1), np.uint8)
 # a changed pixel of a static-clutter region is "clean" (an aircraft or a bird passing the
 # tree, measured on its own) where its cell changed in less than a fifth of the frames that
@@ -1573,9 +1576,12 @@ class FrameDetector:
         removed; ``obj`` is returned as it is when fewer than ``min_px`` pixels would be
         left. Then the swaying parts of the same structure that the cut left
         (:meth:`_drop_held_pieces`; ``d``, ``T``: the work-resolution difference and its
-        threshold, which mark the moving part). The caller measures only objects larger
-        than ``hold_max_area_px`` outside static clutter this way (a swaying tree's own
-        blob is left as it is).
+        threshold, which mark the moving part). Of what is left: when its largest piece
+        holds under ``CUT_MIN_PIECE_FRACTION`` of ``obj`` (crumbs) an empty object is
+        returned; when it lies mostly where both references held non-sky (nothing new: a
+        hovering helicopter is static too), ``obj`` as it is. The caller measures only
+        objects larger than ``hold_max_area_px`` outside static clutter this way (a swaying
+        tree's own blob is left as it is).
         """
         cur_w, ref_s, ref_l = self._static_refs
         s = self.s
@@ -1617,9 +1623,23 @@ class FrameDetector:
             return obj
         # d is a work image like cur_w: the same window
         changed = _roi_from_work(d[win] >= np.ceil(T), win, X0, Y0, hh, ww, s)
-        kept = self._drop_held_pieces(keep, removed,
-                                      _roi_from_work(held, win, X0, Y0, hh, ww, s), changed)
-        return kept if np.count_nonzero(kept) >= min_px else keep
+        held = _roi_from_work(held, win, X0, Y0, hh, ww, s)
+        kept = self._drop_held_pieces(keep, removed, held, changed)
+        if np.count_nonzero(kept) < min_px:
+            kept = keep
+        # crumbs: an aircraft mostly hidden behind the structure leaves scattered pieces of
+        # the structure's swaying edge, whose centroid is no object's (10-20 px beside the
+        # visible part of a jet sinking behind a tree block): nothing is measured here
+        n, lab = cv2.connectedComponents(kept.view(np.uint8), connectivity=8)
+        largest = int(np.bincount(lab.ravel(), minlength=n)[1:].max()) if n > 1 else 0
+        if largest < CUT_MIN_PIECE_FRACTION * np.count_nonzero(obj):
+            return np.zeros_like(obj)
+        # what is left was there before (mostly where both lag references held something
+        # other than sky): a hovering helicopter is static too, and the cut would leave the
+        # swaying crown beside it. The object stays as it was
+        if 2 * np.count_nonzero(kept & held) > np.count_nonzero(kept):
+            return obj
+        return kept
 
     @staticmethod
     def _drop_held_pieces(keep, removed, held, changed):
