@@ -99,8 +99,9 @@ def test_structure_cut_drops_the_swaying_crown_of_the_block():
 
 def test_held_pieces_keep_the_moving_part():
     """``_drop_held_pieces`` on hand-made masks: a piece beside the removed structure that
-    the references held is dropped, unless it is where the frame changed most (a slow
-    aircraft that the references held too)."""
+    the references held is dropped, unless it is where the frame changed most, or the
+    most changed piece is held too (a slow aircraft that the references held) and it
+    changed as densely."""
     keep = np.zeros((20, 40), bool)
     removed = np.zeros_like(keep)
     removed[10:20, 10:30] = True
@@ -113,8 +114,13 @@ def test_held_pieces_keep_the_moving_part():
     changed[4, 24:27] = True
     out = FrameDetector._drop_held_pieces(keep, removed, held, changed)
     assert out[2:6, 2:12].all() and not out[4:9, 24:30].any()
-    # the held piece changed as densely as the other: both stay
+    # the held piece changed as densely as the free one (a crown swaying beside a hovering
+    # helicopter): structure stands in front of an aircraft, so it still goes
     changed[4:9, 24:30] = True
+    out = FrameDetector._drop_held_pieces(keep, removed, held, changed)
+    assert out[2:6, 2:12].all() and not out[4:9, 24:30].any()
+    # the most changed piece is held too (a slow aircraft): the dense one stays with it
+    held[2:6, 2:12] = True
     out = FrameDetector._drop_held_pieces(keep, removed, held, changed)
     assert (out == keep).all()
     # one piece only: nothing to choose

@@ -1650,9 +1650,11 @@ class FrameDetector:
         both lag references held something other than sky (``held``; a tree's swaying
         crown fails the static test pixel by pixel, but it was there before the aircraft
         came), or when it is under a tenth of the largest piece (a rim). The piece with
-        the most ``changed`` pixels stays, and so does any piece that changed at least
-        half as densely: a slow aircraft held its own place in the references. Nothing is
-        dropped when every piece would be.
+        the most ``changed`` pixels stays. When that piece is held too (a slow aircraft
+        held its own place in the references), so does any piece that changed at least
+        half as densely; when it is free, a held piece goes however densely it sways (a
+        crown beside a hovering helicopter). Nothing is dropped when every piece would
+        be.
         """
         n, lab = cv2.connectedComponents(keep.view(np.uint8), connectivity=8)
         if n <= 2:
@@ -1668,8 +1670,13 @@ class FrameDetector:
         n_ch[0] = 0
         top = int(np.argmax(n_ch))
         if n_ch[top] > 0:
-            dens = n_ch / np.maximum(area, 1)
-            drop &= 2 * dens < dens[top]
+            if 2 * in_held[top] > area[top]:
+                # the most changed piece was there before too: a slow aircraft that held
+                # its own place; pieces that changed as densely may be more of it
+                dens = n_ch / np.maximum(area, 1)
+                drop &= 2 * dens < dens[top]
+            # (else the aircraft is the free piece: structure stands in front of it, so a
+            # held piece, however densely it sways, is the structure's)
             drop[top] = False
         drop[0] = False
         if not drop.any() or drop[1:].all():
