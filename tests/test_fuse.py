@@ -260,10 +260,17 @@ def test_clock_sigma_covers_the_aspect_difference_of_an_extended_body(seed):
     # offset; far away a constant one, which is exactly a clock offset on a straight pass
     spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, sigma_px=0.5,
                      extended_body=True, clock_offsets_s={"A": 0.020, "B": -0.020})
-    res, *_ = run(spec, seed=seed)
+    # the clock fit weighted by the same aspect term as the rays (scale 1): its statistical
+    # sigma alone is then too small, as below
+    res, *_ = run(spec, seed=seed, config=FuseConfig(
+        sigma_size_fraction=0.0, clock_aspect_fraction=0.02, clock_fit_aspect_scale=1.0))
     b = res.offsets.set_index("site").loc["B"]
     assert b.status == "estimated"
     err = b.offset_s - (-0.040)
+    # the default scale (1.5) weights the close pass less in the clock fit: no worse here
+    b15 = run(spec, seed=seed)[0].offsets.set_index("site").loc["B"]
+    assert abs(b15.offset_s + 0.040) <= abs(err) + 0.5 * MS
+    assert abs(b15.offset_s + 0.040) < 2 * b15.sigma_s
     # the part no fit of one straight pass can remove: 2 % of the body's extent over speed
     assert b.sigma_aspect_s == pytest.approx(0.02 * APPROACH.wingspan_m / 70.3, rel=0.25)
     assert b.sigma_s == pytest.approx(np.hypot(b.sigma_stat_s, b.sigma_aspect_s))
@@ -520,6 +527,9 @@ def test_fuse_config_errors_name_the_key():
         FuseConfig.from_dict({"refine_reference": "joint"}, "survey.toml")
     assert FuseConfig.from_dict({"refine_reference": "triangulated"}).refine_reference == "triangulated"
     assert FuseConfig().refine_min_gain == 0.03
+    assert FuseConfig.from_dict({"clock_fit_aspect_scale": 2}).clock_fit_aspect_scale == 2.0
+    with pytest.raises(ConfigError, match="fuse.clock_fit_aspect_scale"):
+        FuseConfig.from_dict({"clock_fit_aspect_scale": -1.0}, "survey.toml")
     with pytest.raises(ConfigError, match=r"fuse.refine_min_gain.*fraction in \[0, 1\)"):
         FuseConfig.from_dict({"refine_min_gain": 1.0}, "survey.toml")
     assert FuseConfig.from_dict({"reference_site": "mean", "epoch_step_s": 0.1}).epoch_step_s == 0.1

@@ -81,6 +81,13 @@ class FuseConfig:
     # Five atsugi seeds, 0.02 -> 0.01: mean |clock error| 3.06 -> 2.01 ms, 3D within 500 m
     # 0.81 -> 0.78 m (0.005: 0.80 m, clock 4.4 ms)
     clock_aspect_fraction: float = 0.01
+    # the clock fit's own aspect term is this times clock_aspect_fraction (the rays' sigmas
+    # in triangulation and the reported sigma_aspect_s keep clock_aspect_fraction): the
+    # close pass, where the sites see different points of the body, weighs less in the
+    # clocks than in the positions. Ten atsugi seeds (2026-12-13, the structure cut on):
+    # B's clock within 2 ms 3 -> 7 of 10 (mean |error| 2.85 -> 1.87 ms, the low bias gone)
+    # at 1.5, 5 at 2, 3 at 3 (now high); their positions unchanged
+    clock_fit_aspect_scale: float = 1.5
     # prior scale of an object's apparent lag (the along-track offset between the centroids
     # the sites see, as a time shift), as a fraction of its extent / speed. Measured on the
     # atsugi simulations (2026-12-12, 4 surveys): 2.6-3.6 %

@@ -159,7 +159,7 @@ class _Problem:
                                         offsets, self.cfg.max_gap_s, method="linear")
         if self.model == "clock" and self.cfg.clock_aspect_fraction > 0:
             sa = _aspect_sigma(members, self.site_names, t_ref, offsets, rays, valid,
-                               self.cfg.clock_aspect_fraction)
+                               self.cfg.clock_aspect_fraction * self.cfg.clock_fit_aspect_scale)
             sig = np.sqrt(sig ** 2 + k_corr * sa ** 2)
         return rays, sig, valid
 
