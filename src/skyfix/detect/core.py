@@ -1623,8 +1623,8 @@ class FrameDetector:
             return obj
         # d is a work image like cur_w: the same window
         changed = _roi_from_work(d[win] >= np.ceil(T), win, X0, Y0, hh, ww, s)
-        held = _roi_from_work(held, win, X0, Y0, hh, ww, s)
-        kept = self._drop_held_pieces(keep, removed, held, changed)
+        held_roi = _roi_from_work(held, win, X0, Y0, hh, ww, s)
+        kept = self._drop_held_pieces(keep, removed, held_roi, changed)
         if np.count_nonzero(kept) < min_px:
             kept = keep
         # crumbs: an aircraft mostly hidden behind the structure leaves scattered pieces of
@@ -1637,7 +1637,7 @@ class FrameDetector:
         # what is left was there before (mostly where both lag references held something
         # other than sky): a hovering helicopter is static too, and the cut would leave the
         # swaying crown beside it. The object stays as it was
-        if 2 * np.count_nonzero(kept & held) > np.count_nonzero(kept):
+        if 2 * np.count_nonzero(kept & held_roi) > np.count_nonzero(kept):
             return obj
         return kept
 

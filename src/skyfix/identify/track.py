@@ -574,7 +574,8 @@ class Tracker:
         max_rate = math.radians(c.max_rate_deg_s)
         # candidate pairs (coarse gate: it cannot have moved faster than max_rate_deg_s in
         # the gap), then every pair's predictions to the middle of its gap at once
-        pa_i, pb_i = [], []
+        pa_i, pb_i, jump = [], [], []   # jump: the angle from A's end to B's first ray
+        slack = math.radians(5 * c.sigma_meas_deg + 1.0)
         for ia, A in enumerate(pieces):
             lo = np.searchsorted(ts[by_start], te[ia], side="right")
             hi = np.searchsorted(ts[by_start], te[ia] + c.max_gap_s, side="right")
@@ -583,11 +584,12 @@ class Tracker:
                 gap = ts[ib] - te[ia]
                 if A == B or not (0 < gap <= c.max_gap_s):
                     continue
-                if math.acos(min(1.0, float(end_p[ia] @ first_ray[B]))) > max_rate * gap + \
-                        math.radians(5 * c.sigma_meas_deg + 1.0):
+                ang = math.acos(min(1.0, float(end_p[ia] @ first_ray[B])))
+                if ang > max_rate * gap + slack:
                     continue
                 pa_i.append(ia)
                 pb_i.append(int(ib))
+                jump.append(ang)
         if not pa_i:
             return {}
         pa_i, pb_i = np.asarray(pa_i, np.int64), np.asarray(pb_i, np.int64)
@@ -630,10 +632,9 @@ class Tracker:
         # two still pieces far apart are two objects (a tree crown, then another one): at
         # both of their speeds the gap covers under a third of the jump between them, which
         # the accelerations the gate allows over a long gap would otherwise bridge
-        fr = np.stack([first_ray[pieces[ib]] for ib in pb_i])
-        jump = np.arccos(np.clip(np.einsum("ij,ij->i", end_p[pa_i], fr), -1.0, 1.0))
+        jump = np.asarray(jump)
         still = (3.0 * np.maximum(np.linalg.norm(va, axis=1), np.linalg.norm(vb, axis=1))
-                 * (tb - ta) < jump) & (jump > math.radians(5 * c.sigma_meas_deg + 1.0))
+                 * (tb - ta) < jump) & (jump > slack)
         for j in np.nonzero(front & (d2 <= c.stitch_chi2) & ~still)[0]:
             cost[pa_i[j], pb_i[j]] = float(d2[j]) + math.log(np.linalg.det(S[j]))
         if not (cost < _BIG).any():
