@@ -175,6 +175,38 @@ def test_frame_with_too_many_blobs_is_skipped_and_counted():
     assert det.skipped_frames == 4 and all(len(b) == 0 for _, b, _ in out)
 
 
+def test_keyframe_pattern_is_binarized_again_not_skipped():
+    # from frame 20 on, a codec keyframe's new quantization pattern: one 8 x 8 block in 12
+    # of the sky offset by +-11..12.5 grey levels, kept by the following frames (P-frames
+    # copy the static sky); against the lag reference (frames before 20) every such block
+    # is a changed region. The moving object (60 grey levels) must still be found in those
+    # frames, at the threshold raised for them, and no block reported
+    obj = SynthObject(90.0, 120.0, 1.5, 0.5, 2.5, 2.5, -60.0)
+    rng = np.random.default_rng(3)
+    pattern = np.zeros((H, W), np.float32)
+    by, bx = np.nonzero(rng.random((H // 8, W // 8)) < 1 / 12)
+    for y, x in zip(by, bx):
+        pattern[8 * y:8 * y + 8, 8 * x:8 * x + 8] = rng.choice([-1, 1]) * rng.uniform(11, 12.5)
+    # none on the object's path: a block beside its lag ghost is structure in the current
+    # frame (the sky-plane test measures it), which is not what this test is about
+    pattern[104:160, 72:176] = 0
+    assert np.count_nonzero(pattern[::8, ::8]) > 60
+    cfg = DetectConfig(max_blobs_per_frame=15, hold_frames=0)
+    det = FrameDetector(circle_mask(), cfg)
+    found = fp = 0
+    for i, img, truth in render_frames(50, [obj], width_px=W, height_px=H, seed=4):
+        if i >= 20:
+            img = np.clip(img.astype(np.float32) + pattern, 0, 255).astype(np.uint8)
+        blobs = det.process(img)
+        if i >= 20:
+            u, v = truth[0]["u_px"], truth[0]["v_px"]
+            near = [b for b in blobs if math.hypot(b.u_px - u, b.v_px - v) <= 2.0]
+            found += bool(near)
+            fp += len(blobs) - len(near)
+    assert det.overload_frames >= 20 and det.skipped_frames == 0
+    assert found == 30 and fp == 0
+
+
 def test_hold_keeps_measuring_an_object_that_stops_for_hold_frames():
     # moves 2 px/frame for frames 0-9, then stands still (last position of frame 9)
     class Stop(SynthObject):

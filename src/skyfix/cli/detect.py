@@ -59,6 +59,14 @@ def run(args) -> int:
                      f" px by {c['method']}, residual {c['residual_px']:.2f} px")
         if n_dec:
             line += f"; {n_dec} frame(s) failed to decode"
+        n_over = sum(s.get("overload_frames", 0) for s in st)
+        n_skip = sum(s.get("skipped_frames", 0) for s in st)
+        if n_over:
+            line += (f"; {n_over} frame(s) at a raised threshold (more than "
+                     "max_blobs_per_frame changed regions: codec keyframes, noise bursts)")
+        if n_skip:
+            line += (f"; {n_skip} frame(s) skipped (too many changed regions at every "
+                     "threshold: exposure jumps, rain)")
         if n_bad:
             line += f"; {n_bad} video(s) INCOMPLETE"
         print(line)

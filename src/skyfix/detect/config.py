@@ -124,7 +124,10 @@ class DetectConfig:
     min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
     elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
     lens_margin_px : ignore a band this wide inside the lens circle's rim.
-    max_blobs_per_frame : a frame with more blobs (exposure jump, rain) is skipped and counted.
+    max_blobs_per_frame : a frame with more changed regions (a codec keyframe's new quantization
+        pattern, an exposure jump, rain) is binarized again at a raised threshold (1.5-4 x,
+        ``overload_frames`` in done.json); skipped and counted (``skipped_frames``) when no
+        threshold brings it under this.
     crop_margin : crops are the bbox grown by this fraction on each side...
     crop_min_px : ...and at least this many pixels on a side.
     crop_max_px : crops larger than this (a tree, an aircraft overhead) are scaled down to it.

@@ -68,6 +68,14 @@ CLEAN_FRACTION = 0.2
 # outside it) is a lag ghost, not measured (FrameDetector._flat_now); 0 turns the test off
 GHOST_FRACTION = 0.5
 GHOST_BORDER_PX = 2
+# a frame with more than max_blobs_per_frame changed regions at the noise threshold (a
+# codec's keyframe: a new quantization pattern over the whole sky, 10-20 grey levels in
+# blocks) is binarized again at the lowest of these multiples of it above which the count
+# of regions falls by less than OVERLOAD_KNEE (what a higher threshold still removes in
+# numbers is the pattern; real objects stay), and skipped only when none gets the count
+# under the limit (FrameDetector._overload_factor)
+OVERLOAD_FACTORS = (1.5, 2.0, 2.5, 3.0, 4.0)
+OVERLOAD_KNEE = 0.7
 
 
 class ReferenceModel:
@@ -567,6 +575,7 @@ class FrameDetector:
         self.threshold = float(config.min_threshold)
         self._since_noise = 0
         self.skipped_frames = 0
+        self.overload_frames = 0  # frames binarized again at a higher threshold (too many blobs)
         self.frames_processed = 0
         self.clutter_regions = 0  # changed regions not measured as static clutter
         self.ghost_regions = 0  # changed regions not measured: flat in the current frame
@@ -864,15 +873,27 @@ class FrameDetector:
         pts = self._nonzero(br)
         out: list[Blob] = []
         s = self.s
-        if pts is None:
-            self._clutter_update(None)
         if pts is not None:
-            bx0, by0, bx1, by1 = self._group(pts)
-            if len(bx0) > cfg.max_blobs_per_frame:
+            boxes = self._group(pts, cfg.max_blobs_per_frame)
+            f = None if boxes is not None else self._overload_factor(dr, br, T)
+            if f is not None:
+                # the whole frame is measured at the raised threshold
+                T = f * T
+                self.overload_frames += 1
+                cv2.threshold(dr, math.ceil(T) - 1, 255, cv2.THRESH_BINARY, dst=br)
+                pts = self._nonzero(br)
+                if pts is not None:
+                    boxes = self._group(pts)
+            if pts is not None and boxes is None:
                 self.skipped_frames += 1
+                self._clutter_update(None)
                 self._held = []
                 self._static_refs = None
                 return []
+        if pts is None:
+            self._clutter_update(None)
+        else:
+            bx0, by0, bx1, by1 = boxes
             # large changed regions first: the smaller pieces of one object (the swaying
             # branches of a tree) then fall inside its box, next to its pixels, and are not
             # measured again; a region in the open sky of a tree crown's box (an aircraft
@@ -1275,19 +1296,45 @@ class FrameDetector:
         _, labels = cv2.connectedComponents(win, connectivity=8, ltype=cv2.CV_32S)
         return labels.ravel().take(flat)
 
-    def _group(self, pts: np.ndarray) -> list[list[int]]:
+    def _overload_factor(self, dr: np.ndarray, br: np.ndarray, T: float) -> float | None:
+        """The threshold factor (of ``OVERLOAD_FACTORS``) for a frame whose difference ``dr``
+        (work ROI) has more than ``max_blobs_per_frame`` changed regions at ``T``: the lowest
+        whose count is within the limit and falls by less than ``OVERLOAD_KNEE`` at the next
+        factor, else the highest within the limit; None when none is (the frame is skipped).
+        ``br`` is the binary buffer (overwritten); the clutter map is not touched."""
+        limit = self.config.max_blobs_per_frame
+        prev = None
+        for f in OVERLOAD_FACTORS:
+            cv2.threshold(dr, math.ceil(f * T) - 1, 255, cv2.THRESH_BINARY, dst=br)
+            pts = self._nonzero(br)
+            n = 0 if pts is None else self._count_regions(pts)
+            if prev is not None and prev[1] <= limit and n >= OVERLOAD_KNEE * prev[1]:
+                return prev[0]
+            prev = (f, n)
+        return prev[0] if prev[1] <= limit else None
+
+    def _count_regions(self, pts: np.ndarray) -> int:
+        """How many regions :meth:`_group` would make of the changed pixels ``pts``."""
+        _, cx, cy = self._cells_of(pts)
+        counts = label_boxes(pts, self._cell_labels(cx, cy))[2]
+        return int(np.count_nonzero(counts >= self.config.min_diff_px))
+
+    def _group(self, pts: np.ndarray, max_blobs: int | None = None) -> list[list[int]] | None:
         """Join above-threshold pixels (N, 2) [x, y] into blobs; returns the lists x0, y0,
-        x1, y1 (M each) of their boxes (x1, y1 exclusive).
+        x1, y1 (M each) of their boxes (x1, y1 exclusive), or None (and the clutter map
+        left as it was) when there are more than ``max_blobs`` of them.
 
         Pixels are binned into cells of ``join_px``; cells that touch (8-connectivity) form
         one blob (the paper's dilation, done on a grid ``join_px`` times smaller). Blobs with
         fewer than ``min_diff_px`` pixels are dropped here, before any per-blob work.
         """
         ci, cx, cy = self._cells_of(pts)
-        self._clutter_update(ci)
         lab = self._cell_labels(cx, cy)
         order, starts, counts, xs, ys, x0, y0, x1, y1 = label_boxes(pts, lab)
         keep = counts >= self.config.min_diff_px
+        if max_blobs is not None and np.count_nonzero(keep) > max_blobs:
+            return None
+        self._clutter_update(ci)
         # per kept region: changed pixels, those in static-clutter cells (this frame counted),
         # first pixel in the label-sorted xs, ys; per pixel: not clean (CLEAN_FRACTION); for
         # :meth:`_region_clutter` and :meth:`_clean_parts`

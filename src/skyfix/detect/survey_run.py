@@ -296,6 +296,10 @@ def detect_survey(survey: Survey | str | Path, out_dir: str | Path, *, sites=Non
         if s.get("decode_errors"):
             log.warning("%s/%s: %d frame(s) failed to decode", s["site"], s["video"],
                         len(s["decode_errors"]))
+        if s.get("skipped_frames"):
+            log.warning("%s/%s: %d frame(s) skipped (more than max_blobs_per_frame changed "
+                        "regions at every threshold tried)", s["site"], s["video"],
+                        s["skipped_frames"])
     return result
 
 

@@ -61,7 +61,8 @@ class VideoStatus:
     frames_expected: int = 0
     frames_decoded: int = 0
     decode_errors: list = field(default_factory=list)  # [[frame_index, message], ...]
-    skipped_frames: int = 0
+    skipped_frames: int = 0  # frames with too many changed regions at every threshold tried
+    overload_frames: int = 0  # frames binarized at a raised threshold (too many regions)
     exposure_frames: int = 0  # frames whose reference was scaled for an exposure change
     clutter_regions: int = 0  # changed regions not measured as static clutter (trees)
     n_detections: int = 0
@@ -324,6 +325,7 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
         if progress and frames_in_chunk:
             progress(frames_in_chunk)
         status.skipped_frames = det.skipped_frames
+        status.overload_frames = det.overload_frames
         status.exposure_frames = det.exposure_frames
         status.clutter_regions = det.clutter_regions
         status.noise_sigma = det.sigma
