@@ -24,14 +24,18 @@ def _truth(t):
 
 
 def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | None = None,
-          clock_s: dict | None = None, tilt: dict | None = None, passes: int = 2):
+          clock_s: dict | None = None, tilt: dict | None = None, passes: int = 2,
+          positions: dict | None = None, truth=None):
     """Survey whose camera.toml says heading 0; site tables from the cameras as they are
     (``bumped[name]`` degrees of heading off); rays computed through the written camera,
     as the detect stage does. ``stated[name]``: (heading_sigma_deg, tilt_sigma_deg) written
     in that site's camera.toml. ``clock_s[name]``: that site's clock offset (stamp = true
     time + offset); ``tilt[name]``: (tilt_deg, tilt_azimuth_deg) of its actual camera;
-    ``passes``: 1 for the first pass only."""
+    ``passes``: 1 for the first pass only. ``positions`` (ENU m per site) and ``truth``
+    (t -> (n, 3) ENU m) replace ``SITES`` and :func:`_truth`."""
     rng = np.random.default_rng(seed)
+    positions = SITES if positions is None else positions
+    truth = _truth if truth is None else truth
     written = Camera(Equidistant(4.807, 479.5, 479.5), 960, 960, heading_deg=0.0)
     lines = ['name = "t"', "[origin]", f"lat_deg = {ORIGIN.lat_deg}",
              f"lon_deg = {ORIGIN.lon_deg}", f"alt_m = {ORIGIN.alt_m}"]
@@ -42,7 +46,7 @@ def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | 
         (d / "camera.toml").write_text(camera_to_toml(cam_file))
         (d / "seg-0001.mp4").write_bytes(b"")
         (d / "seg-0001.frames.csv").write_text("frame_index,t_unix_s\n0,1.0\n")
-        lat, lon, alt = enu_to_geodetic(SITES[name], ORIGIN)
+        lat, lon, alt = enu_to_geodetic(positions[name], ORIGIN)
         lines += ["[[sites]]", f'name = "{name}"', f"lat_deg = {float(lat)!r}",
                   f"lon_deg = {float(lon)!r}", f"alt_m = {float(alt)!r}",
                   f'camera = "{name}/camera.toml"', f'videos = ["{name}/seg-*.mp4"]']
@@ -52,7 +56,7 @@ def build(tmp_path, bumped: dict, sites=("A", "B", "C"), seed=0, stated: dict | 
     (out / "identify").mkdir(parents=True)
     t = np.concatenate([T0 + np.arange(0.0, 30.0, 1 / 15), T0 + np.arange(40.0, 70.0, 1 / 15)])
     t = t[:t.size // 2] if passes == 1 else t
-    P = _truth(t)
+    P = truth(t)
     for s in survey.sites:
         actual = written.with_orientation(bumped.get(s.name, 0.0),
                                           *(tilt or {}).get(s.name, (0.0, 0.0)))
@@ -204,6 +208,44 @@ def test_one_pass_bump_refit_to_the_others_fused_alone(tmp_path):
     assert err < 0.5
     err_t, _, off_t = runs["triangulated"]
     assert abs(off_t["C"] - clock["C"]) > 0.005 and err_t > 2 * err
+
+
+def test_reference_clock_unobservable_is_scanned(tmp_path, monkeypatch):
+    """A bumped near the track (2.5 deg of tilt); B and C far off, on a baseline parallel to
+    the one pass, so that C's clock (+55 ms) slides C's rays along themselves: B and C fused
+    alone cannot fix it. Kept at 0 (the NTP stamps), their points are 4.7 m along the track
+    off and A's refit takes that into its tilt; scanned where A's refit leaves the smallest
+    residual, the tilt and every clock come back."""
+    import pandas as pd
+
+    import skyfix.fuse.orientation as orient
+
+    pos = {"A": np.array([0.0, 200.0, 0.0]), "B": np.array([-300.0, -500.0, 0.0]),
+           "C": np.array([300.0, -500.0, 0.0])}
+
+    def line(t):  # east at 85 m/s, 300 m up, 200 m north of A
+        return np.array([-1000.0, 400.0, 300.0]) + (t - T0)[:, None] * np.array([85.0, 0, 0])
+
+    clock = {"B": -0.037, "C": 0.018}
+    kw = dict(clock_s=clock, tilt={"A": (2.5, 70.0)}, passes=1, positions=pos, truth=line)
+
+    def run(path):
+        out, survey = build(path, {}, **kw)
+        traj = fuse_run(out, survey)
+        off = pd.read_csv(out / "fuse" / "clock_offsets.csv").set_index("site").offset_s
+        cam = load_camera_toml(out / "fuse" / "A.camera.refined.toml")
+        err = float(np.sqrt(np.mean(np.sum((traj[["east_m", "north_m", "up_m"]].to_numpy(float)
+                                            - line(traj.t_unix_s.to_numpy(float))) ** 2, -1))))
+        return err, cam, off
+
+    err, cam, off = run(tmp_path / "scan")
+    assert abs(cam.tilt_deg - 2.5) < 0.05 and abs(cam.tilt_azimuth_deg - 70.0) < 2.0
+    for site, truth in clock.items():
+        assert abs(off[site] - truth) < 0.004
+    monkeypatch.setattr(orient, "_clock_scan", lambda *a, **k: None)
+    err0, cam0, off0 = run(tmp_path / "plain")
+    assert abs(off0["C"] - clock["C"]) > 3 * abs(off["C"] - clock["C"])
+    assert err0 > 2 * err
 
 
 def test_trial_fusions_that_fail_do_not_stop_the_run(tmp_path, monkeypatch):

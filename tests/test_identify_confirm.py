@@ -77,7 +77,7 @@ def test_off_by_config_and_one_site_only():
 
 
 @pytest.mark.parametrize("what", ["bird", "static", "low", "cnn_says_no", "not_the_same",
-                                  "flitting"])
+                                  "flitting", "faint"])
 def test_what_is_not_confirmed(what):
     if what == "bird":     # seen by both, but 15 m/s and under a metre across
         P = np.array([200.0, 50.0, 60.0]) + (T - T0)[:, None] * np.array([12.0, 9.0, 0.0])
@@ -96,11 +96,17 @@ def test_what_is_not_confirmed(what):
         P = light_aircraft(T)
         parts = [("A", 3, T, P, {"straightness": 0.57}),
                  ("B", 7, T, P, {"seed": 1, "straightness": 0.2})]
+    elif what == "faint":   # what would be confirmed, but both tracks faint and extended
+        P = light_aircraft(T)  # (a cloud's edge: identify.run.is_faint_extended)
+        parts = [("A", 3, T, P, {}), ("B", 7, T, P, {"seed": 1})]
     else:                   # A sees a bird near itself, B the aircraft: rays do not meet
         P = light_aircraft(T)
         Q = np.array([30.0, 40.0, 50.0]) + (T - T0)[:, None] * np.array([-8.0, 6.0, 0.5])
         parts = [("A", 3, T, Q, {}), ("B", 7, T, P, {"seed": 1, "cls": "aircraft"})]
     dets, tracks = scene(parts)
+    if what == "faint":
+        for t in tracks.values():
+            t["faint_extended"] = True
     _, nt, notes = confirm_across_sites(dets, tracks, SITES)
     assert not notes
     assert (nt["A"]["class"] == "other").all()
@@ -162,12 +168,17 @@ def test_confirm_config_from_toml_keys():
         IdentifyConfig.from_dict({"confirm": {"enabled": 1}})
 
 
-def test_a_hover_is_confirmed_by_an_aircraft_track_only():
+def test_a_hover_is_confirmed_above_roofs_and_trees():
     """A hovering helicopter (14 m at 60 m height, drifting): straightness near 0. Another
-    site's aircraft track confirms it; another site's "other" track does not (two such
-    tracks could be one roof corner seen from both sites)."""
-    ph = 2 * np.pi * (T - T0) / 25.0
-    P = np.array([150.0, 300.0, 60.0]) + 4.0 * np.stack([np.cos(ph), np.sin(ph), 0 * ph], -1)
+    site's aircraft track confirms it, and so does another site's "other" track (the hover
+    route: 8 s at 60 m, 6 m across); the same pair at 25 m (a roof corner or a tree's top
+    seen from both sites), for under ``hover_min_s``, or with the route off does not."""
+    def hover_at(height_m, t=T):
+        ph = 2 * np.pi * (t - T0) / 25.0
+        return (np.array([150.0, 300.0, height_m])
+                + 4.0 * np.stack([np.cos(ph), np.sin(ph), 0 * ph], -1))
+
+    P = hover_at(60.0)
     hover = {"straightness": 0.05, "size_deg": 1.0}
     dets, tracks = scene([("A", 3, T, P, hover),
                           ("B", 7, T, P, {**hover, "seed": 1, "cls": "aircraft"})])
@@ -176,7 +187,16 @@ def test_a_hover_is_confirmed_by_an_aircraft_track_only():
     assert "speed 1 m/s" in notes[0] and "size 6.0 m" in notes[0]   # 1 deg at 340 m
     dets, tracks = scene([("A", 3, T, P, hover), ("B", 7, T, P, {**hover, "seed": 1})])
     _, nt, notes = confirm_across_sites(dets, tracks, SITES)
+    assert len(notes) == 2 and (nt["B"]["class"] == "aircraft").all()
+    _, _, notes = confirm_across_sites(dets, tracks, SITES, ConfirmConfig(hover_min_s=0.0))
     assert not notes
+    P = hover_at(25.0)
+    dets, tracks = scene([("A", 3, T, P, hover), ("B", 7, T, P, {**hover, "seed": 1})])
+    assert not confirm_across_sites(dets, tracks, SITES)[2]
+    short = T[T < T0 + 4.0]
+    P = hover_at(60.0, short)
+    dets, tracks = scene([("A", 3, short, P, hover), ("B", 7, short, P, {**hover, "seed": 1})])
+    assert not confirm_across_sites(dets, tracks, SITES)[2]
 
 
 def test_nearly_parallel_rays_meeting_far_away_are_not_an_aircraft():

@@ -266,3 +266,23 @@ def test_climb_term_rejects_a_dot_diving_down_the_low_sky_and_keeps_aircraft():
     # large blobs are exempt (frame differencing splits them: their blob size is no length)
     big = [dict(r, size_median_px=30.0) for r in rows]
     assert np.allclose(*_decide(big, [0.95, 0.95]).score.to_numpy())
+
+
+def test_a_large_track_faint_in_the_difference_is_a_cloud_not_an_aircraft():
+    # three tracks with the CNN at 0.9: a drifting cloud (2000 px, the difference barely
+    # over detect's threshold), a close aircraft as large (contrast 35) and a small faint
+    # dot (a distant aircraft, 12 px: faintness alone says nothing of a dot)
+    slow = dict(lengths_per_s=1.2, size_median_px=40.0)
+    rows = [_row(track_id=1, area_median_px=2000.0, contrast_median=11.0, **slow),
+            _row(track_id=2, area_median_px=2000.0, contrast_median=35.0, **slow),
+            _row(track_id=3, area_median_px=12.0, contrast_median=11.0, size_median_px=4.0)]
+    out = _decide(rows, [0.9, 0.9, 0.9]).set_index("track_id")
+    assert out.loc[1, "faint_extended"] and not out.loc[2, "faint_extended"]
+    assert not out.loc[3, "faint_extended"]
+    assert out.loc[1, "class"] == "other" and out.loc[2, "class"] == "aircraft"
+    off = IdentifyConfig(decision=replace(DecisionConfig(), w_faint=0.0))
+    assert _decide(rows, [0.9, 0.9, 0.9], off).set_index("track_id").loc[1, "class"] == "aircraft"
+    # the term is exactly w_faint
+    d = _decide(rows, [0.9] * 3).set_index("track_id").score - \
+        _decide(rows, [0.9] * 3, off).set_index("track_id").score
+    assert d.loc[1] == pytest.approx(-8.0) and d.loc[2] == 0.0 and d.loc[3] == 0.0

@@ -78,6 +78,20 @@ def tiny(tmp_path_factory):
     return res
 
 
+def test_bench_scenarios_load():
+    # the surveys unlike the tuned ones that BENCHMARKS.md measures (bench/scenarios)
+    files = sorted((Path(__file__).parents[1] / "bench" / "scenarios").glob("*.toml"))
+    assert len(files) >= 2
+    got = {f.stem: load_scenario(f) for f in files}
+    m = got["mpeg4_1440"]
+    cam = m.sites[0].camera
+    assert (cam.width_px, cam.height_px, m.fps, m.video.codec) == (1440, 1080, 25.0, "mpeg4")
+    c = got["clearsky_three_sites"]
+    assert len(c.sites) == 3 and c.sites[0].camera_true.tilt_deg == pytest.approx(2.5)
+    h = got["hover_drone_1080p"]
+    assert [a.path["type"] for a in h.aircraft] == ["hover", "level"]
+
+
 def test_builtins_load_and_atsugi_geometry():
     names = builtin_scenarios()
     assert {"atsugi", "crossing", "three_sites", "tiny"} <= set(names)

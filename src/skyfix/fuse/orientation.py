@@ -294,27 +294,85 @@ def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict
     from skyfix.camera import camera_to_toml
 
     key = (site, tuple(sorted((n, camera_to_toml(c)) for n, c in cameras.items() if n != site)))
-    res = None if cache is None else cache.get(key)
-    if res is None:
-        try:
-            with _held_log():
-                res = fuse_tracks(others, names, survey.sites_enu[idx], cfg,
-                                  orientation_sigma(survey, out_dir, cameras)[idx])
-        except _TRIAL_ERRORS as exc:   # the others alone do not fuse: triangulated instead
-            log.info("site %s: the other sites fused without it failed (%s)", site, exc)
-            return None
-        if cache is not None:
-            cache[key] = res
-    if not res.tracks:
-        return None
-    ref_rows = res.offsets[res.offsets.reference.astype(bool)]
-    base_s = offsets.get(str(ref_rows.site.iloc[0]), 0.0) if len(ref_rows) else 0.0
-    offset0_s = offsets.get(site, 0.0) - base_s
-    tracks = [(ft.track_id, ft.t_s, ft.p_enu) for ft in res.tracks]
+    hit = None if cache is None else cache.get(key)
     sobj = next(s for s in survey.sites if s.name == site)
     cam = cameras.get(site) or _camera_of(sobj, Path(out_dir))
-    S = pair_detections(det, cam, sobj.position_enu, tracks, offset0_s)
-    return (S, offset0_s, base_s) if S["t"].size else None
+    sig = orientation_sigma(survey, out_dir, cameras)[idx]
+
+    def fuse(c):
+        with _held_log():
+            return fuse_tracks(others, names, survey.sites_enu[idx], c, sig)
+
+    def paired(res):
+        if not res.tracks:
+            return None
+        ref_rows = res.offsets[res.offsets.reference.astype(bool)]
+        base_s = offsets.get(str(ref_rows.site.iloc[0]), 0.0) if len(ref_rows) else 0.0
+        offset0_s = offsets.get(site, 0.0) - base_s
+        tracks = [(ft.track_id, ft.t_s, ft.p_enu) for ft in res.tracks]
+        S = pair_detections(det, cam, sobj.position_enu, tracks, offset0_s)
+        return (S, offset0_s, base_s) if S["t"].size else None
+
+    if hit is not None:
+        return hit
+    try:
+        res = fuse(cfg)
+    except _TRIAL_ERRORS as exc:   # the others alone do not fuse: triangulated instead
+        log.info("site %s: the other sites fused without it failed (%s)", site, exc)
+        return None
+    out = paired(res)
+    unobs = res.offsets[res.offsets.status == "unobservable"]
+    if out is not None and len(unobs) == 1:
+        out = _clock_scan(fuse, paired, cfg, str(unobs.site.iloc[0]),
+                          float(unobs.sigma_s.iloc[0]), out, site) or out
+    if cache is not None:
+        cache[key] = out
+    return out
+
+
+def _clock_scan(fuse, paired, cfg, other: str, sigma_s: float, out0, site: str):
+    """The leave-one-out reference with the clock of ``other`` (unobservable from the other
+    sites alone) set where the refitted site's camera sees the points best.
+
+    Two far sites alone may not fix each other's clocks (one pass seen nearly head-on:
+    a time shift slides a ray along itself); their points are then shifted along the track
+    by that clock's error (55 ms at 85 m/s is 4.7 m on the three-site survey of
+    BENCHMARKS.md "An unobservable clock in the reference"), and the refit takes it into
+    the tilt. The refitted site's own rays see the shift: its heading, tilt and clock are
+    refitted for trial offsets of ``other`` (a grid of 0.02 s within +-3 sigma, at most
+    ``max_clock_offset_s``, then 0.005 s around the best), and the trial whose refit
+    leaves the smallest residual RMS gives the reference. None when no trial fuses.
+    """
+    from dataclasses import replace
+
+    span = min(cfg.max_clock_offset_s, max(3.0 * sigma_s, 0.1)) if np.isfinite(sigma_s) \
+        else cfg.max_clock_offset_s
+    fixed = dict(cfg.clock_offsets_s)
+    results = {}
+
+    def trial(x):
+        x = round(float(x), 6)
+        if x in results:
+            return results[x][0]
+        try:
+            o = paired(fuse(replace(cfg, clock_offsets_s={**fixed, other: x})))
+            rms = (math.inf if o is None else
+                   refine_site_orientation(o[0], o[0]["p"], o[1], fit_offset=True).rms_after_deg)
+        except _TRIAL_ERRORS:
+            o, rms = None, math.inf
+        results[x] = (rms, o)
+        return rms
+
+    step = 0.02
+    grid = np.arange(-span, span + 1e-9, step)
+    best = min(grid, key=trial)
+    best = min(np.arange(best - step, best + step + 1e-9, step / 4), key=trial)
+    rms, o = results[round(float(best), 6)]
+    if o is None or not np.isfinite(rms):
+        return None
+    log.info("site %s: the other sites' clock %s is unobservable without it; scanned: %+.3f s "
+             "(refit RMS %.3f deg)", site, other, best, rms)
+    return o
 
 
 def _refused_check(out_dir, survey, cfg, cameras: dict):

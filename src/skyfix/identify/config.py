@@ -150,6 +150,15 @@ class DecisionConfig:
     A still piece cut off a moving track (``[tracker] stop_min_s``; ``still_piece`` in the
     track features) scores ``w_still`` less (0 = off): it is the static clutter the
     aircraft merged into, whose crops may still show part of the aircraft.
+
+    A faint extended track (median blob area at least ``faint_min_area_px``, median
+    difference contrast under ``faint_contrast`` grey levels; ``faint_extended`` in the
+    track features) scores ``w_faint`` less (0 = off) and is no candidate for cross-site
+    confirmation: a drifting cloud's soft edge changes the lag difference by barely the
+    detection threshold (detect's ``min_threshold``, 10) over hundreds of pixels, while an
+    aircraft close enough to span them moves by a good part of its size between the lag
+    frames and changes it by its contrast against the sky (median 22-50 grey levels on the
+    tuned surveys' aircraft tracks of >= 150 px; clouds of a clear sky 10-13).
     """
 
     prior_logit: float = 0.0
@@ -200,6 +209,9 @@ class DecisionConfig:
     extend_max_size_ratio: float = 30.0
     extend_size_floor_deg: float = 1.0
     w_still: float = 8.0
+    faint_min_area_px: float = 150.0
+    faint_contrast: float = 16.0
+    w_faint: float = 8.0
     wobble_tolerance_px: float = 0.2
     wobble_size_fraction: float = 0.1
     w_wobble: float = 2.0
@@ -286,6 +298,16 @@ class ConfirmConfig:
     min_speed_mps: float = 30.0
     max_speed_mps: float = 350.0
     min_size_m: float = 4.0
+    # the hover route: two "other" tracks, straight or not, met for at least hover_min_s at
+    # a height from hover_min_height_m (above trees and roofs, which two sites can also see
+    # as one still object) to hover_max_height_m (below the clouds), at most
+    # hover_max_speed_mps (a bird flies at 10-20) and at least hover_min_size_m across: a
+    # hovering helicopter (hover_min_s = 0: off)
+    hover_min_s: float = 5.0
+    hover_min_height_m: float = 50.0
+    hover_max_height_m: float = 600.0
+    hover_max_speed_mps: float = 5.0
+    hover_min_size_m: float = 2.0
     min_cnn_prob: float = 0.5
     # an aircraft track decided with a confidence under this that no other site's track
     # meets as one object with an aircraft's physics becomes "other" (0: off)

@@ -9,7 +9,8 @@ rays that meet, all along the overlap, at one point that moves like an aircraft;
 near one site is not on the other site's rays, and birds seen by both move at bird speeds.
 
 For every pair of tracks at two sites (a candidate: class other, at least
-``min_detections`` detections, not a still piece, mean CNN vote at least ``min_cnn_prob``;
+``min_detections`` detections, not a still piece nor faint and extended, mean CNN vote at least
+``min_cnn_prob``;
 a partner: a candidate or an aircraft track) overlapping by ``min_overlap_s``, the
 candidate's rays are triangulated with the partner's interpolated to the same stamps. The
 pair is one object when at ``min_consistent_fraction`` of the epochs both rays pass within
@@ -24,7 +25,12 @@ flitting track can) or its size (the candidate's blob size times range) at least
 ``min_size_m``. The size route only with an aircraft partner or
 when both tracks go straight (straightness at least ``min_straightness``): two "other"
 tracks that do not (a hover, a circle, a swaying crown) could be one tall tree or roof
-corner seen from both sites, while a turning light aircraft qualifies by its speed. Where
+corner seen from both sites, while a turning light aircraft qualifies by its speed. The
+hover route takes two such tracks all the same when they meet for at least ``hover_min_s``
+at a height from ``hover_min_height_m`` (above any tree or roof) to ``hover_max_height_m``
+(below the clouds), at most ``hover_max_speed_mps`` (5 m/s; a bird flies at 10-20) and at
+least ``hover_min_size_m`` across: a hovering helicopter, which neither site's decision calls
+aircraft (it barely moves). Where
 a third site has an aircraft track of the partner's object overlapping the candidate, the
 candidate must not clearly miss that site's rays (consistent at under half of
 ``min_consistent_fraction``: two rays always meet somewhere in their epipolar plane; three
@@ -72,6 +78,7 @@ def _track_arrays(dets: pd.DataFrame, tracks: pd.DataFrame, cfg: ConfirmConfig) 
         is_air = row["class"] == "aircraft"
         p_cnn = row.get("cnn_mean_prob", np.nan)
         if not is_air and (bool(row.get("still_piece", False))
+                           or bool(row.get("faint_extended", False))
                            or (np.isfinite(p_cnn) and p_cnn < cfg.min_cnn_prob)):
             continue
         g = g.sort_values("t_unix_s")
@@ -145,6 +152,19 @@ def _is_aircraft(info: dict, cfg: ConfirmConfig, size_route: bool,
     return (info["height_m"] >= cfg.min_height_m and speed <= cfg.max_speed_mps
             and ((speed_route and speed >= cfg.min_speed_mps)
                  or (size_route and info["size_m"] >= cfg.min_size_m)))
+
+
+def _is_hover(a, b, info: dict, cfg: ConfirmConfig) -> bool:
+    """The hover route (see the module docstring): tracks ``a`` and ``b`` met for at least
+    ``hover_min_s`` by an object from ``hover_min_height_m`` to ``hover_max_height_m`` up, at
+    least ``hover_min_size_m`` across, at most ``hover_max_speed_mps``."""
+    if cfg.hover_min_s <= 0:
+        return False
+    overlap = min(a[0][-1], b[0][-1]) - max(a[0][0], b[0][0])
+    return (overlap >= cfg.hover_min_s
+            and cfg.hover_min_height_m <= info["height_m"] <= cfg.hover_max_height_m
+            and info["size_m"] >= cfg.hover_min_size_m
+            and info["speed_mps"] <= cfg.hover_max_speed_mps)
 
 
 def _third_sites_agree(a, arrays, tracks, sa, sb, pid, names, sites_enu, cfg) -> bool:
@@ -237,7 +257,8 @@ def confirm_across_sites(dets: dict[str, pd.DataFrame], tracks: dict[str, pd.Dat
                                            np.asarray(sites_enu[sb], float), cfg)
                         speed_route = fast_a and (b[2].get("straightness", 0.0)
                                                   >= cfg.min_fast_straightness)
-                        if (info is not None and _is_aircraft(info, cfg, size_route, speed_route)
+                        if (info is not None and (_is_aircraft(info, cfg, size_route, speed_route)
+                                                  or _is_hover(a, b, info, cfg))
                                 and (best is None or frac > best[2])):
                             best = (sb, pid, frac, info)
                 if best is None:

@@ -87,6 +87,15 @@ def _rows(f: pd.DataFrame):
         yield _Row(dict(zip(names, vals)))
 
 
+def is_faint_extended(row, decision) -> bool:
+    """Whether a track (a features row: ``area_median_px``, ``contrast_median``) is faint
+    and extended (see :class:`~skyfix.identify.config.DecisionConfig` ``w_faint``)."""
+    area = row.get("area_median_px", np.nan)
+    con = row.get("contrast_median", np.nan)
+    return bool(decision.faint_contrast > 0 and np.isfinite(area) and np.isfinite(con)
+                and area >= decision.faint_min_area_px and con < decision.faint_contrast)
+
+
 def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: float,
                   config: IdentifyConfig) -> pd.DataFrame:
     """Add n_votes, cnn_mean_prob, cnn_score, score, class, confidence to track features.
@@ -96,7 +105,7 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     """
     c = config.decision
     f = feats.copy()
-    n_votes, mean_p, cnn_score, score, elev_lps = [], [], [], [], []
+    n_votes, mean_p, cnn_score, score, elev_lps, faints = [], [], [], [], [], []
     ref = c.cnn_reference_prob if c.cnn_reference_prob > 0 else threshold
     lt_large = float(_logit(np.clip(ref, 1e-6, 1 - 1e-6)))
     ref_dot = c.cnn_dot_reference_prob if c.cnn_dot_reference_prob > 0 else ref
@@ -173,6 +182,10 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
                   * min(c.wobble_cap, max(0.0, wob - tol) / tol))
         if c.w_still > 0 and bool(row.get("still_piece", False)):
             z -= c.w_still  # a dead stop after moving: static clutter, not an aircraft
+        faint = is_faint_extended(row, c)
+        if faint and c.w_faint > 0:
+            z -= c.w_faint  # a cloud's edge drifting, not an aircraft
+        faints.append(faint)
         elev_lps.append(elr)
         n_votes.append(n)
         mean_p.append(float(np.mean(p)) if n else np.nan)
@@ -181,6 +194,7 @@ def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: 
     z = np.asarray(score, float)
     prob = 1 / (1 + np.exp(-c.confidence_slope * z))
     f["elevation_lengths_per_s"] = np.asarray(elev_lps, float)
+    f["faint_extended"] = np.asarray(faints, bool)
     f["n_votes"] = np.asarray(n_votes, np.int64)
     f["cnn_mean_prob"] = mean_p
     f["cnn_score"] = cnn_score
