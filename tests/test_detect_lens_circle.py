@@ -156,3 +156,21 @@ def test_simulated_cropped_circle_finds_the_rim_not_the_horizon(tmp_path):
     assert np.hypot(c.cx_px - cx, c.cy_px - cy) < 1.0
     assert abs(c.radius_px - R) < 2.0
     assert c.residual_px < 0.5
+
+
+def test_a_dark_camera_with_a_noisy_surround_still_shows_its_rim():
+    # dusk: the image only 10 grey levels above the black surround at the rim (45 in the
+    # middle, vignetted), 5 frames with noise 6 (clipped at 0, so the surround's mean frame
+    # has upward spikes of a few grey levels): those must not be taken for the image's
+    # edge, nor the faint step refused (the code before 2026-12-13 found no circle here)
+    W = H = 400
+    cx, cy, R = 201.3, 198.6, 185.2
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = np.hypot(xx - cx, yy - cy)
+    rng = np.random.default_rng(7)
+    edge = np.clip(R + 0.5 - r, 0, 1)   # the rim's partly covered pixels
+    base = np.where(r <= R + 1, (10.0 + 35.0 * (1 - (r / R) ** 2)) * edge, 0.0)
+    frames_ = [np.clip(np.rint(base + rng.normal(0, 6.0, (H, W))), 0, 255).astype(np.uint8)
+               for _ in range(5)]
+    c = find_lens_circle(frames_)
+    assert abs(c.cx_px - cx) < 0.3 and abs(c.cy_px - cy) < 0.3 and abs(c.radius_px - R) < 0.5

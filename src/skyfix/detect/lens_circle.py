@@ -98,6 +98,12 @@ def rim_points(img: np.ndarray, n_rays: int = 360) -> tuple[np.ndarray, float, f
     vv = (cv_ + np.sin(ang)[:, None] * r[None, :]).astype(np.float32)
     inside = (uu >= 0) & (uu <= W - 1) & (vv >= 0) & (vv <= H - 1)
     prof = cv2.remap(img, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # where the image ends is decided on the profile smoothed over 3 px (a running median):
+    # a dark camera's surround carries codec noise a few grey levels high, whose single
+    # bright samples would otherwise be taken for the outermost image sample
+    from scipy.ndimage import median_filter
+
+    prof_s = median_filter(prof, size=(1, int(round(3.0 / step)) | 1), mode="nearest")
     w_in = (int(round(2.0 / step)), int(round(6.0 / step)))   # image level: 2-6 px inside
     n_tail = int(round(1.0 / step))                            # >= 1 px of surround beyond
     pts = []
@@ -108,10 +114,11 @@ def rim_points(img: np.ndarray, n_rays: int = 360) -> tuple[np.ndarray, float, f
             continue
         last = int(np.flatnonzero(ok)[-1])
         p = prof[i, :last + 1]
-        if p[-1] > t_lo:          # ray ends in the image: circle cut by the frame here
+        ps = prof_s[i, :last + 1]
+        if ps[-1] > t_lo:         # ray ends in the image: circle cut by the frame here
             continue
         n_dark_rays += 1
-        above = np.flatnonzero(p > t_lo)
+        above = np.flatnonzero(ps > t_lo)
         if above.size == 0:
             continue
         j0 = int(above[-1])       # outermost sample brighter than the surround
@@ -120,7 +127,7 @@ def rim_points(img: np.ndarray, n_rays: int = 360) -> tuple[np.ndarray, float, f
         img_level = float(np.median(p[j0 - w_in[1]:j0 - w_in[0] + 1]))
         tail = p[j0 + 1 + w_in[0]:j0 + 1 + w_in[1]]
         dark_level = float(np.median(tail)) if tail.size >= 3 else dark
-        if img_level - dark_level < 2.0 * (t_lo - dark):
+        if img_level - dark_level < 1.5 * (t_lo - dark):
             continue              # too faint a step to place half-way
         level = 0.5 * (img_level + dark_level)
         seg = p[j0 - w_in[1]:]
