@@ -90,6 +90,7 @@ def test_bench_scenarios_load():
     assert len(c.sites) == 3 and c.sites[0].camera_true.tilt_deg == pytest.approx(2.5)
     h = got["hover_drone_1080p"]
     assert [a.path["type"] for a in h.aircraft] == ["hover", "level"]
+    assert not got["dusk_two_sites"].sites[0].write_center
 
 
 def test_builtins_load_and_atsugi_geometry():
