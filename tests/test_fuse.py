@@ -201,6 +201,24 @@ def test_clock_offsets_three_sites_mean_reference():
     assert abs(off.sum()) < 1e-9
 
 
+def test_a_clock_off_by_more_than_the_search_limit_is_flagged():
+    # B's stamps 0.7 s off (its NTP lost): the fit can only reach max_clock_offset_s (0.5 s)
+    cfg = dict(sigma_size_fraction=0.0, clock_aspect_fraction=0.0)
+
+    def b_of(true_s, **kw):
+        spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24, sigma_px=0.5,
+                         clock_offsets_s={"A": 0.0, "B": true_s}, false_tracks_per_site=0)
+        res, *_ = run(spec, seed=0, config=FuseConfig(**cfg, **kw))
+        return res.offsets.set_index("site").loc["B"]
+
+    b = b_of(0.7)
+    assert b.status == "estimated" and bool(b.at_limit) and abs(b.offset_s - 0.5) < 1e-3
+    b = b_of(0.3)                                   # an offset inside the limit is not
+    assert not bool(b.at_limit) and abs(b.offset_s - 0.3) < 3 * MS
+    b = b_of(0.7, max_clock_offset_s=1.0)           # a wider search finds it
+    assert not bool(b.at_limit) and abs(b.offset_s - 0.7) < 3 * MS
+
+
 def test_unobservable_clock_offset_is_not_applied():
     # aircraft flying parallel to the baseline: the epipolar plane never turns
     sites = {"A": (0, -60, 1.5), "B": (0, 60, 1.5)}

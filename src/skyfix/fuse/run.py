@@ -1,7 +1,7 @@
 """``fuse_run``: the fuse stage of a run folder (reads OUT/identify, writes the trajectory).
 
 Writes ``OUT/trajectory.csv`` / ``.geojson`` / ``.kml`` (skyfix.trajectory), and under
-``OUT/fuse/``: ``clock_offsets.csv`` (site, offset_s, sigma_s, reference, n_rays, status),
+``OUT/fuse/``: ``clock_offsets.csv`` (site, offset_s, sigma_s, reference, n_rays, status, ..., at_limit),
 ``association.csv`` (which site tracks make each located track), ``pairs.csv`` (every scored
 pair of site tracks), ``epochs.parquet`` (per-epoch unsmoothed triangulation, for diagnosis),
 ``done.json`` (written last); and ``OUT/summary.txt``. With three or more sites a site whose
@@ -210,6 +210,11 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
             sig += (f" (statistical {1e3 * r.sigma_stat_s:.2f}, aspect {1e3 * asp:.2f}: the "
                     "extended objects' view-dependent centroids)")
         lines.append(f"  {r.site:>12s}  {1e3 * r.offset_s:+8.2f} ms{sig}  ({r.status})")
+        if bool(getattr(r, "at_limit", False)):
+            lines.append(f"  WARNING: site {r.site}'s offset is at the search limit "
+                         "(fuse.max_clock_offset_s): its clock may be off by more, and its "
+                         "tracks are then located wrong; check its frames.csv stamps (NTP, "
+                         "time zone), or set fuse.clock_offsets_s or fuse.max_clock_offset_s")
     a = result.association
     if "apparent_lag_s" in a and (a.apparent_lag_s != 0).any():
         lines.append("apparent lags (an object's centroid offset between sites, as a time "

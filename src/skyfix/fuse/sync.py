@@ -265,18 +265,25 @@ def _aspect_sigma(members, site_names, t_ref_s, offsets_s, rays, valid, fraction
     return np.where(valid, fraction * ext * sin_g, 0.0)
 
 
+# an estimate within this of +-max_clock_offset_s is at the search limit
+AT_LIMIT_S = 1e-3
+
+
 def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[str],
                            sites_enu: np.ndarray, config: FuseConfig) -> pd.DataFrame:
     """Clock offset of each site from associated track groups.
 
     Returns a table with columns site, offset_s, sigma_s, reference (bool), n_rays, status
-    (``reference``, ``estimated``, ``fixed`` (from config), ``unobservable``, ``no_data``).
+    (``reference``, ``estimated``, ``fixed`` (from config), ``unobservable``, ``no_data``),
+    sigma_stat_s, sigma_aspect_s and at_limit (an estimate at +-``max_clock_offset_s``:
+    the clock may be off by more; warned).
     """
     N = len(site_names)
     offsets = np.zeros(N)
     status = ["no_data"] * N
     sigma = np.full(N, np.nan)
     fixed = dict(config.clock_offsets_s)
+    at_limit = np.zeros(N, bool)
     for k, n in enumerate(site_names):
         if n in fixed:
             offsets[k] = fixed[n]
@@ -312,6 +319,15 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
             if np.isfinite(s[i]) and s[i] <= config.clock_max_sigma_s:
                 offsets[k] = x[i]
                 status[k] = "estimated"
+                if abs(x[i]) >= config.max_clock_offset_s - AT_LIMIT_S:
+                    # the fit stopped at its bound: the clock may be off by more (a site
+                    # whose NTP was lost, a wrong time zone in frames.csv)
+                    at_limit[k] = True
+                    log.warning("clock offset of site %s is at the search limit (%+.3f s, "
+                                "fuse.max_clock_offset_s = %g s): its clock may be off by "
+                                "more; check its frames.csv stamps, or set "
+                                "fuse.clock_offsets_s or fuse.max_clock_offset_s",
+                                site_names[k], x[i], config.max_clock_offset_s)
             else:
                 log.warning("clock offset of site %s is unobservable from these tracks "
                             "(estimate %.4f s, sigma %.3g s): keeping its own stamps",
@@ -336,7 +352,8 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
     return pd.DataFrame({"site": site_names, "offset_s": offsets,
                          "sigma_s": np.where(np.isfinite(sigma), np.hypot(sigma, sys_), sigma),
                          "reference": [k == ref for k in range(N)], "n_rays": n_rays,
-                         "status": status, "sigma_stat_s": sigma, "sigma_aspect_s": sys_})
+                         "status": status, "sigma_stat_s": sigma, "sigma_aspect_s": sys_,
+                         "at_limit": at_limit})
 
 
 def aspect_sigma_s(members: dict[str, RayTrack], site_names: list[str], sites_enu,
