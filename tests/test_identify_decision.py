@@ -269,20 +269,28 @@ def test_climb_term_rejects_a_dot_diving_down_the_low_sky_and_keeps_aircraft():
 
 
 def test_a_large_track_faint_in_the_difference_is_a_cloud_not_an_aircraft():
-    # three tracks with the CNN at 0.9: a drifting cloud (2000 px, the difference barely
-    # over detect's threshold), a close aircraft as large (contrast 35) and a small faint
-    # dot (a distant aircraft, 12 px: faintness alone says nothing of a dot)
-    slow = dict(lengths_per_s=1.2, size_median_px=40.0)
-    rows = [_row(track_id=1, area_median_px=2000.0, contrast_median=11.0, **slow),
-            _row(track_id=2, area_median_px=2000.0, contrast_median=35.0, **slow),
-            _row(track_id=3, area_median_px=12.0, contrast_median=11.0, size_median_px=4.0)]
-    out = _decide(rows, [0.9, 0.9, 0.9]).set_index("track_id")
-    assert out.loc[1, "faint_extended"] and not out.loc[2, "faint_extended"]
-    assert not out.loc[3, "faint_extended"]
+    # tracks with the CNN at 0.9: a drifting cloud (2000 px, the difference barely over
+    # detect's threshold, 0.1 body lengths a second), a close aircraft as large (contrast
+    # 35), a small faint dot (a distant aircraft, 12 px: faintness alone says nothing of a
+    # dot), an aircraft at dusk (as faint and large as the cloud but 2.5 lengths a second
+    # over 200 detections) and a faint fragment as fast over 10 detections
+    rows = [_row(track_id=1, area_median_px=2000.0, contrast_median=11.0, lengths_per_s=0.1,
+                 size_median_px=40.0),
+            _row(track_id=2, area_median_px=2000.0, contrast_median=35.0, lengths_per_s=1.2,
+                 size_median_px=40.0),
+            _row(track_id=3, area_median_px=12.0, contrast_median=11.0, size_median_px=4.0),
+            _row(track_id=4, area_median_px=2000.0, contrast_median=11.0, lengths_per_s=2.5,
+                 size_median_px=40.0),
+            _row(track_id=5, area_median_px=2000.0, contrast_median=11.0, lengths_per_s=2.5,
+                 size_median_px=40.0, n_detections=10)]
+    votes = [0.9] * len(rows)
+    out = _decide(rows, votes).set_index("track_id")
+    assert list(out.faint_extended) == [True, False, False, False, True]
     assert out.loc[1, "class"] == "other" and out.loc[2, "class"] == "aircraft"
+    assert out.loc[4, "class"] == "aircraft"
     off = IdentifyConfig(decision=replace(DecisionConfig(), w_faint=0.0))
-    assert _decide(rows, [0.9, 0.9, 0.9], off).set_index("track_id").loc[1, "class"] == "aircraft"
+    assert _decide(rows, votes, off).set_index("track_id").loc[1, "class"] == "aircraft"
     # the term is exactly w_faint
-    d = _decide(rows, [0.9] * 3).set_index("track_id").score - \
-        _decide(rows, [0.9] * 3, off).set_index("track_id").score
-    assert d.loc[1] == pytest.approx(-8.0) and d.loc[2] == 0.0 and d.loc[3] == 0.0
+    d = _decide(rows, votes).set_index("track_id").score - \
+        _decide(rows, votes, off).set_index("track_id").score
+    assert list(d) == pytest.approx([-8.0, 0.0, 0.0, 0.0, -8.0])

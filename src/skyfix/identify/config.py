@@ -158,7 +158,11 @@ class DecisionConfig:
     detection threshold (detect's ``min_threshold``, 10) over hundreds of pixels, while an
     aircraft close enough to span them moves by a good part of its size between the lag
     frames and changes it by its contrast against the sky (median 22-50 grey levels on the
-    tuned surveys' aircraft tracks of >= 150 px; clouds of a clear sky 10-13).
+    tuned surveys' aircraft tracks of >= 150 px; clouds of a clear sky 10-13). Not faint: a
+    track of at least ``faint_moving_min_detections`` that moves at least
+    ``faint_max_lengths_per_s`` body lengths a second (an aircraft in a dark sky, whose
+    contrast is that of a cloud's edge in a bright one; clouds drift at 0.02-0.6, and the
+    faint fragments that seem faster last 7-15 detections).
     """
 
     prior_logit: float = 0.0
@@ -211,6 +215,8 @@ class DecisionConfig:
     w_still: float = 8.0
     faint_min_area_px: float = 150.0
     faint_contrast: float = 16.0
+    faint_max_lengths_per_s: float = 1.0
+    faint_moving_min_detections: int = 30
     w_faint: float = 8.0
     wobble_tolerance_px: float = 0.2
     wobble_size_fraction: float = 0.1

@@ -88,12 +88,21 @@ def _rows(f: pd.DataFrame):
 
 
 def is_faint_extended(row, decision) -> bool:
-    """Whether a track (a features row: ``area_median_px``, ``contrast_median``) is faint
-    and extended (see :class:`~skyfix.identify.config.DecisionConfig` ``w_faint``)."""
+    """Whether a track (a features row: ``area_median_px``, ``contrast_median``,
+    ``lengths_per_s``, ``n_detections``) is faint and extended (see
+    :class:`~skyfix.identify.config.DecisionConfig` ``w_faint``)."""
     area = row.get("area_median_px", np.nan)
     con = row.get("contrast_median", np.nan)
-    return bool(decision.faint_contrast > 0 and np.isfinite(area) and np.isfinite(con)
-                and area >= decision.faint_min_area_px and con < decision.faint_contrast)
+    if not (decision.faint_contrast > 0 and np.isfinite(area) and np.isfinite(con)
+            and area >= decision.faint_min_area_px and con < decision.faint_contrast):
+        return False
+    # a sustained track that moves body lengths a second is an aircraft in a dark sky (at
+    # dusk its contrast is that of a cloud's edge in a bright one); a cloud drifts slower,
+    # and the faint fragments that seem faster last a few frames
+    lps = row.get("lengths_per_s", np.nan)
+    n = row.get("n_detections", 0)
+    return not (np.isfinite(lps) and lps >= decision.faint_max_lengths_per_s
+                and n >= decision.faint_moving_min_detections)
 
 
 def decide_tracks(feats: pd.DataFrame, votes: dict[int, np.ndarray], threshold: float,
