@@ -279,7 +279,7 @@ def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict
     other sites by the cameras they were made with (a later pass that refined only this
     site fuses the others as before).
     """
-    from skyfix.calibrate.check import _camera_of, _site_detections, pair_detections
+    from skyfix.calibrate.check import _camera_of, _site_detections
     from skyfix.fuse.core import fuse_tracks
     from skyfix.fuse.run import orientation_sigma
 
@@ -293,55 +293,61 @@ def _loo_reference(out_dir, survey, cfg, cameras: dict, site: str, offsets: dict
         return None
     from skyfix.camera import camera_to_toml
 
-    key = (site, tuple(sorted((n, camera_to_toml(c)) for n, c in cameras.items() if n != site)))
-    hit = None if cache is None else cache.get(key)
     sobj = next(s for s in survey.sites if s.name == site)
     cam = cameras.get(site) or _camera_of(sobj, Path(out_dir))
-    sig = orientation_sigma(survey, out_dir, cameras)[idx]
+    key = (site, tuple(sorted((n, camera_to_toml(c)) for n, c in cameras.items() if n != site)))
+    res = None if cache is None else cache.get(key)
+    if res is None:
+        sig = orientation_sigma(survey, out_dir, cameras)[idx]
 
-    def fuse(c):
-        with _held_log():
-            return fuse_tracks(others, names, survey.sites_enu[idx], c, sig)
+        def fuse(c):
+            with _held_log():
+                return fuse_tracks(others, names, survey.sites_enu[idx], c, sig)
 
-    def paired(res):
-        if not res.tracks:
+        try:
+            res = fuse(cfg)
+        except _TRIAL_ERRORS as exc:   # the others alone do not fuse: triangulated instead
+            log.info("site %s: the other sites fused without it failed (%s)", site, exc)
             return None
-        ref_rows = res.offsets[res.offsets.reference.astype(bool)]
-        base_s = offsets.get(str(ref_rows.site.iloc[0]), 0.0) if len(ref_rows) else 0.0
-        offset0_s = offsets.get(site, 0.0) - base_s
-        tracks = [(ft.track_id, ft.t_s, ft.p_enu) for ft in res.tracks]
-        S = pair_detections(det, cam, sobj.position_enu, tracks, offset0_s)
-        return (S, offset0_s, base_s) if S["t"].size else None
+        unobs = res.offsets[res.offsets.status == "unobservable"]
+        if res.tracks and len(unobs) == 1:
+            res = _clock_scan(fuse, lambda r: _paired(r, det, cam, sobj, site, offsets), cfg,
+                              str(unobs.site.iloc[0]), float(unobs.sigma_s.iloc[0]),
+                              site) or res
+        if cache is not None:
+            cache[key] = res
+    return _paired(res, det, cam, sobj, site, offsets)
 
-    if hit is not None:
-        return hit
-    try:
-        res = fuse(cfg)
-    except _TRIAL_ERRORS as exc:   # the others alone do not fuse: triangulated instead
-        log.info("site %s: the other sites fused without it failed (%s)", site, exc)
+
+def _paired(res, det, cam, sobj, site: str, offsets: dict):
+    """``(S, offset0_s, base_s)`` of :func:`_loo_reference` from the other sites' fusion
+    ``res`` (None when it locates nothing or no detection pairs)."""
+    from skyfix.calibrate.check import pair_detections
+
+    if not res.tracks:
         return None
-    out = paired(res)
-    unobs = res.offsets[res.offsets.status == "unobservable"]
-    if out is not None and len(unobs) == 1:
-        out = _clock_scan(fuse, paired, cfg, str(unobs.site.iloc[0]),
-                          float(unobs.sigma_s.iloc[0]), out, site) or out
-    if cache is not None:
-        cache[key] = out
-    return out
+    ref_rows = res.offsets[res.offsets.reference.astype(bool)]
+    base_s = offsets.get(str(ref_rows.site.iloc[0]), 0.0) if len(ref_rows) else 0.0
+    offset0_s = offsets.get(site, 0.0) - base_s
+    tracks = [(ft.track_id, ft.t_s, ft.p_enu) for ft in res.tracks]
+    S = pair_detections(det, cam, sobj.position_enu, tracks, offset0_s)
+    return (S, offset0_s, base_s) if S["t"].size else None
 
 
-def _clock_scan(fuse, paired, cfg, other: str, sigma_s: float, out0, site: str):
-    """The leave-one-out reference with the clock of ``other`` (unobservable from the other
-    sites alone) set where the refitted site's camera sees the points best.
+def _clock_scan(fuse, paired, cfg, other: str, sigma_s: float, site: str):
+    """The other sites' fusion with the clock of ``other`` (unobservable from the other
+    sites alone) fixed where the refitted site's camera sees their points best.
 
-    Two far sites alone may not fix each other's clocks (one pass seen nearly head-on:
-    a time shift slides a ray along itself); their points are then shifted along the track
-    by that clock's error (55 ms at 85 m/s is 4.7 m on the three-site survey of
-    BENCHMARKS.md "An unobservable clock in the reference"), and the refit takes it into
-    the tilt. The refitted site's own rays see the shift: its heading, tilt and clock are
-    refitted for trial offsets of ``other`` (a grid of 0.02 s within +-3 sigma, at most
+    Two far sites alone may not fix each other's clocks (one pass parallel to their
+    baseline: a time shift slides a ray within its epipolar plane); their points are then
+    shifted along the track by that clock's error (55 ms at 85 m/s is 4.7 m on the
+    three-site survey of BENCHMARKS.md "An unobservable clock in the reference"), and the
+    refit takes it into the tilt. The refitted site's own rays see the shift: its heading,
+    tilt and clock are refitted (``paired``: a fusion -> its paired detections) for trial
+    offsets of ``other`` (a grid of 0.02 s within +-3 sigma, at most
     ``max_clock_offset_s``, then 0.005 s around the best), and the trial whose refit
-    leaves the smallest residual RMS gives the reference. None when no trial fuses.
+    leaves the smallest residual RMS is returned (``fuse``: a config -> the fusion). None
+    when no trial fuses.
     """
     from dataclasses import replace
 
@@ -355,24 +361,25 @@ def _clock_scan(fuse, paired, cfg, other: str, sigma_s: float, out0, site: str):
         if x in results:
             return results[x][0]
         try:
-            o = paired(fuse(replace(cfg, clock_offsets_s={**fixed, other: x})))
+            res = fuse(replace(cfg, clock_offsets_s={**fixed, other: x}))
+            o = paired(res)
             rms = (math.inf if o is None else
                    refine_site_orientation(o[0], o[0]["p"], o[1], fit_offset=True).rms_after_deg)
         except _TRIAL_ERRORS:
-            o, rms = None, math.inf
-        results[x] = (rms, o)
+            res, rms = None, math.inf
+        results[x] = (rms, res)
         return rms
 
     step = 0.02
     grid = np.arange(-span, span + 1e-9, step)
     best = min(grid, key=trial)
     best = min(np.arange(best - step, best + step + 1e-9, step / 4), key=trial)
-    rms, o = results[round(float(best), 6)]
-    if o is None or not np.isfinite(rms):
+    rms, res = results[round(float(best), 6)]
+    if res is None or not np.isfinite(rms):
         return None
     log.info("site %s: the other sites' clock %s is unobservable without it; scanned: %+.3f s "
              "(refit RMS %.3f deg)", site, other, best, rms)
-    return o
+    return res
 
 
 def _refused_check(out_dir, survey, cfg, cameras: dict):
