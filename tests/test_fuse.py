@@ -238,6 +238,59 @@ def test_unobservable_clock_offset_is_not_applied():
     assert 0.5 < rms_e / rms_sig < 2.0
 
 
+def _shift_across_track(df: pd.DataFrame, cam, shift_px: float) -> pd.DataFrame:
+    """The aircraft's detections moved ``shift_px`` across its image motion (left of it)."""
+    from scipy.ndimage import uniform_filter1d
+
+    df = df.copy()
+    g = df[df.object_id == 0].sort_values("t_unix_s")
+    du = uniform_filter1d(np.gradient(g.u_px.to_numpy()), 31)
+    dv = uniform_filter1d(np.gradient(g.v_px.to_numpy()), 31)
+    n = np.hypot(du, dv)
+    df.loc[g.index, "u_px"] = g.u_px - shift_px * dv / n
+    df.loc[g.index, "v_px"] = g.v_px + shift_px * du / n
+    ray = cam.pixel_to_ray_enu(df.u_px.to_numpy(), df.v_px.to_numpy())
+    df["ray_e"], df["ray_n"], df["ray_u"] = ray[:, 0], ray[:, 1], ray[:, 2]
+    return df
+
+
+def test_cross_track_sigma_predicts_what_a_constant_offset_does_to_the_clock():
+    # a flight 4 deg off the line of the sites: a time shift slides the rays almost within
+    # their epipolar planes, so a constant 0.06 px across the track at B (twice the
+    # per-site floor) moves the clock by sqrt(2) x sigma_cross_s (both sites' floors, in
+    # quadrature); the white-noise sigma alone (sigma_stat_s) is a fraction of that.
+    # Across the baseline the same offset does next to nothing.
+    sites = {"A": (-200, 0, 1.5), "B": (200, 0, 1.5)}
+    cfg = FuseConfig(sigma_size_fraction=0.0, clock_aspect_fraction=0.0)
+    assert cfg.clock_cross_floor_px == pytest.approx(0.03)
+    names = list(sites)
+    o = np.array([sites[n] for n in names], float)
+
+    def clock_b(ac, shift_px):
+        spec = SceneSpec(sites, [ac], duration_s=20, sigma_px=0.2, false_tracks_per_site=0,
+                         clock_offsets_s={"B": 0.015})
+        tables, _, cams = make_scene(spec, seed=0)
+        tables["B"] = _shift_across_track(tables["B"], cams["B"], shift_px)
+        tracks = [t for s, df in tables.items() for t in tracks_from_table(df, s, cams[s], cfg)]
+        return fuse_tracks(tracks, names, o, cfg).offsets.set_index("site").loc["B"]
+
+    parallel = Aircraft((-700, 300, 200), (60, -4.2, 0), 0, 20)
+    b0 = clock_b(parallel, 0.0)
+    assert b0.status == "estimated"
+    assert b0.sigma_cross_s > 2 * b0.sigma_stat_s
+    assert b0.sigma_s >= b0.sigma_cross_s
+    for shift in (0.06, -0.06):
+        b = clock_b(parallel, shift)
+        moved = b.offset_s - b0.offset_s
+        assert abs(moved) == pytest.approx(np.sqrt(2) * b0.sigma_cross_s, rel=0.2)
+        assert abs(moved) > 3 * b0.sigma_stat_s
+        assert abs(moved) < 2 * b.sigma_s
+    across = Aircraft((100, 900, 200), (-10, -60, 0), 0, 20)
+    a0, a1 = clock_b(across, 0.0), clock_b(across, 0.06)
+    assert a0.sigma_cross_s < 0.05 * b0.sigma_cross_s
+    assert abs(a1.offset_s - a0.offset_s) < 1 * MS
+
+
 def test_aspect_sigma_is_fraction_of_extent_times_sine_of_view_angle():
     from skyfix.fuse.sync import _aspect_sigma
 
@@ -291,7 +344,8 @@ def test_clock_sigma_covers_the_aspect_difference_of_an_extended_body(seed):
     assert abs(b15.offset_s + 0.040) < 2 * b15.sigma_s
     # the part no fit of one straight pass can remove: 2 % of the body's extent over speed
     assert b.sigma_aspect_s == pytest.approx(0.02 * APPROACH.wingspan_m / 70.3, rel=0.25)
-    assert b.sigma_s == pytest.approx(np.hypot(b.sigma_stat_s, b.sigma_aspect_s))
+    assert b.sigma_s == pytest.approx(np.sqrt(b.sigma_stat_s ** 2 + b.sigma_aspect_s ** 2
+                                              + b.sigma_cross_s ** 2))
     assert abs(err) < 2 * b.sigma_s                  # honest with the aspect term ...
     assert abs(err) > 2 * b.sigma_stat_s             # ... and not without it (these seeds)
     assert abs(err) < 20 * MS

@@ -81,6 +81,16 @@ class FuseConfig:
     # Five atsugi seeds, 0.02 -> 0.01: mean |clock error| 3.06 -> 2.01 ms, 3D within 500 m
     # 0.81 -> 0.78 m (0.005: 0.80 m, clock 4.4 ms)
     clock_aspect_fraction: float = 0.01
+    # a constant centroid offset across the track, per site and object, of
+    # clock_aspect_fraction x extent x sin(angle between the sites' lines of sight) or this
+    # many pixels, whichever is more: the clock's sigma_cross_s is the fit's response to it.
+    # A time shift moves rays along the motion, and only its part out of the epipolar
+    # planes shows, so where an aircraft flies along the baseline the clock signal is as
+    # small as such an offset. Measured on simulator truth (2026-12-14, parallel_baseline
+    # scenario): per-site constant cross-track offsets 0.01-0.05 px apart between the two
+    # sites (RMS 0.035 px), so 0.03 px a site. Real lenses' calibration residuals are
+    # larger: set it to yours
+    clock_cross_floor_px: float = 0.03
     # the clock fit's own aspect term is this times clock_aspect_fraction (the rays' sigmas
     # in triangulation and the reported sigma_aspect_s keep clock_aspect_fraction): the
     # close pass, where the sites see different points of the body, weighs less in the

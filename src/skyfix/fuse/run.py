@@ -2,7 +2,7 @@
 
 Writes ``OUT/trajectory.csv`` / ``.geojson`` / ``.kml`` (skyfix.trajectory), and under
 ``OUT/fuse/``: ``clock_offsets.csv`` (site, offset_s, sigma_s, reference, n_rays, status,
-sigma_stat_s, sigma_aspect_s, at_limit), ``association.csv`` (which site tracks make each
+sigma_stat_s, sigma_aspect_s, at_limit, sigma_cross_s), ``association.csv`` (which site tracks make each
 located track), ``pairs.csv`` (every scored pair of site tracks), ``epochs.parquet``
 (per-epoch unsmoothed triangulation, for diagnosis),
 ``done.json`` (written last); and ``OUT/summary.txt``. With three or more sites a site whose
@@ -207,9 +207,11 @@ def _summary(result: FuseResult, traj: pd.DataFrame, survey: Survey, elapsed_s: 
     for r in result.offsets.itertuples():
         sig = "" if not np.isfinite(r.sigma_s) else f" +- {1e3 * r.sigma_s:.2f} ms"
         asp = getattr(r, "sigma_aspect_s", 0.0)
-        if np.isfinite(r.sigma_s) and asp > 0:
+        cross = getattr(r, "sigma_cross_s", 0.0)
+        if np.isfinite(r.sigma_s) and (asp > 0 or cross > 0):
             sig += (f" (statistical {1e3 * r.sigma_stat_s:.2f}, aspect {1e3 * asp:.2f}: the "
-                    "extended objects' view-dependent centroids)")
+                    "extended objects' view-dependent centroids, cross-track "
+                    f"{1e3 * cross:.2f}: a constant centroid offset across the track)")
         lines.append(f"  {r.site:>12s}  {1e3 * r.offset_s:+8.2f} ms{sig}  ({r.status})")
         if bool(getattr(r, "at_limit", False)):
             lines.append(f"  WARNING: site {r.site}'s offset is at the search limit "

@@ -10,9 +10,11 @@ site). A clock error moves a ray along the aircraft's angular motion;
 only the part of that motion out of the plane holding the baseline and the aircraft shows as
 a residual, so an aircraft flying exactly along the line of two sites leaves the offset
 unobservable. The uncertainty reported is the larger of the Gauss-Newton one (scaled by the
-residual variance) and a block jackknife over time, which also covers correlated errors; an
-offset whose sigma exceeds ``clock_max_sigma_s`` is reported but not applied (status
-``unobservable``), keeping the sites' own NTP stamps.
+residual variance) and a block jackknife over time, which also covers correlated errors,
+with the fit's response to a constant cross-track centroid offset at each site
+(``sigma_cross_s``: what a jackknife cannot see, large where the motion stays near the
+epipolar planes) in quadrature; an offset whose sigma exceeds ``clock_max_sigma_s`` is
+reported but not applied (status ``unobservable``), keeping the sites' own NTP stamps.
 """
 
 from __future__ import annotations
@@ -202,6 +204,41 @@ class _Problem:
             cols.append(np.concatenate(parts, axis=0).ravel())
         return np.stack(cols, axis=-1)
 
+    def cross_jacobian(self, offsets, fraction: float, floor_px: float) -> np.ndarray:
+        """Residual change (R, P) from a constant centroid offset of one site's view of one
+        group's object, one column per (group, site): across the ray's apparent motion
+        (``unit(ray x rate)``), of ``fraction`` x extent x sin(gamma) (see
+        :func:`_aspect_sigma`) or ``floor_px`` pixels, whichever is more (central
+        difference; the residuals are linear in it at this size)."""
+        cols = []
+        for g in {id(m): m for m in self.groups}.values():
+            for name in self.site_names:
+                if name not in g:
+                    continue
+                k = self.site_names.index(name)
+                tr = g[name]
+                parts = []
+                for members, a, t, mask, kc in zip(self.groups, self.anchor, self.epochs,
+                                                   self.masks, self.k_corr):
+                    rays, sig, valid = self._sample(members, a, t, offsets, k_corr=kc)
+                    valid &= mask
+                    d = np.zeros_like(rays)
+                    if members is g:
+                        tk = t - offsets[a] + offsets[k]
+                        n = np.cross(rays[:, k], tr.ray_rate(tk, self.cfg.max_gap_s))
+                        nn = np.linalg.norm(n, axis=-1, keepdims=True)
+                        size = np.hypot(
+                            _aspect_sigma(members, self.site_names, t - offsets[a], offsets,
+                                          rays, valid, fraction)[:, k],
+                            floor_px * np.interp(tk, tr.t_s, tr.px_rad))
+                        d[:, k] = np.where(nn > 0, n / np.where(nn > 0, nn, 1.0), 0.0) * (
+                            size[:, None])
+                    rp = self._resid_from(rays + d, sig, valid)
+                    rm = self._resid_from(rays - d, sig, valid)
+                    parts.append(((rp[0] - rm[0]) / 2).reshape(len(t), -1))
+                cols.append(np.concatenate(parts, axis=0).ravel())
+        return np.stack(cols, axis=-1) if cols else np.zeros((0, 0))
+
     def _resid_from(self, rays, sig, valid):
         rays = np.where(valid[..., None], rays, [0.0, 0.0, 1.0])
         rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -235,7 +272,8 @@ def _white_copy(tr: RayTrack) -> RayTrack:
     """The track with only the white (frame-to-frame) part of its ray sigmas."""
     white = np.sqrt(np.clip(tr.sigma_rad ** 2 - tr.sigma_corr_rad ** 2, 0, None))
     return RayTrack(tr.site, tr.track_id, tr.t_s, tr.rays_enu, np.maximum(white, 1e-9),
-                    np.zeros_like(white), tr.extent_rad, area_px=tr.area_px, camera=tr.camera)
+                    np.zeros_like(white), tr.extent_rad, tr.px_rad, area_px=tr.area_px,
+                    camera=tr.camera)
 
 
 def _aspect_sigma(members, site_names, t_ref_s, offsets_s, rays, valid, fraction):
@@ -275,8 +313,8 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
 
     Returns a table with columns site, offset_s, sigma_s, reference (bool), n_rays, status
     (``reference``, ``estimated``, ``fixed`` (from config), ``unobservable``, ``no_data``),
-    sigma_stat_s, sigma_aspect_s and at_limit (an estimate at +-``max_clock_offset_s``:
-    the clock may be off by more; warned).
+    sigma_stat_s, sigma_aspect_s, at_limit (an estimate at +-``max_clock_offset_s``:
+    the clock may be off by more; warned) and sigma_cross_s (see :func:`_cross_sigmas`).
     """
     N = len(site_names)
     offsets = np.zeros(N)
@@ -284,6 +322,7 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
     sigma = np.full(N, np.nan)
     fixed = dict(config.clock_offsets_s)
     at_limit = np.zeros(N, bool)
+    sigma_cross = np.zeros(N)
     for k, n in enumerate(site_names):
         if n in fixed:
             offsets[k] = fixed[n]
@@ -314,9 +353,11 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
         x = _fit(prob, full, free, config, scan=False)
         full[free] = x
         s = _sigmas(prob, full, free, config)
+        sigma_cross[free] = _cross_sigmas(prob, full, free, config)
         for i, k in enumerate(free):
             sigma[k] = s[i]
-            if np.isfinite(s[i]) and s[i] <= config.clock_max_sigma_s:
+            s_fit = np.hypot(s[i], sigma_cross[k])
+            if np.isfinite(s_fit) and s_fit <= config.clock_max_sigma_s:
                 offsets[k] = x[i]
                 status[k] = "estimated"
                 if abs(x[i]) >= config.max_clock_offset_s - AT_LIMIT_S:
@@ -331,7 +372,7 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
             else:
                 log.warning("clock offset of site %s is unobservable from these tracks "
                             "(estimate %.4f s, sigma %.3g s): keeping its own stamps",
-                            site_names[k], x[i], s[i])
+                            site_names[k], x[i], s_fit)
                 offsets[k] = fixed.get(site_names[k], 0.0)
                 status[k] = "unobservable"
     if mean_ref:
@@ -350,10 +391,12 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
             if len(sg) and np.all(sg > 0):
                 sys_[k] = 1.0 / np.sqrt(np.sum(1.0 / sg ** 2))
     return pd.DataFrame({"site": site_names, "offset_s": offsets,
-                         "sigma_s": np.where(np.isfinite(sigma), np.hypot(sigma, sys_), sigma),
+                         "sigma_s": np.where(np.isfinite(sigma),
+                                             np.sqrt(sigma ** 2 + sys_ ** 2 + sigma_cross ** 2),
+                                             sigma),
                          "reference": [k == ref for k in range(N)], "n_rays": n_rays,
                          "status": status, "sigma_stat_s": sigma, "sigma_aspect_s": sys_,
-                         "at_limit": at_limit})
+                         "at_limit": at_limit, "sigma_cross_s": sigma_cross})
 
 
 def aspect_sigma_s(members: dict[str, RayTrack], site_names: list[str], sites_enu,
@@ -424,8 +467,12 @@ def estimate_group_offsets(members: dict[str, RayTrack], site_names: list[str],
     the clock's status).
     """
     offsets = clock["offset_s"].to_numpy(float).copy()
-    sigma = clock["sigma_stat_s"].to_numpy(float).copy() if "sigma_stat_s" in clock else \
-        clock["sigma_s"].to_numpy(float).copy()
+    if "sigma_stat_s" in clock:
+        sigma = np.hypot(clock["sigma_stat_s"].to_numpy(float),
+                         clock["sigma_cross_s"].to_numpy(float)
+                         if "sigma_cross_s" in clock else 0.0)
+    else:
+        sigma = clock["sigma_s"].to_numpy(float).copy()
     status = clock["status"].tolist()
     if not config.estimate_clock_offsets or config.clock_aspect_fraction <= 0:
         return offsets, sigma, status
@@ -613,6 +660,28 @@ def _sigmas(prob: _Problem, offsets: np.ndarray, free: list[int], config: FuseCo
     est = np.array(est)
     sig_jk = np.sqrt((K - 1) / K * np.sum((est - est.mean(0)) ** 2, axis=0))
     return np.fmax(sig_gn, sig_jk)
+
+
+def _cross_sigmas(prob: _Problem, offsets: np.ndarray, free: list[int], config: FuseConfig,
+                  f_scale: float = 3.0) -> np.ndarray:
+    """Clock sigma (s) from a constant cross-track centroid offset, per site and object.
+
+    The offset is ``clock_aspect_fraction`` x extent x sin(gamma) or
+    ``clock_cross_floor_px``, whichever is more (:meth:`_Problem.cross_jacobian`), of
+    unknown sign; the sigma is the robust Gauss-Newton step's linear response to it,
+    summed in quadrature over (object, site)."""
+    r = prob.residuals(offsets)
+    J = prob.jacobian(offsets, free)
+    w = 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
+    Jd = prob.cross_jacobian(offsets, config.clock_aspect_fraction,
+                            config.clock_cross_floor_px)
+    if Jd.size == 0:
+        return np.zeros(len(free))
+    try:
+        B = np.linalg.solve(J.T @ (J * w[:, None]), J.T @ (Jd * w[:, None]))
+    except np.linalg.LinAlgError:
+        return np.full(len(free), np.inf)
+    return np.sqrt(np.sum(B ** 2, axis=1))
 
 
 def _put(base: np.ndarray, free: list[int], x: np.ndarray) -> np.ndarray:
