@@ -244,3 +244,24 @@ def test_split_config_zero_means_off_and_negatives_are_errors():
         TrackerConfig.from_dict({"split_depth": -1})
     with pytest.raises(ConfigError, match="split_min_s"):
         TrackerConfig.from_dict({"split_min_s": 0})
+
+
+@pytest.mark.parametrize("fps", [10.0, 30.0])
+def test_an_overhead_pass_at_a_low_frame_rate_stays_one_track(fps):
+    # 70 m/s, 60 m from the site at closest approach (its line of sight turns at up to
+    # 67 deg/s and 50 deg/s^2): at 10 frames/s a constant-rate prediction falls 1-1.5 deg a
+    # step behind, beyond the gate, unless the prediction allows the pass's own turning
+    # (rate_accel_factor x rate^2); at 30 frames/s the step's share is under the noise
+    t = np.arange(-12, 6, 1 / fps)
+    p = np.stack([np.full_like(t, 25.0), 70.0 * t, np.full_like(t, 55.0)], axis=1)
+    ray = p / np.linalg.norm(p, axis=1, keepdims=True)
+    df = _table({1: (t, ray)}, fps=fps, sigma_deg=0.1)
+    out = track_detections(df)
+    m = track_metrics(out.object_id, out.track_id, out.t_unix_s)
+    assert m["n_tracks"] == 1 and m["coverage"] > 0.99
+    off = track_detections(df, TrackerConfig(rate_accel_factor=0.0))
+    m0 = track_metrics(off.object_id, off.track_id, off.t_unix_s)
+    if fps == 10.0:
+        assert m0["n_tracks"] >= 2
+    else:
+        assert m0["n_tracks"] == 1

@@ -91,6 +91,7 @@ def test_bench_scenarios_load():
     h = got["hover_drone_1080p"]
     assert [a.path["type"] for a in h.aircraft] == ["hover", "level"]
     assert not got["dusk_two_sites"].sites[0].write_center
+    assert got["atsugi_10fps"].fps == 10.0
 
 
 def test_builtins_load_and_atsugi_geometry():

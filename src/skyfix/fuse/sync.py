@@ -357,18 +357,18 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
         for i, k in enumerate(free):
             sigma[k] = s[i]
             s_fit = np.hypot(s[i], sigma_cross[k])
+            if abs(x[i]) >= config.max_clock_offset_s - AT_LIMIT_S:
+                # the fit stopped at its bound: the clock may be off by more (a site whose
+                # NTP was lost, a wrong time zone in frames.csv), applied or not
+                at_limit[k] = True
+                log.warning("clock offset of site %s is at the search limit (%+.3f s, "
+                            "fuse.max_clock_offset_s = %g s): its clock may be off by "
+                            "more; check its frames.csv stamps, or set "
+                            "fuse.clock_offsets_s or fuse.max_clock_offset_s",
+                            site_names[k], x[i], config.max_clock_offset_s)
             if np.isfinite(s_fit) and s_fit <= config.clock_max_sigma_s:
                 offsets[k] = x[i]
                 status[k] = "estimated"
-                if abs(x[i]) >= config.max_clock_offset_s - AT_LIMIT_S:
-                    # the fit stopped at its bound: the clock may be off by more (a site
-                    # whose NTP was lost, a wrong time zone in frames.csv)
-                    at_limit[k] = True
-                    log.warning("clock offset of site %s is at the search limit (%+.3f s, "
-                                "fuse.max_clock_offset_s = %g s): its clock may be off by "
-                                "more; check its frames.csv stamps, or set "
-                                "fuse.clock_offsets_s or fuse.max_clock_offset_s",
-                                site_names[k], x[i], config.max_clock_offset_s)
             else:
                 log.warning("clock offset of site %s is unobservable from these tracks "
                             "(estimate %.4f s, sigma %.3g s): keeping its own stamps",

@@ -50,8 +50,8 @@ _EPS6 = 1e-14 * np.eye(6)[None]
 _I1, _I2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 _Z_AXIS, _X_AXIS = np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]])
 # TrackerConfig fields where 0 (off) is allowed
-_ZERO_OK = {"split_depth", "max_size_ratio", "stop_min_s", "size_cost_sigma_ln",
-            "ghost_frozen_px", "ghost_min_occluded"}
+_ZERO_OK = {"rate_accel_factor", "split_depth", "max_size_ratio", "stop_min_s",
+            "size_cost_sigma_ln", "ghost_frozen_px", "ghost_min_occluded"}
 
 
 def _expected(name: str) -> str:
@@ -65,6 +65,18 @@ class TrackerConfig:
     sigma_meas_deg : measurement noise per axis (barycentre jitter + lens model), degrees
     accel_noise_deg_s15 : white-noise acceleration density sqrt(q), deg / s^1.5; the rate
         std grows by this much per sqrt(second)
+    rate_accel_factor, turn_ref_fps : the prediction's acceleration noise also allows, over
+        each step, an angular acceleration of ``rate_accel_factor`` times the track's angular
+        rate squared (rad/s^2 from rad/s; 0 = off): a straight pass at closest distance d
+        turns the line of sight at 2 rate^2 tan(angle from the closest point), 2 rate^2 at
+        45 deg. The rest of the model was tuned at 30 frames/s, where a step's share of
+        that turn is under the noise; the term adds what a longer frame interval misses, a
+        fraction ``1 - (dt_ref / dt)^4`` of it (dt: the video's median frame interval,
+        dt_ref = 1 / ``turn_ref_fps``; none at or above that rate: 30 and 29.97 frames/s
+        video with jittered stamps stays exactly as tuned; 45 % at 25 frames/s, 99 % at
+        10). At 10 frames/s the filter's rate lagged an overhead pass (32 against 75
+        deg/s) until the pass fell out of the gate and its track broke in three
+        (docs/identify.md)
     max_rate_deg_s : angular rates expected up to this (sets the gate of a track's 2nd point)
     gate_chi2 : Mahalanobis gate, chi-square with 2 dof (13.8 = 99.9 %)
     coast_s : a confirmed track coasts this long without detections before it ends
@@ -137,6 +149,8 @@ class TrackerConfig:
 
     sigma_meas_deg: float = 0.25
     accel_noise_deg_s15: float = 4.0
+    rate_accel_factor: float = 2.0
+    turn_ref_fps: float = 29.0
     max_rate_deg_s: float = 60.0
     gate_chi2: float = 13.8
     coast_s: float = 0.5
@@ -240,11 +254,19 @@ class Tracker:
     :func:`track_detections` on a whole detection table.
     """
 
-    def __init__(self, config: TrackerConfig | None = None):
+    def __init__(self, config: TrackerConfig | None = None,
+                 frame_interval_s: float | None = None):
         self.config = config or TrackerConfig()
         c = self.config
+        # share of the pass-turning term (TrackerConfig.rate_accel_factor) at this video's
+        # frame interval: 0 at turn_ref_fps or faster (and when unknown)
+        self.frame_interval_s = frame_interval_s
+        self._turn_f = (float(np.clip(1.0 - (1.0 / (c.turn_ref_fps * frame_interval_s)) ** 4,
+                                      0.0, 1.0))
+                        if frame_interval_s and frame_interval_s > 0 else 0.0)
         self._r2 = math.radians(c.sigma_meas_deg) ** 2
         self._q = math.radians(c.accel_noise_deg_s15) ** 2
+        self._k_acc = c.rate_accel_factor
         self._v0 = (math.radians(c.max_rate_deg_s) / 3.0) ** 2
         self._absorb_rate = math.radians(c.absorb_min_rate_deg_s)
         self.x = np.zeros((0, 6))
@@ -275,13 +297,20 @@ class Tracker:
         Q = np.zeros((n, 6, 6))
         q3, q2, q1 = (self._q * (dt1 ** 3 / 3))[:, None], (self._q * (dt1 ** 2 / 2))[:, None], \
             (self._q * dt1)[:, None]
+        # the line of sight's own turning (a pass's, k rate^2) as a piecewise-constant
+        # acceleration over the step, the part of it that the video's frame interval
+        # leaves beyond the one the rest of this model was tuned at (_turn_f)
+        w = np.linalg.norm(self.x[:, 3:], axis=1)
+        qa = self._turn_f * (self._k_acc * w ** 2) ** 2
+        q3 = q3 + (qa * dt1 ** 4 / 4)[:, None]
+        q2 = q2 + (qa * dt1 ** 3 / 2)[:, None]
+        q1 = q1 + (qa * dt1 ** 2)[:, None]
         Q[:, d3, d3] = q3
         Q[:, d3, d3 + 3] = q2
         Q[:, d3 + 3, d3] = q2
         Q[:, d3 + 3, d3 + 3] = q1
         # the mean moves along the great circle at constant angular rate (exact on the sphere)
         p, v = self.x[:, :3], self.x[:, 3:]
-        w = np.linalg.norm(v, axis=1)
         a = (w * dt1)[:, None]
         safe = np.where(w > 0, w, 1.0)[:, None]
         sinc = np.where(w[:, None] > 0, np.sin(a) / safe, dt1[:, None])
@@ -509,12 +538,12 @@ class Tracker:
         TT = np.zeros((n, max(L, 1)))
         for i, (z, tt) in enumerate(zip(seq_z, seq_t)):
             Z[i, :len(z)], TT[i, :len(tt)] = z, tt
-        k = Tracker(self.config)
+        k = Tracker(self.config, self.frame_interval_s)
         k._spawn(Z[:, 0], TT[:, 0])
         eye2 = np.eye(2)
         for j in range(1, L):
             act = np.nonzero(lens > j)[0]
-            w = Tracker(self.config)
+            w = Tracker(self.config, self.frame_interval_s)
             w.x, w.P, w.t_last = k.x[act], k.P[act], k.t_last[act]
             w._predict(TT[act, j])
             x, P, z = w.x, w.P, Z[act, j]
@@ -732,7 +761,8 @@ def track_with_still_pieces(df: pd.DataFrame, config: TrackerConfig | dict | Non
     t = df["t_unix_s"].to_numpy(float)
     size_rad = blob_size_rad(df)
     sigma = np.hypot(math.radians(config.sigma_meas_deg), config.size_sigma_factor * size_rad)
-    trk = Tracker(config)
+    ft = np.unique(t)
+    trk = Tracker(config, float(np.median(np.diff(ft))) if len(ft) > 2 else None)
     for a, b in zip(starts[:-1], starts[1:]):
         rows = order[a:b]
         trk.step(float(t[rows[0]]), rays[rows], rows, sigma[rows], size_rad[rows])
