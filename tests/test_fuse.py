@@ -215,6 +215,8 @@ def test_a_clock_off_by_more_than_the_search_limit_is_flagged():
     assert b.status == "estimated" and bool(b.at_limit) and abs(b.offset_s - 0.5) < 1e-3
     b = b_of(0.3)                                   # an offset inside the limit is not
     assert not bool(b.at_limit) and abs(b.offset_s - 0.3) < 3 * MS
+    b = b_of(0.7, clock_max_sigma_s=1e-6)           # not applied: still flagged
+    assert b.status == "unobservable" and bool(b.at_limit) and b.offset_s == 0.0
     b = b_of(0.7, max_clock_offset_s=1.0)           # a wider search finds it
     assert not bool(b.at_limit) and abs(b.offset_s - 0.7) < 3 * MS
 
