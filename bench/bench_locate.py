@@ -14,8 +14,8 @@ truth is the aircraft's reference point, while a camera sees the silhouette's ce
 Fuse only (``--fuse-only``): re-run fusion alone on the cached identify tables of finished
 ``skyfix demo -o DIR`` folders (DIR/survey with its truth, DIR/run), so that fusion is
 measured apart from detect and identify (which change independently): clock offsets against
-truth (estimated, sigma = statistical (+) aspect), the objects' apparent lags, 3D RMS by
-range, mean NEES (3D) and along the mean line of sight. ``--true-camera C`` re-projects site
+truth (estimated, sigma = statistical (+) aspect (+) cross-track), the objects' apparent
+lags, 3D RMS by range, mean NEES (3D) and along the mean line of sight. ``--true-camera C`` re-projects site
 C's detections through its true camera (truth/sites.toml), to measure fusion apart from a
 deliberately wrong camera.toml. ``--fuse-set aspect_model='"none"'`` overrides a ``[fuse]``
 key (a TOML value) on top of the survey's table, to compare settings on the same tables.
@@ -292,6 +292,7 @@ def fuse_only(root: Path, true_cameras=(), overrides: dict | None = None) -> dic
         nees_los.append((E * u).sum(1) ** 2 / np.einsum("ni,nij,nj->n", u, P, u))
     clock = [(r.site, 1e3 * r.offset_s, 1e3 * r.sigma_s,
               1e3 * getattr(r, "sigma_aspect_s", np.nan),
+              1e3 * getattr(r, "sigma_cross_s", np.nan),
               1e3 * (truth.clock_offsets_s[r.site] - t_off), r.status) for r in offs.itertuples()]
     lags = [(int(r.track_id), r.site, 1e3 * r.apparent_lag_s)
             for r in res.association.drop_duplicates(["track_id", "site"]).itertuples()
@@ -311,10 +312,11 @@ def _fuse_only_lines(r: dict, true_cameras) -> list[str]:
     out = [f"- {r['name']}{tc}: {r['n_tracks']} track(s); 3D RMS <= 250 m {g(250.0)}, <= 500 m "
            f"{g(500.0)}, <= 1000 m {g(1000.0)}, all {g(np.inf)} m; NEES {r['nees']:.2f} "
            f"(along the lines of sight {r['nees_los']:.2f}); fuse {r['fuse_s']:.1f} s"]
-    for site, est, sig, asp, true, stt in r["clock"]:
+    for site, est, sig, asp, cross, true, stt in r["clock"]:
         if stt != "reference":
-            out.append(f"  - clock {site}: {est:+.2f} ms +- {sig:.2f} (aspect part {asp:.2f}), "
-                       f"true {true:+.2f}, error {est - true:+.2f} ms ({stt})")
+            out.append(f"  - clock {site}: {est:+.2f} ms +- {sig:.2f} (aspect part {asp:.2f}, "
+                       f"cross-track {cross:.2f}), true {true:+.2f}, error {est - true:+.2f} ms "
+                       f"({stt})")
     if r["lags"]:
         out.append("  - apparent lags: " + ", ".join(f"track {t} {s_} {v:+.1f} ms"
                                                      for t, s_, v in r["lags"]))
