@@ -464,3 +464,25 @@ def test_band_cache_stays_within_its_byte_budget():
         np.testing.assert_array_equal(a, b)
     big = core._band(150, 170)  # a large ROI: built, not cached
     assert (150, 170) not in core._BAND_CACHE and len(big[0]) == 2 * 2 * (150 + 170) - 16
+
+
+def test_roi_margin_scales_with_the_lens_resolution():
+    # MAX_GROW_PX was tuned at REF_PX_PER_DEG; a lens of twice the px/deg (a 1920 px
+    # fish-eye) sees a close aircraft twice as many pixels across and gets twice that
+    # margin; the smallest margin and the wide retry stay, and a blunter lens keeps them all
+    from skyfix.camera import Camera, Equidistant
+    from skyfix.detect.core import MAX_GROW_PX, MIN_GROW_PX, REF_PX_PER_DEG, WIDE_GROW_PX
+    from skyfix.detect.video_detect import lens_px_per_deg
+
+    cam = Camera(Equidistant(px_per_deg=2 * REF_PX_PER_DEG, cx_px=959.5, cy_px=959.5),
+                 width_px=1920, height_px=1920)
+    k = lens_px_per_deg(cam) / REF_PX_PER_DEG
+    assert k == pytest.approx(2.0)
+    sharp = FrameDetector(circle_mask(), DetectConfig(), px_scale=k)
+    assert sharp._grow == (MIN_GROW_PX, 2 * MAX_GROW_PX)
+    assert sharp._grow_wide == WIDE_GROW_PX
+    sharper = FrameDetector(circle_mask(), DetectConfig(), px_scale=3.0)
+    assert sharper._grow[1] == sharper._grow_wide == 3 * MAX_GROW_PX
+    for blunt in (1.0, 0.5):
+        d = FrameDetector(circle_mask(), DetectConfig(), px_scale=blunt)
+        assert d._grow == (MIN_GROW_PX, MAX_GROW_PX) and d._grow_wide == WIDE_GROW_PX

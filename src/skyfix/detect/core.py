@@ -51,6 +51,11 @@ LONG_SHARP = 0.3  # long-lag objects: sharpness / contrast at least this (see _l
 LONG_GROW_PX = 8  # full-resolution px a long-lag box is grown by before it is measured
 MAX_GROW_PX = 24
 WIDE_GROW_PX = 64
+# the lens resolution at the image centre that MAX_GROW_PX was tuned at (px/deg): a sharper
+# lens scales it (FrameDetector's px_scale), as a close aircraft is that many more pixels
+# across; MIN_GROW_PX (the sky band's own need) and WIDE_GROW_PX (the retry into clutter)
+# stay (BENCHMARKS.md "A 1920 x 1920 camera" under detect)
+REF_PX_PER_DEG = 4.807
 _K3 = np.ones((3, 3), np.uint8)
 _K7 = np.ones((7, 7), np.uint8)
 OCC_RING_PX = 2  # outer ring of a blob tested for static structure (_occlusion)
@@ -431,10 +436,11 @@ def label_boxes(pts: np.ndarray, lab: np.ndarray):
     return order, starts, counts, xs, ys, x0, y0, x1, y1
 
 
-def _grow_px(x0: int, y0: int, x1: int, y1: int) -> int:
+def _grow_px(x0: int, y0: int, x1: int, y1: int, lo: int = MIN_GROW_PX,
+             hi: int = MAX_GROW_PX) -> int:
     """Margin (px) by which a changed box (full-resolution px) grows into its ROI: its own
-    half size, within [MIN_GROW_PX, MAX_GROW_PX]."""
-    return int(min(MAX_GROW_PX, max(MIN_GROW_PX, 0.5 * max(x1 - x0, y1 - y0))))
+    half size, within [lo, hi] (MIN_GROW_PX, MAX_GROW_PX at the reference lens)."""
+    return int(min(hi, max(lo, 0.5 * max(x1 - x0, y1 - y0))))
 
 
 _SQUARES: dict[int, np.ndarray] = {}
@@ -516,8 +522,13 @@ class FrameDetector:
     (more than ``max_blobs_per_frame`` blobs), ``threshold`` (current binarization level).
     """
 
-    def __init__(self, mask: np.ndarray, config: DetectConfig) -> None:
+    def __init__(self, mask: np.ndarray, config: DetectConfig, px_scale: float = 1.0) -> None:
         self.config = config
+        # the ROI's largest margin for the lens: px_scale = its px/deg at the centre /
+        # REF_PX_PER_DEG (no smaller than the tuned margin: a blunter lens keeps it)
+        k = max(1.0, float(px_scale))
+        self._grow = (MIN_GROW_PX, round(MAX_GROW_PX * k))
+        self._grow_wide = max(WIDE_GROW_PX, self._grow[1])
         self.mask = np.ascontiguousarray(mask, np.uint8)
         H, W = self.mask.shape
         self.shape = (H, W)
@@ -916,7 +927,7 @@ class FrameDetector:
                         continue
                     if big and mostly:
                         # the box its measure would have covered (its ROI, work pixels)
-                        gw = _grow_px(x0 * s, y0 * s, x1 * s, y1 * s) // s
+                        gw = _grow_px(x0 * s, y0 * s, x1 * s, y1 * s, *self._grow) // s
                         cl_boxes.append((x0 - gw, y0 - gw, x1 + gw, y1 + gw))
                         self.clutter_regions += 1
                         # its changed pixels outside clutter cells (an aircraft or a bird that
@@ -1124,7 +1135,7 @@ class FrameDetector:
             return False
         s = self.s
         h, w = small.shape
-        g = -(-_grow_px(x0 * s, y0 * s, x1 * s, y1 * s) // s)
+        g = -(-_grow_px(x0 * s, y0 * s, x1 * s, y1 * s, *self._grow) // s)
         X0, Y0, X1, Y1 = max(0, x0 - g), max(0, y0 - g), min(w, x1 + g), min(h, y1 + g)
         b = GHOST_BORDER_PX
         if Y1 - Y0 <= 2 * b or X1 - X0 <= 2 * b:
@@ -1363,7 +1374,7 @@ class FrameDetector:
         cfg = self.config
         x0, y0, x1, y1 = wx0 * s, wy0 * s, wx1 * s, wy1 * s
         H, W = self.shape
-        g = _grow_px(x0, y0, x1, y1)
+        g = _grow_px(x0, y0, x1, y1, *self._grow)
         for _attempt in range(2):
             X0, Y0 = max(0, x0 - g), max(0, y0 - g)
             X1, Y1 = min(W, x1 + g), min(H, y1 + g)
@@ -1371,7 +1382,7 @@ class FrameDetector:
             if res is None:
                 return None
             obj, a, touches, sky_sigma, allowed, sky, thr = res
-            if not touches or g >= WIDE_GROW_PX:
+            if not touches or g >= self._grow_wide:
                 break
             # what the ROI border cut off is a tree or the skyline (static clutter): looking
             # wider would measure more of it at ~10x the cost (73 % of the time in clutter).
@@ -1381,7 +1392,7 @@ class FrameDetector:
                     and (self._box_clutter(wx0, wy0, wx1, wy1)
                          or self._cut_is_clutter(obj, X0, Y0))):
                 break
-            g = WIDE_GROW_PX  # the object reaches the ROI border: look wider once
+            g = self._grow_wide  # the object reaches the ROI border: look wider once
         area = int(np.count_nonzero(obj))
         if (self._static_refs is not None and area > cfg.hold_max_area_px
                 and (touches or not self._unmasked(X0, Y0, X1, Y1))

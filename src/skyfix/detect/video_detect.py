@@ -16,7 +16,7 @@ import pyarrow as pa
 
 from skyfix.camera import Camera
 from skyfix.detect.config import DetectConfig
-from skyfix.detect.core import FrameDetector
+from skyfix.detect.core import REF_PX_PER_DEG, FrameDetector
 from skyfix.detect.lens_circle import LensCircle
 from skyfix.errors import DataError, SkyfixError, VideoError
 from skyfix.frames import unit_enu_to_az_el
@@ -73,6 +73,11 @@ class VideoStatus:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def lens_px_per_deg(camera: Camera) -> float:
+    """The lens's radial resolution at the image centre, px per degree."""
+    return float(camera.lens.radial_scale_px_per_rad(0.0)) * math.pi / 180.0
 
 
 def build_mask(camera: Camera, config: DetectConfig, site: str,
@@ -250,7 +255,7 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
     if (camera.width_px, camera.height_px) == (0, 0):  # pragma: no cover - guarded by Camera
         raise DataError(segment.video, "camera has no image size")
     mask = build_mask(camera, config, site, circle)
-    det = FrameDetector(mask, config)
+    det = FrameDetector(mask, config, px_scale=lens_px_per_deg(camera) / REF_PX_PER_DEG)
     rows = _Rows()
     next_id = video_ordinal * DET_ID_STRIDE
     frames_in_chunk = 0
