@@ -486,3 +486,19 @@ def test_roi_margin_scales_with_the_lens_resolution():
     for blunt in (1.0, 0.5):
         d = FrameDetector(circle_mask(), DetectConfig(), px_scale=blunt)
         assert d._grow == (MIN_GROW_PX, MAX_GROW_PX) and d._grow_wide == WIDE_GROW_PX
+
+
+def test_frame_counted_time_constants_follow_the_frame_rate():
+    # hold_frames, static_frames and clutter_frames count frames at 30 frames/s: the same
+    # seconds at 60 frames/s; 29.97 (or jittered 30) and slower video keep the tuned counts
+    c = DetectConfig()
+    assert c.at_frame_rate(29.97) is c and c.at_frame_rate(30.6) is c
+    assert c.at_frame_rate(10.0) is c and c.at_frame_rate(25.0) is c
+    c60 = c.at_frame_rate(60.0)
+    assert (c60.hold_frames, c60.static_frames, c60.clutter_frames) == (
+        2 * c.hold_frames, 2 * c.static_frames, 2 * c.clutter_frames)
+    assert c60.lag_frames == c.lag_frames          # the lags stay in frames
+    c50 = c.at_frame_rate(50.0)
+    assert c50.hold_frames == 100 * c.hold_frames // 60 and c50.static_frames == 50
+    off = DetectConfig(hold_frames=0).at_frame_rate(60.0)
+    assert off.hold_frames == 0

@@ -19,7 +19,7 @@ the difference image inside the mask, re-estimated every ``noise_update_frames``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from skyfix.errors import ConfigError
@@ -27,6 +27,11 @@ from skyfix.errors import ConfigError
 __all__ = ["DetectConfig", "MODES"]
 
 MODES = ("diff", "lag", "background")
+
+
+# the frame rate that the frame-counted time constants (hold_frames, static_frames,
+# clutter_frames) are counted at; see DetectConfig.at_frame_rate
+REF_FPS = 30.0
 
 
 @dataclass(frozen=True)
@@ -79,7 +84,9 @@ class DetectConfig:
         isolated compression-noise pixels before any per-blob work).
     hold_frames : an object found by the difference that then stops changing (sub-pixel
         motion, e.g. an aircraft flying toward the camera) is re-measured in the current
-        frame around its last box for up to this many frames (0: off).
+        frame around its last box for up to this many frames (0: off). This,
+        ``static_frames`` and ``clutter_frames`` are frames at 30 frames/s: faster video
+        gets the same seconds (:meth:`at_frame_rate`).
     hold_max_area_px : only objects up to this area are held.
     hold_min_hits : only objects the difference found in at least this many frames (counting
         through holds) are held: a one-off change (cloud texture) is not.
@@ -267,6 +274,22 @@ class DetectConfig:
             object.__setattr__(cfg, f.name, d.get(f.name, default))
         cfg.validate(file)
         return cfg
+
+    def at_frame_rate(self, fps: float) -> "DetectConfig":
+        """This config for video at ``fps`` frames/s: ``hold_frames``, ``static_frames`` and
+        ``clutter_frames`` count frames at ``REF_FPS`` (30); faster video gets the same
+        seconds (more than 5 % faster: 29.97 and jittered 30 frames/s stamps keep them),
+        slower video keeps the counts (longer in seconds, as tuned there). At 60 frames/s
+        they had halved in time and the far approach was lost (clear recall at 500-1000 m
+        89 %, 94 % scaled); at 20 frames/s the same seconds cost the clear-sky survey's
+        precision 97.0 -> 94.2 % (BENCHMARKS.md "60 frames/s and a 1920 x 1920 camera").
+        The lags stay in frames: longer lags in time at 10 frames/s were better."""
+        k = float(fps) / REF_FPS if fps and math.isfinite(fps) and fps > 0 else 1.0
+        if k <= 1.05:
+            return self
+        keys = ("hold_frames", "static_frames", "clutter_frames")
+        return replace(self, **{n: (max(1, round(getattr(self, n) * k))
+                                    if getattr(self, n) > 0 else 0) for n in keys})
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "DetectConfig":

@@ -255,6 +255,9 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
     if (camera.width_px, camera.height_px) == (0, 0):  # pragma: no cover - guarded by Camera
         raise DataError(segment.video, "camera has no image size")
     mask = build_mask(camera, config, site, circle)
+    steps = np.diff(t_unix)
+    if len(steps):
+        config = config.at_frame_rate(1.0 / float(np.median(steps)))
     det = FrameDetector(mask, config, px_scale=lens_px_per_deg(camera) / REF_PX_PER_DEG)
     rows = _Rows()
     next_id = video_ordinal * DET_ID_STRIDE
