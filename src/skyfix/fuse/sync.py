@@ -209,7 +209,14 @@ class _Problem:
         group's object, one column per (group, site): across the ray's apparent motion
         (``unit(ray x rate)``), of ``fraction`` x extent x sin(gamma) (see
         :func:`_aspect_sigma`) or ``floor_px`` pixels, whichever is more (central
-        difference; the residuals are linear in it at this size)."""
+        difference; the residuals are linear in it at this size). An entry of another
+        group does not move: its rows are zero."""
+        entries = list(zip(self.groups, self.anchor, self.epochs, self.masks, self.k_corr))
+        samples = []
+        for members, a, t, mask, kc in entries:
+            rays, sig, valid = self._sample(members, a, t, offsets, k_corr=kc)
+            samples.append((rays, sig, valid & mask))
+        width = 3 * len(self.site_names)
         cols = []
         for g in {id(m): m for m in self.groups}.values():
             for name in self.site_names:
@@ -218,21 +225,20 @@ class _Problem:
                 k = self.site_names.index(name)
                 tr = g[name]
                 parts = []
-                for members, a, t, mask, kc in zip(self.groups, self.anchor, self.epochs,
-                                                   self.masks, self.k_corr):
-                    rays, sig, valid = self._sample(members, a, t, offsets, k_corr=kc)
-                    valid &= mask
+                for (members, a, t, _, _), (rays, sig, valid) in zip(entries, samples):
+                    if members is not g:
+                        parts.append(np.zeros((len(t), width)))
+                        continue
+                    tk = t - offsets[a] + offsets[k]
+                    n = np.cross(rays[:, k], tr.ray_rate(tk, self.cfg.max_gap_s))
+                    nn = np.linalg.norm(n, axis=-1, keepdims=True)
+                    size = np.hypot(
+                        _aspect_sigma(members, self.site_names, t - offsets[a], offsets,
+                                      rays, valid, fraction)[:, k],
+                        floor_px * np.interp(tk, tr.t_s, tr.px_rad))
                     d = np.zeros_like(rays)
-                    if members is g:
-                        tk = t - offsets[a] + offsets[k]
-                        n = np.cross(rays[:, k], tr.ray_rate(tk, self.cfg.max_gap_s))
-                        nn = np.linalg.norm(n, axis=-1, keepdims=True)
-                        size = np.hypot(
-                            _aspect_sigma(members, self.site_names, t - offsets[a], offsets,
-                                          rays, valid, fraction)[:, k],
-                            floor_px * np.interp(tk, tr.t_s, tr.px_rad))
-                        d[:, k] = np.where(nn > 0, n / np.where(nn > 0, nn, 1.0), 0.0) * (
-                            size[:, None])
+                    d[:, k] = np.where(nn > 0, n / np.where(nn > 0, nn, 1.0), 0.0) * (
+                        size[:, None])
                     rp = self._resid_from(rays + d, sig, valid)
                     rm = self._resid_from(rays - d, sig, valid)
                     parts.append(((rp[0] - rm[0]) / 2).reshape(len(t), -1))
@@ -352,8 +358,9 @@ def estimate_clock_offsets(groups: list[dict[str, RayTrack]], site_names: list[s
         prob.set_mask(full)
         x = _fit(prob, full, free, config, scan=False)
         full[free] = x
-        s = _sigmas(prob, full, free, config)
-        sigma_cross[free] = _cross_sigmas(prob, full, free, config)
+        lin = _linearized(prob, full, free)
+        s = _sigmas(prob, full, free, config, lin=lin)
+        sigma_cross[free] = _cross_sigmas(prob, full, free, config, lin)
         for i, k in enumerate(free):
             sigma[k] = s[i]
             s_fit = np.hypot(s[i], sigma_cross[k])
@@ -627,14 +634,20 @@ def _gauss_newton(fun, jac, x0: np.ndarray, lim: float, f_scale: float = 3.0,
     return x
 
 
+def _linearized(prob: _Problem, offsets: np.ndarray, free: list[int],
+                f_scale: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals r, Jacobian J (d r / d offsets[free]) and the soft-L1 weights w at
+    ``offsets``: what the sigmas below linearize around."""
+    r = prob.residuals(offsets)
+    return r, prob.jacobian(offsets, free), 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
+
+
 def _sigmas(prob: _Problem, offsets: np.ndarray, free: list[int], config: FuseConfig,
-            f_scale: float = 3.0) -> np.ndarray:
-    """max(Gauss-Newton sigma scaled by the residual variance, linearized block jackknife)."""
-    fun = lambda z: prob.residuals(_put(offsets, free, z))  # noqa: E731
+            lin=None) -> np.ndarray:
+    """max(Gauss-Newton sigma scaled by the residual variance, linearized block jackknife).
+    ``lin``: :func:`_linearized` at ``offsets``, when the caller has it."""
     x = offsets[free]
-    r = fun(x)
-    J = prob.jacobian(offsets, free)
-    w = 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
+    r, J, w = lin if lin is not None else _linearized(prob, offsets, free)
     A = J.T @ (J * w[:, None])
     s2 = max(1.0, float(np.sum(w * r ** 2)) / max(prob.dof() - len(free), 1))
     try:
@@ -663,16 +676,14 @@ def _sigmas(prob: _Problem, offsets: np.ndarray, free: list[int], config: FuseCo
 
 
 def _cross_sigmas(prob: _Problem, offsets: np.ndarray, free: list[int], config: FuseConfig,
-                  f_scale: float = 3.0) -> np.ndarray:
+                  lin) -> np.ndarray:
     """Clock sigma (s) from a constant cross-track centroid offset, per site and object.
 
     The offset is ``clock_aspect_fraction`` x extent x sin(gamma) or
     ``clock_cross_floor_px``, whichever is more (:meth:`_Problem.cross_jacobian`), of
     unknown sign; the sigma is the robust Gauss-Newton step's linear response to it,
-    summed in quadrature over (object, site)."""
-    r = prob.residuals(offsets)
-    J = prob.jacobian(offsets, free)
-    w = 1.0 / np.sqrt(1 + (r / f_scale) ** 2)
+    summed in quadrature over (object, site). ``lin``: :func:`_linearized` at ``offsets``."""
+    _, J, w = lin
     Jd = prob.cross_jacobian(offsets, config.clock_aspect_fraction,
                             config.clock_cross_floor_px)
     if Jd.size == 0:
