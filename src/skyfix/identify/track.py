@@ -301,10 +301,11 @@ class Tracker:
         # acceleration over the step, the part of it that the video's frame interval
         # leaves beyond the one the rest of this model was tuned at (_turn_f)
         w = np.linalg.norm(self.x[:, 3:], axis=1)
-        qa = self._turn_f * (self._k_acc * w ** 2) ** 2
-        q3 = q3 + (qa * dt1 ** 4 / 4)[:, None]
-        q2 = q2 + (qa * dt1 ** 3 / 2)[:, None]
-        q1 = q1 + (qa * dt1 ** 2)[:, None]
+        if self._turn_f > 0:
+            qa = self._turn_f * (self._k_acc * w ** 2) ** 2
+            q3 = q3 + (qa * dt1 ** 4 / 4)[:, None]
+            q2 = q2 + (qa * dt1 ** 3 / 2)[:, None]
+            q1 = q1 + (qa * dt1 ** 2)[:, None]
         Q[:, d3, d3] = q3
         Q[:, d3, d3 + 3] = q2
         Q[:, d3 + 3, d3] = q2
@@ -761,7 +762,7 @@ def track_with_still_pieces(df: pd.DataFrame, config: TrackerConfig | dict | Non
     t = df["t_unix_s"].to_numpy(float)
     size_rad = blob_size_rad(df)
     sigma = np.hypot(math.radians(config.sigma_meas_deg), config.size_sigma_factor * size_rad)
-    ft = np.unique(t)
+    ft = t[order[starts[:-1]]]  # the frame times (_frames' groups)
     trk = Tracker(config, float(np.median(np.diff(ft))) if len(ft) > 2 else None)
     for a, b in zip(starts[:-1], starts[1:]):
         rows = order[a:b]
