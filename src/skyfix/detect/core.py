@@ -1324,11 +1324,15 @@ class FrameDetector:
             prev = (f, n)
         return prev[0] if prev[1] <= limit else None
 
+    def _label_regions(self, pts: np.ndarray):
+        """Cell index of each changed pixel ``pts`` and :func:`label_boxes` of their cells'
+        8-connected regions (order, starts, counts, xs, ys, x0, y0, x1, y1)."""
+        ci, cx, cy = self._cells_of(pts)
+        return ci, label_boxes(pts, self._cell_labels(cx, cy))
+
     def _count_regions(self, pts: np.ndarray) -> int:
         """How many regions :meth:`_group` would make of the changed pixels ``pts``."""
-        _, cx, cy = self._cells_of(pts)
-        counts = label_boxes(pts, self._cell_labels(cx, cy))[2]
-        return int(np.count_nonzero(counts >= self.config.min_diff_px))
+        return int(np.count_nonzero(self._label_regions(pts)[1][2] >= self.config.min_diff_px))
 
     def _group(self, pts: np.ndarray, max_blobs: int | None = None) -> list[list[int]] | None:
         """Join above-threshold pixels (N, 2) [x, y] into blobs; returns the lists x0, y0,
@@ -1339,9 +1343,7 @@ class FrameDetector:
         one blob (the paper's dilation, done on a grid ``join_px`` times smaller). Blobs with
         fewer than ``min_diff_px`` pixels are dropped here, before any per-blob work.
         """
-        ci, cx, cy = self._cells_of(pts)
-        lab = self._cell_labels(cx, cy)
-        order, starts, counts, xs, ys, x0, y0, x1, y1 = label_boxes(pts, lab)
+        ci, (order, starts, counts, xs, ys, x0, y0, x1, y1) = self._label_regions(pts)
         keep = counts >= self.config.min_diff_px
         if max_blobs is not None and np.count_nonzero(keep) > max_blobs:
             return None
