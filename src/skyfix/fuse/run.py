@@ -2,9 +2,9 @@
 
 Writes ``OUT/trajectory.csv`` / ``.geojson`` / ``.kml`` (skyfix.trajectory), and under
 ``OUT/fuse/``: ``clock_offsets.csv`` (site, offset_s, sigma_s, reference, n_rays, status,
-sigma_stat_s, sigma_aspect_s, at_limit, sigma_cross_s), ``association.csv`` (which site tracks make each
-located track), ``pairs.csv`` (every scored pair of site tracks), ``epochs.parquet``
-(per-epoch unsmoothed triangulation, for diagnosis),
+sigma_stat_s, sigma_aspect_s, at_limit, sigma_cross_s), ``association.csv`` (which site
+tracks make each located track), ``pairs.csv`` (every scored pair of site tracks),
+``epochs.parquet`` (per-epoch unsmoothed triangulation, for diagnosis),
 ``done.json`` (written last); and ``OUT/summary.txt``. With three or more sites a site whose
 rays disagree with the others' is refined (:mod:`skyfix.fuse.orientation`):
 ``orientation.csv`` and ``<site>.camera.refined.toml``, and a WARNING line in the summary.
