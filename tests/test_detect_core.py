@@ -488,6 +488,30 @@ def test_roi_margin_scales_with_the_lens_resolution():
         assert d._grow == (MIN_GROW_PX, MAX_GROW_PX) and d._grow_wide == WIDE_GROW_PX
 
 
+def test_largest_blob_scales_with_the_lens_resolution():
+    # max_area_px is a solid angle at REF_PX_PER_DEG: an aircraft overhead that a 1920 px
+    # lens sees as 60 000 px was dropped as too large at 40 000 px (BENCHMARKS.md "A
+    # 1920 x 1920 camera, round 2"); twice the px/deg allows four times the area
+    big = SynthObject(100.0, 160.0, 3.0, 0.0, a_px=40.0, b_px=25.0, contrast=-70.0)
+    cfg = DetectConfig(max_area_px=1500.0)
+    assert math.pi * 40 * 25 > cfg.max_area_px
+
+    def areas(px_scale):
+        det = FrameDetector(circle_mask(), cfg, px_scale=px_scale)
+        got = []
+        for i, img, _ in render_frames(20, [big], width_px=W, height_px=H, noise_sigma=2.0,
+                                       seed=3):
+            got += [b.area_px for b in det.process(img) if i >= 8]
+        return det, got
+
+    det1, blunt = areas(1.0)
+    det2, sharp = areas(2.0)
+    assert det1.config.max_area_px == 1500.0 and det2.config.max_area_px == 6000.0
+    assert cfg.max_area_px == 1500.0  # the caller's config is not changed
+    assert not any(a > 1500.0 for a in blunt)
+    assert len(sharp) >= 10 and np.median(sharp) == pytest.approx(math.pi * 40 * 25, rel=0.15)
+
+
 def test_frame_counted_time_constants_follow_the_frame_rate():
     # hold_frames, static_frames and clutter_frames count frames at 30 frames/s: the same
     # seconds at 60 frames/s; 29.97 (or jittered 30) and slower video keep the tuned counts

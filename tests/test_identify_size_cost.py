@@ -42,15 +42,17 @@ def _aircraft_past_a_hidden_bird(shift_deg=2.0, gap_s=0.3):
 def test_a_coasting_birds_track_does_not_take_the_aircrafts_blob(shift_deg, gap_s):
     df, na = _aircraft_past_a_hidden_bird(shift_deg, gap_s)
     # without the size term the bird's track takes the aircraft's blob (the size ratio,
-    # 30 with the floor, is inside the size gate) and the aircraft's track is broken
-    off = track_detections(df, TrackerConfig(size_cost_sigma_ln=0))
+    # 12.5 with the floor, inside a size gate of 30) and the aircraft's track is broken;
+    # the term ranks what such a gate lets pair (the default gate, 10, also stops this one)
+    off = track_detections(df, TrackerConfig(size_cost_sigma_ln=0, max_size_ratio=30.0))
     air, bird = off.track_id.to_numpy()[:na], off.track_id.to_numpy()[na:]
     assert (air == bird[0]).sum() >= 1
     assert (air == air[0]).sum() < na
-    on = track_detections(df, TrackerConfig(size_cost_sigma_ln=1.0))
-    air, bird = on.track_id.to_numpy()[:na], on.track_id.to_numpy()[na:]
-    assert bird[0] >= 0 and (air == bird[0]).sum() == 0
-    assert (air == air[0]).all() and air[0] >= 0
+    for cfg in (TrackerConfig(size_cost_sigma_ln=1.0, max_size_ratio=30.0), TrackerConfig()):
+        on = track_detections(df, cfg)
+        air, bird = on.track_id.to_numpy()[:na], on.track_id.to_numpy()[na:]
+        assert bird[0] >= 0 and (air == bird[0]).sum() == 0
+        assert (air == air[0]).all() and air[0] >= 0
 
 
 def test_two_blobs_of_one_size_are_tracked_as_before():

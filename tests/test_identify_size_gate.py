@@ -10,8 +10,9 @@ from skyfix.errors import ConfigError
 from skyfix.identify.track import TrackerConfig, track_detections
 
 
-def _bird_then_big_aircraft():
-    """A 4 px bird tracked for 2 s, then (bird lost) a 250 px aircraft blob 6 deg away
+def _bird_then_big_aircraft(size_px: float = 250.0, el0_deg: float = 38.0):
+    """A 4 px bird tracked for 2 s, then (bird lost) a ``size_px`` aircraft blob (at the
+    table's default 1/275 rad per px) from ``el0_deg`` elevation, the bird at 32 deg,
     moving fast away from it: a large, close aircraft passing a bird overhead."""
     fps = 30.0
     tb = np.arange(0, 2.0, 1 / fps)
@@ -22,12 +23,12 @@ def _bird_then_big_aircraft():
         return np.stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)], -1)
 
     bird = ray(160 + 0.5 * tb, 32 - 0.3 * tb)
-    air = ray(np.full_like(ta, 161.0), 38 + 12.0 * (ta - ta[0]))
+    air = ray(np.full_like(ta, 161.0), el0_deg + 12.0 * (ta - ta[0]))
     rows = np.concatenate([bird, air])
     df = pd.DataFrame({"t_unix_s": 1.7e9 + np.concatenate([tb, ta]),
                        "ray_e": rows[:, 0], "ray_n": rows[:, 1], "ray_u": rows[:, 2],
-                       "bbox_w_px": np.r_[np.full(len(tb), 4.0), np.full(len(ta), 250.0)],
-                       "bbox_h_px": np.r_[np.full(len(tb), 4.0), np.full(len(ta), 250.0)]})
+                       "bbox_w_px": np.r_[np.full(len(tb), 4.0), np.full(len(ta), size_px)],
+                       "bbox_h_px": np.r_[np.full(len(tb), 4.0), np.full(len(ta), size_px)]})
     return df, len(tb)
 
 
@@ -45,8 +46,21 @@ def test_a_large_aircraft_blob_does_not_join_a_small_birds_track():
     assert (air == air.mode().iloc[0]).mean() > 0.9 and air.mode().iloc[0] >= 0
 
 
+def test_a_17_deg_blob_does_not_join_a_small_track():
+    # the 1920 px camera's failure (BENCHMARKS.md "A 1920 x 1920 camera, round 2"): past
+    # the zenith a 17 deg aircraft blob was taken by a 0.25 deg track 4 deg away; here a
+    # 17 deg blob 3 deg from a 4 px bird's track (size ratio 17 against the 1 deg floor:
+    # inside a gate of 30, outside 10)
+    df, nb = _bird_then_big_aircraft(size_px=80.0, el0_deg=35.0)
+    wide = track_detections(df, TrackerConfig(max_size_ratio=30.0, split_depth=0,
+                                              stop_min_s=0))
+    assert wide.track_id.iloc[nb + 1] == wide.track_id.iloc[0] >= 0
+    on = track_detections(df, TrackerConfig(split_depth=0, stop_min_s=0))
+    assert on.track_id.iloc[0] >= 0 and on.track_id.iloc[0] not in set(on.track_id.iloc[nb:])
+
+
 def test_size_gate_settings():
-    assert TrackerConfig().max_size_ratio == 30.0
+    assert TrackerConfig().max_size_ratio == 10.0
     assert TrackerConfig.from_dict({"max_size_ratio": 0}).max_size_ratio == 0.0   # off
     with pytest.raises(ConfigError, match="max_size_ratio"):
         TrackerConfig.from_dict({"max_size_ratio": -1})

@@ -92,6 +92,8 @@ def test_bench_scenarios_load():
     assert [a.path["type"] for a in h.aircraft] == ["hover", "level"]
     assert not got["dusk_two_sites"].sites[0].write_center
     assert got["atsugi_10fps"].fps == 10.0
+    s = got["atsugi_1920"].sites[0].camera
+    assert (s.width_px, s.height_px) == (1920, 1920)
 
 
 def test_builtins_load_and_atsugi_geometry():

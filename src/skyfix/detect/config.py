@@ -129,6 +129,8 @@ class DetectConfig:
         regions of their own. Smaller regions (a distant aircraft, even where its cells
         reached the clutter limit) are always measured. False: measure every region.
     min_area_px, max_area_px : blob area limits (pixels of the object in the current frame).
+        ``max_area_px`` is for a lens of 4.807 px/deg at the centre (960 px, 180 deg); a
+        sharper lens gets it times (its px/deg / 4.807)^2, the same solid angle.
     elevation_min_deg : ignore pixels below this elevation (horizon, ground clutter).
     lens_margin_px : ignore a band this wide inside the lens circle's rim.
     max_blobs_per_frame : a frame with more changed regions (a codec keyframe's new quantization

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -523,10 +523,13 @@ class FrameDetector:
     """
 
     def __init__(self, mask: np.ndarray, config: DetectConfig, px_scale: float = 1.0) -> None:
-        self.config = config
-        # the ROI's largest margin for the lens: px_scale = its px/deg at the centre /
-        # REF_PX_PER_DEG (no smaller than the tuned margin: a blunter lens keeps it)
+        # the ROI's largest margin and the largest blob for the lens: px_scale = its px/deg
+        # at the centre / REF_PX_PER_DEG (no smaller than tuned: a blunter lens keeps them);
+        # at 9.6 px/deg the aircraft overhead at 35 m is 60 000 px, over max_area_px
         k = max(1.0, float(px_scale))
+        if k > 1.0:
+            config = replace(config, max_area_px=config.max_area_px * k * k)
+        self.config = config
         self._grow = (MIN_GROW_PX, round(MAX_GROW_PX * k))
         self._grow_wide = max(WIDE_GROW_PX, self._grow[1])
         self.mask = np.ascontiguousarray(mask, np.uint8)

@@ -109,7 +109,8 @@ class TrackerConfig:
         ``size_ratio_floor_deg`` count as that) differs from the size of the last blob a
         track took by more than this factor, either way, is not assigned to that track
         (0 = off). A position gate that widens with blob size otherwise lets a 15 000 px
-        aircraft passing overhead join a 4 px bird's track 18 deg away (docs/identify.md)
+        aircraft passing overhead join a 4 px bird's track 18 deg away, or a 17 deg blob a
+        0.25 deg track 4 deg away (docs/identify.md)
     size_ratio_floor_deg : see ``max_size_ratio``
     size_cost_sigma_ln : the assignment cost (``d^2 + ln det S``) adds ``(ln(size ratio) /
         size_cost_sigma_ln)^2`` (sizes floored as for ``max_size_ratio``; 0 = off): among the
@@ -169,7 +170,7 @@ class TrackerConfig:
     split_reversal_deg: float = 120.0
     split_min_s: float = 3.0
     split_min_detections: int = 15
-    max_size_ratio: float = 30.0
+    max_size_ratio: float = 10.0
     size_ratio_floor_deg: float = 1.0
     size_cost_sigma_ln: float = 1.0
     stop_min_s: float = 1.0
