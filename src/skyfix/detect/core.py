@@ -517,6 +517,9 @@ class FrameDetector:
     ----------
     mask : (H, W) uint8, 255 where detection is allowed (lens circle, elevation, polygons)
     config : :class:`DetectConfig`
+    px_scale : the lens's px/deg at the image centre / ``REF_PX_PER_DEG`` (what the
+        defaults were tuned at); above 1 the ROI's largest margin grows with it and
+        ``max_area_px`` with its square (:attr:`config` holds the scaled value)
 
     ``process(gray)`` returns the frame's :class:`Blob` list. Counters: ``skipped_frames``
     (more than ``max_blobs_per_frame`` blobs), ``threshold`` (current binarization level).
