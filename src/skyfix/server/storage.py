@@ -11,7 +11,8 @@
 A segment is catalogued only after every file's SHA-256 matched its manifest, the frames.csv
 validated and the video's frame count equalled its rows; files are fsync'ed and renamed into
 place before the catalogue row is committed, so a crash never leaves a catalogued segment
-without its files. Errors raise :class:`UploadRefused` with the HTTP status to answer.
+without its files; the upload folder a crash leaves after that commit is removed when the
+server starts, or when the segment is sent again. Errors raise :class:`UploadRefused` with the HTTP status to answer.
 """
 
 from __future__ import annotations
@@ -142,6 +143,16 @@ class Storage:
         self.sites_dir.mkdir(parents=True, exist_ok=True)
         self._locks: dict[tuple[str, str], threading.Lock] = {}
         self._locks_lock = threading.Lock()
+        self._drop_leftovers()
+
+    def _drop_leftovers(self) -> None:
+        """Remove the upload folders of segments already catalogued: what a server killed
+        between cataloguing a segment and removing its upload folder leaves behind."""
+        for d in self.incoming.glob("*/*"):
+            if d.is_dir() and self.cat.get_segment(d.parent.name, d.name) is not None:
+                log.info("%s/%s: removing the upload folder of a catalogued segment",
+                         d.parent.name, d.name)
+                shutil.rmtree(d, ignore_errors=True)
 
     def lock(self, site: str, name: str) -> threading.Lock:
         with self._locks_lock:
@@ -175,6 +186,7 @@ class Storage:
             done = self.cat.get_segment(site, name)
             if done is not None:
                 if done["manifest"]["files"] == manifest["files"]:
+                    shutil.rmtree(self._up_dir(site, name), ignore_errors=True)
                     return 200, {"state": "complete", "site": site, "name": name}
                 raise UploadRefused(409, f"segment {site}/{name} was already received with "
                                     "different content; refusing to replace it")
@@ -252,6 +264,7 @@ class Storage:
         with self.lock(site, name):
             done = self.cat.get_segment(site, name)
             if done is not None:
+                shutil.rmtree(self._up_dir(site, name), ignore_errors=True)
                 return {"state": "complete", "site": site, "name": name, "new": False}
             m = self._manifest(site, name)
             if m is None:
