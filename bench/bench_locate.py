@@ -17,8 +17,9 @@ measured apart from detect and identify (which change independently): clock offs
 truth (estimated, sigma = statistical (+) aspect (+) cross-track), the objects' apparent
 lags, 3D RMS by range, mean NEES (3D) and along the mean line of sight. ``--true-camera C``
 re-projects site C's detections through its true camera (truth/sites.toml), to measure
-fusion apart from a deliberately wrong camera.toml. ``--fuse-set aspect_model='"none"'`` overrides a ``[fuse]``
-key (a TOML value) on top of the survey's table, to compare settings on the same tables.
+fusion apart from a deliberately wrong camera.toml. ``--fuse-set aspect_model='"none"'``
+overrides a ``[fuse]`` key (a TOML value) on top of the survey's table, to compare settings
+on the same tables.
 
 Speed: a 2-site atsugi survey lengthened to ``--speed-seconds`` s at 960x960; wall time of
 locate (detect + identify + fuse) against the wall time of only decoding its videos

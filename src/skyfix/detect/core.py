@@ -51,10 +51,11 @@ LONG_SHARP = 0.3  # long-lag objects: sharpness / contrast at least this (see _l
 LONG_GROW_PX = 8  # full-resolution px a long-lag box is grown by before it is measured
 MAX_GROW_PX = 24
 WIDE_GROW_PX = 64
-# the lens resolution at the image centre that MAX_GROW_PX was tuned at (px/deg): a sharper
-# lens scales it (FrameDetector's px_scale), as a close aircraft is that many more pixels
-# across; MIN_GROW_PX (the sky band's own need) and WIDE_GROW_PX (the retry into clutter)
-# stay (BENCHMARKS.md "A 1920 x 1920 camera" under detect)
+# the lens resolution at the image centre that MAX_GROW_PX and max_area_px were tuned at
+# (px/deg): a sharper lens scales them (FrameDetector's px_scale; the area by its square),
+# as a close aircraft is that many more pixels across; MIN_GROW_PX (the sky band's own
+# need) and WIDE_GROW_PX (the retry into clutter) stay (BENCHMARKS.md "A 1920 x 1920
+# camera" and "..., round 2" under detect)
 REF_PX_PER_DEG = 4.807
 _K3 = np.ones((3, 3), np.uint8)
 _K7 = np.ones((7, 7), np.uint8)

@@ -12,7 +12,8 @@ A segment is catalogued only after every file's SHA-256 matched its manifest, th
 validated and the video's frame count equalled its rows; files are fsync'ed and renamed into
 place before the catalogue row is committed, so a crash never leaves a catalogued segment
 without its files; the upload folder a crash leaves after that commit is removed when the
-server starts, or when the segment is sent again. Errors raise :class:`UploadRefused` with the HTTP status to answer.
+server starts, or when the segment is sent again. Errors raise :class:`UploadRefused` with
+the HTTP status to answer.
 """
 
 from __future__ import annotations
