@@ -94,6 +94,7 @@ def test_bench_scenarios_load():
     assert got["atsugi_10fps"].fps == 10.0
     s = got["atsugi_1920"].sites[0].camera
     assert (s.width_px, s.height_px) == (1920, 1920)
+    assert [x.shake_rms_deg for x in got["atsugi_shake"].sites] == [0.05, 0.05]
 
 
 def test_builtins_load_and_atsugi_geometry():

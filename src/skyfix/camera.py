@@ -34,7 +34,7 @@ from skyfix.frames import as_vectors, unit_enu_to_az_el
 __all__ = [
     "LensModel", "Equidistant", "KannalaBrandt", "Camera", "LENS_MODELS",
     "R_enu_cam_from", "load_camera_toml", "camera_from_dict", "camera_to_toml",
-    "paper_eq1_azimuth_deg", "paper_eq2_zenith_deg",
+    "paper_eq1_azimuth_deg", "paper_eq2_zenith_deg", "pixel_rotation_jacobian",
 ]
 
 _NEWTON_ITERS = 30
@@ -447,6 +447,34 @@ def camera_to_toml(camera: Camera) -> str:
         else:
             lines.append(f"{key} = {value!r}")
     return "\n".join(lines) + "\n"
+
+
+def pixel_rotation_jacobian(lens: LensModel, u_px, v_px, step_rad: float = 1e-4) -> np.ndarray:
+    """How a small turn of the camera body moves what each pixel sees, px per rad.
+
+    ``J[..., i, :]`` is d(u_px, v_px)/d(delta_i) of the pixel that the unturned camera has
+    for the ray that pixel (u_px, v_px) of a camera turned by ``delta_i`` about its own axis
+    i (x, y, z of ``cam``) sees: ``q ~= p + sum_i delta_i J_i(p)``, and an image point at q
+    appears at ``p ~= q - sum_i delta_i J_i(q)`` in the turned camera's image. Central
+    differences of ``step_rad``; NaN where the turned ray leaves the lens model.
+
+    Returns
+    -------
+    (..., 3, 2) float64
+    """
+    u = np.asarray(u_px, float)
+    v = np.asarray(v_px, float)
+    d = lens.pixel_to_ray(u, v)
+    J = np.empty(u.shape + (3, 2))
+    for i in range(3):
+        rv = np.zeros(3)
+        rv[i] = step_rad
+        R = Rotation.from_rotvec(rv).as_matrix()
+        up = lens.ray_to_pixel(d @ R.T)
+        dn = lens.ray_to_pixel(d @ R)  # the inverse turn
+        J[..., i, 0] = (up[0] - dn[0]) / (2 * step_rad)
+        J[..., i, 1] = (up[1] - dn[1]) / (2 * step_rad)
+    return J
 
 
 def _toml_list(v) -> str:

@@ -67,6 +67,11 @@ def run(args) -> int:
         if n_skip:
             line += (f"; {n_skip} frame(s) skipped (too many changed regions at every "
                      "threshold: exposure jumps, rain)")
+        shaking = [s for s in st if s.get("shaking") and s.get("shake_rms_deg")]
+        if shaking:
+            rms = max(max(s["shake_rms_deg"][:2]) for s in shaking)
+            line += (f"; mount shake in {len(shaking)} video(s), up to {rms:.3f} deg RMS: "
+                     "detections moved to the mean pose")
         if n_bad:
             line += f"; {n_bad} video(s) INCOMPLETE"
         print(line)

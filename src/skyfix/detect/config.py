@@ -103,6 +103,19 @@ class DetectConfig:
         pass it then keeps is placed with an along-track bias by fusion (demo 3D within
         500 m 0.85 -> 1.71 m; BENCHMARKS.md `## locate`, "Wing over a building"). 2 is the
         measured value to use where buildings stand in the sky mask.
+    stabilize : measure the camera's small turn in every frame from the static scene ring
+        (mount shake: a pole or tripod in the wind; :mod:`skyfix.detect.stabilize`) and move
+        each detection to the camera's mean pose (``u_px``, ``v_px``, the ray; the image
+        centroid is ``u_px - shake_du_px``). A chunk of frames whose corrections are under
+        ``stabilize_min_px`` RMS (px; a still camera measures ~0.015 px of noise) is left
+        as it is: a still camera's detections are not moved by the estimator's noise.
+        ``stabilize_resample`` (off): a camera seen to shake in the video's first 0.5 s
+        also has every frame resampled (bicubic) into the first frame's pose before
+        detection, so that the differences do not light up the scene's edges (~4 ms a
+        frame at 960 x 960). On six shaking atsugi surveys it restored the far approach
+        (clear recall at 500-1000 m 68-75 -> 97-100 % at 0.15 deg) and precision, but
+        its 3D error within 500 m was larger than moving the detections alone on 5 of
+        the 6 (BENCHMARKS.md "Mount shake"): off by default.
     structure_cut : ``lag`` mode with ``long_lag_frames``: an object larger than
         ``hold_max_area_px`` outside static clutter loses the static structure joined to it
         (a tree block or roof the aircraft passes): its work pixels that look the same in the
@@ -166,6 +179,9 @@ class DetectConfig:
     static_frames: int = 30
     static_gap_px: float = 0.0
     structure_cut: bool = True
+    stabilize: bool = True
+    stabilize_min_px: float = 0.05
+    stabilize_resample: bool = False
     clutter_frames: int = 300
     clutter_fraction: float = 0.5
     clutter_suppress: bool = True
@@ -208,6 +224,12 @@ class DetectConfig:
             raise ConfigError(file, "warmup_backfill", "true or false", self.warmup_backfill)
         if not isinstance(self.structure_cut, bool):
             raise ConfigError(file, "structure_cut", "true or false", self.structure_cut)
+        if not isinstance(self.stabilize, bool):
+            raise ConfigError(file, "stabilize", "true or false", self.stabilize)
+        num("stabilize_min_px", 0.0, 100.0)
+        if not isinstance(self.stabilize_resample, bool):
+            raise ConfigError(file, "stabilize_resample", "true or false",
+                              self.stabilize_resample)
         if not isinstance(self.clutter_suppress, bool):
             raise ConfigError(file, "clutter_suppress", "true or false", self.clutter_suppress)
         num("background_alpha", 0.0, 1.0, lo_open=True)

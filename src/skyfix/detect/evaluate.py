@@ -163,9 +163,17 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *,
     The same area test decides whether an unmatched blob inside an aircraft's box is a second,
     partial detection of it ("aircraft-part").
 
+    Labels are where the object is in the image; so are the detections' image centroids
+    (``u_px`` less ``shake_du_px``, the mount-shake correction, when the table has it).
+
     Returns (labels with ``det_id``, ``err_px``, ``du_px``, ``dv_px`` (NaN/-1 unmatched),
     detections with ``truth_class`` ("" when unmatched)).
     """
+    stabilized = {"shake_du_px", "shake_dv_px"} <= set(dets.columns)
+    if stabilized:
+        uv = dets[["u_px", "v_px"]].copy()
+        dets = dets.assign(u_px=dets["u_px"] - dets["shake_du_px"].fillna(0.0),
+                           v_px=dets["v_px"] - dets["shake_dv_px"].fillna(0.0))
     lab = labels[labels["visible"].astype(bool)].reset_index(drop=True).copy()
     lab["_li"] = np.arange(len(lab))
     tu = "centroid_u_px" if "centroid_u_px" in lab else "u_px"
@@ -230,6 +238,8 @@ def match_detections(dets: pd.DataFrame, labels: pd.DataFrame, *,
             sel = dets["truth_class"] == ""
             dets.loc[sel, "truth_class"] = [HIDDEN if k in hidden else ""
                                             for k in dets.loc[sel, "det_id"]]
+    if stabilized:
+        dets[["u_px", "v_px"]] = uv
     return out, dets
 
 
@@ -367,7 +377,8 @@ def evaluate_detections(out_dir: str | Path, truth_dir: str | Path, *, sites=Non
         if missing:
             raise DataError(lp, f"missing columns {sorted(missing)}")
         dets = read_detections(out_dir, site, columns=[
-            "video", "frame_index", "det_id", "u_px", "v_px", "area_px", "contrast"])
+            "video", "frame_index", "det_id", "u_px", "v_px", "area_px", "contrast",
+            "shake_du_px", "shake_dv_px"])
         m, d = match_detections(dets, labels, match_min_px=match_min_px,
                                 match_size_factor=match_size_factor,
                                 match_blur_px=match_blur_px,

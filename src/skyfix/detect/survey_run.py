@@ -391,7 +391,7 @@ def parquet_complete(pf: "pq.ParquetFile | str | Path") -> bool:
 
 
 # columns added after the first tables were written: (name, value of an older table)
-OPTIONAL_COLUMNS = {"occluded_frac": 0.0}
+OPTIONAL_COLUMNS = {"occluded_frac": 0.0, "shake_du_px": 0.0, "shake_dv_px": 0.0}
 
 
 def _with_optional_columns(pf: pq.ParquetFile, columns: list[str] | None) -> pa.Table:

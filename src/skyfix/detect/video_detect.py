@@ -18,6 +18,7 @@ from skyfix.camera import Camera
 from skyfix.detect.config import DetectConfig
 from skyfix.detect.core import REF_PX_PER_DEG, FrameDetector
 from skyfix.detect.lens_circle import LensCircle
+from skyfix.detect.stabilize import VideoStabilization
 from skyfix.errors import DataError, SkyfixError, VideoError
 from skyfix.frames import unit_enu_to_az_el
 from skyfix.survey import VideoSegment
@@ -29,6 +30,7 @@ __all__ = ["DETECTION_SCHEMA", "VideoStatus", "DetectionError", "build_mask",
            "detect_video", "DET_ID_STRIDE"]
 
 DET_ID_STRIDE = 10_000_000
+STABILIZE_MEAN_S = 60.0  # rows of a stabilized video wait for this many seconds of frames
 
 DETECTION_SCHEMA = pa.schema([
     ("site", pa.string()), ("video", pa.string()), ("frame_index", pa.int64()),
@@ -38,6 +40,7 @@ DETECTION_SCHEMA = pa.schema([
     ("bbox_w_px", pa.int32()), ("bbox_h_px", pa.int32()),
     ("area_px", pa.float64()), ("contrast", pa.float64()),
     ("occluded_frac", pa.float32()),
+    ("shake_du_px", pa.float32()), ("shake_dv_px", pa.float32()),
     ("azimuth_deg", pa.float64()), ("elevation_deg", pa.float64()),
     ("ray_e", pa.float64()), ("ray_n", pa.float64()), ("ray_u", pa.float64()),
     ("crop_png", pa.binary()),
@@ -65,6 +68,11 @@ class VideoStatus:
     overload_frames: int = 0  # frames binarized at a raised threshold (too many regions)
     exposure_frames: int = 0  # frames whose reference was scaled for an exposure change
     clutter_regions: int = 0  # changed regions not measured as static clutter (trees)
+    stabilize_points: int = 0  # scene corners followed for mount shake (0: not stabilized)
+    stabilized_frames: int = 0  # frames whose turn was measured
+    warped_frames: int = 0  # frames resampled into the first frame's pose before detection
+    shaking: bool = False  # the camera was seen to shake: its detections were moved
+    shake_rms_deg: float | None = None  # RMS of the measured turn, per axis (x, y, z)
     n_detections: int = 0
     complete: bool = False
     error: str | None = None
@@ -78,6 +86,16 @@ class VideoStatus:
 def lens_px_per_deg(camera: Camera) -> float:
     """The lens's radial resolution at the image centre, px per degree."""
     return float(camera.lens.radial_scale_px_per_rad(0.0)) * math.pi / 180.0
+
+
+def _lens_mask(camera: Camera, circle: LensCircle | None) -> np.ndarray | None:
+    """255 inside the found lens circle (less 4 px), None when no circle was found."""
+    if circle is None:
+        return None
+    m = np.zeros((camera.height_px, camera.width_px), np.uint8)
+    cv2.circle(m, (int(round(circle.cx_px)), int(round(circle.cy_px))),
+               max(1, int(circle.radius_px - 4)), 255, -1)
+    return m
 
 
 def build_mask(camera: Camera, config: DetectConfig, site: str,
@@ -180,7 +198,10 @@ def _add_rows(rows: _Rows, index: int, t_unix_s: float, frame, blobs, config) ->
         rows.png.append(_crop_png(frame, b.x, b.y, b.w, b.h, config))
 
 
-def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) -> pa.Table:
+def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int,
+           stab: VideoStabilization | None = None) -> pa.Table:
+    """Arrow rows of a chunk; ``stab`` moves ``u_px, v_px`` (and the rays) of a shaking
+    camera's detections to its mean pose (``shake_d*_px``: the correction)."""
     n = len(rows)
     fi = np.asarray(rows.frame_index, np.int64)
     if n and np.any(fi[1:] < fi[:-1]):  # warm-up frames finished late: back in frame order
@@ -191,6 +212,9 @@ def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) ->
             setattr(rows, name, [col[i] for i in order])
     u = np.asarray(rows.u, float)
     v = np.asarray(rows.v, float)
+    du = dv = np.zeros(n)
+    if stab is not None:
+        u, v, du, dv = stab.correct(np.asarray(rows.frame_index, np.int64), u, v)
     if n:
         rays = camera.pixel_to_ray_enu(u, v).reshape(n, 3)
         az, el = unit_enu_to_az_el(rays)
@@ -210,6 +234,8 @@ def _table(rows: _Rows, site: str, video: str, camera: Camera, first_id: int) ->
         "area_px": pa.array(rows.area, pa.float64()),
         "contrast": pa.array(rows.contrast, pa.float64()),
         "occluded_frac": pa.array(rows.occ, pa.float32()),
+        "shake_du_px": pa.array(np.asarray(du, np.float32)),
+        "shake_dv_px": pa.array(np.asarray(dv, np.float32)),
         "azimuth_deg": pa.array(az_deg), "elevation_deg": pa.array(el_deg),
         "ray_e": pa.array(rays[:, 0]), "ray_n": pa.array(rays[:, 1]), "ray_u": pa.array(rays[:, 2]),
         "crop_png": _binary_array(rows.png),
@@ -258,7 +284,14 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
     steps = np.diff(t_unix)
     if len(steps):
         config = config.at_frame_rate(1.0 / float(np.median(steps)))
-    det = FrameDetector(mask, config, px_scale=lens_px_per_deg(camera) / REF_PX_PER_DEG)
+    px_scale = lens_px_per_deg(camera) / REF_PX_PER_DEG
+    dt_frame = float(np.median(steps)) if len(steps) else 1.0 / 30.0
+    det = FrameDetector(mask, config, px_scale=px_scale)
+    stab = None
+    if config.stabilize:
+        stab = VideoStabilization(camera, _lens_mask(camera, circle), len(t_unix),
+                                  1.0 / dt_frame, px_scale, config.stabilize_min_px,
+                                  config.stabilize_resample)
     rows = _Rows()
     next_id = video_ordinal * DET_ID_STRIDE
     frames_in_chunk = 0
@@ -290,19 +323,25 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
                 # the luma plane may have a row stride (line_size > width): OpenCV takes it
                 # as it is, no copy; a warm-up frame keeps it uncopied (copy=False): the
                 # decoded frame in the payload owns it and the decoder never reuses a
-                # buffer a frame still references
-                for (fi, fr), blobs in det.process_delayed(frame.gray, (index, frame),
-                                                           copy=False):
-                    _add_rows(rows, fi, float(t_unix[fi]), fr, blobs, config)
+                # buffer a frame still references (a resampled one is the detector's own)
+                ready = (stab.push(index, frame, frame.gray) if stab is not None
+                         else [(index, frame, frame.gray)])
+                for i, fr, gray in ready:
+                    for (fi, fr2), blobs in det.process_delayed(gray, (i, fr), copy=False):
+                        _add_rows(rows, fi, float(t_unix[fi]), fr2, blobs, config)
                 status.frames_decoded = index + 1 - n_err
                 frames_in_chunk += 1
                 # warm-up frames still waiting for their reference: their rows come later
-                if frames_in_chunk >= config.chunk_frames and not det.backfill_pending:
+                # a shaking camera's mean pose is the mean over the frames so far: rows wait
+                # for STABILIZE_MEAN_S of them (a 10 s mean is ~0.01 deg off at 0.05 deg)
+                if (frames_in_chunk >= config.chunk_frames and not det.backfill_pending
+                        and not (stab is not None and index + 1 < STABILIZE_MEAN_S / dt_frame
+                                 and stab.shaking(index))):
                     if len(rows):
                         if len(rows) + next_id % DET_ID_STRIDE >= DET_ID_STRIDE:
                             raise DataError(segment.video, f"more than {DET_ID_STRIDE - 1} "
                                             "detections in one video; raise the thresholds")
-                        yield _table(rows, site, name, camera, next_id)
+                        yield _table(rows, site, name, camera, next_id, stab)
                         next_id += len(rows)
                         status.n_detections += len(rows)
                         rows.clear()
@@ -324,10 +363,13 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
                 "wrong frames.csv)", frame=total))
     finally:
         reader.close()
+        for i, fr, gray in (stab.finish() if stab is not None else []):
+            for (fi, fr2), blobs in det.process_delayed(gray, (i, fr), copy=False):
+                _add_rows(rows, fi, float(t_unix[fi]), fr2, blobs, config)
         for (fi, fr), blobs in det.flush_delayed():
             _add_rows(rows, fi, float(t_unix[fi]), fr, blobs, config)
         if len(rows):
-            yield _table(rows, site, name, camera, next_id)
+            yield _table(rows, site, name, camera, next_id, stab)
             status.n_detections += len(rows)
             rows.clear()
         if progress and frames_in_chunk:
@@ -336,6 +378,9 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
         status.overload_frames = det.overload_frames
         status.exposure_frames = det.exposure_frames
         status.clutter_regions = det.clutter_regions
+        if stab is not None:
+            for k, val in stab.summary().items():
+                setattr(status, k, val)
         status.noise_sigma = det.sigma
         status.threshold = det.threshold
     status.complete = status.error is None

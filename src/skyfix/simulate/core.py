@@ -230,6 +230,21 @@ def _write_trajectories(scen: Scenario, out: Path, t_all: np.ndarray) -> None:
 
 # --- rendering one site -----------------------------------------------------------------
 
+def _shake_labels(shaker, k: int, frame_labels: list) -> None:
+    """Move frame ``k``'s labels (centre, barycentre, box) to where the shake put them."""
+    for lab in frame_labels:
+        if lab is None:
+            continue
+        u, v = shaker.move_point(k, lab["u_px"], lab["v_px"])
+        du, dv = u - lab["u_px"], v - lab["v_px"]
+        lab["u_px"], lab["v_px"] = u, v
+        for key, dd in (("centroid_u_px", du), ("centroid_v_px", dv)):
+            if lab.get(key) is not None and np.isfinite(lab[key]):
+                lab[key] = lab[key] + dd
+        lab["bbox_x_px"] = int(lab["bbox_x_px"] + round(du))
+        lab["bbox_y_px"] = int(lab["bbox_y_px"] + round(dv))
+
+
 def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress: bool) -> dict:
     """Render one site's video(s), frames.csv and labels.parquet; returns a summary dict."""
     import cv2
@@ -267,6 +282,12 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
     objs += distractors
     # open sky (1) / ground ring, skyline, trunks, lens surround (0): hides air objects
     sky_frac = sky.sky_mask.astype(np.float32) * np.float32(1.0 / 255.0)
+    shaker = None
+    if site.shake_rms_deg > 0:
+        from skyfix.simulate.shake import Shaker, shake_angles_rad
+
+        shaker = Shaker(cam, shake_angles_rad(np.random.default_rng([seed, site_index, 61]),
+                                              t_rel, site.shake_rms_deg, site.shake_tau_s))
 
     sdir = out / site.name
     sdir.mkdir(parents=True, exist_ok=True)
@@ -302,6 +323,9 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
         # sample the bare sky, then the ground ring goes on, then they are drawn
         frame_labels = render_objects(objs, k, canvas,
                                       before_draw=lambda: sky.compose(Y, U, V))
+        if shaker is not None:
+            shaker.apply(k, Y, U, V)
+            _shake_labels(shaker, k, frame_labels)
         if gain[k] != 1.0:
             cv2.convertScaleAbs(Y, dst=Y, alpha=float(gain[k]))
         noise.apply(Y)
@@ -332,6 +356,11 @@ def _render_site(scen: Scenario, site_index: int, seed: int, out: str, progress:
         "bbox_y_px": "int32", "bbox_w_px": "int32", "bbox_h_px": "int32", "visible": "bool",
         "visible_fraction": "float64"})
     df.to_parquet(tdir / "labels.parquet", index=False)
+    if shaker is not None:
+        sh = np.degrees(shaker.delta)
+        pd.DataFrame({"k": np.arange(len(t_true)), "t_true_unix_s": np.round(t_true, 6),
+                      "rot_x_deg": sh[:, 0], "rot_y_deg": sh[:, 1], "rot_z_deg": sh[:, 2]}
+                     ).to_csv(tdir / "shake.csv", index=False)
     return {"site": site.name, "n_frames": len(t_true), "dropped": dropped, "phase": phase,
             "t_true": t_true, "init_s": t_loop0 - t_init0, "loop_s": t_loop1 - t_loop0,
             "loop_cpu_s": c_loop1 - c_loop0}

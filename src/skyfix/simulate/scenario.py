@@ -138,6 +138,8 @@ class SiteSpec:
     dropped_frames: tuple[int, ...]
     start_phase_s: float | None
     camera_height_m: float
+    shake_rms_deg: float = 0.0     # mount shake, per axis (simulate.shake)
+    shake_tau_s: float = 0.3       # its correlation time
 
 
 @dataclass(frozen=True)
@@ -475,7 +477,9 @@ def scenario_from_dict(doc: dict, *, source: str = "<scenario>", text: str = "",
             drop_rate=s.num("drop_rate", 0.0, 0, 0.5),
             dropped_frames=tuple(sorted(set(dropped))),
             start_phase_s=phase,
-            camera_height_m=s.num("camera_height_m", 1.5, 0, 100)))
+            camera_height_m=s.num("camera_height_m", 1.5, 0, 100),
+            shake_rms_deg=s.num("shake_rms_deg", 0.0, 0, 1.0),
+            shake_tau_s=s.num("shake_tau_s", 0.3, 0.01, 10.0)))
         s.done()
 
     aircraft = []
