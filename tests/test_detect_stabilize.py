@@ -140,6 +140,7 @@ def _fake_stabilization(cam, shake_rad, warped):
 
     vs = VideoStabilization(cam, None, len(shake_rad), 30.0, 1.0, 0.05)
     vs.shake[:] = shake_rad
+    vs.sigma[:] = 1e-6  # rad: well-measured turns
     vs.warped[:] = warped
     return vs
 
@@ -165,6 +166,21 @@ def test_corrections_of_warped_and_unwarped_frames_agree():
     np.testing.assert_allclose(u2, want_u, atol=0.01)
     np.testing.assert_allclose(v2, want_v, atol=0.01)
     np.testing.assert_allclose(u2 - du2, p_img[:, 0], atol=0.01)
+
+
+def test_noise_turns_do_not_move_detections():
+    """Turns no larger than their own fit sigma (corners on a textureless sky) are noise."""
+    cam = _camera()
+    shake = np.radians(np.random.default_rng(7).normal(0, 0.2, (40, 3)))
+    vs = _fake_stabilization(cam, shake, np.zeros(40, bool))
+    vs.sigma[:] = np.radians(0.2)
+    u0 = np.array([100.0, 300.0])
+    u, v, du, dv = vs.correct(np.array([3, 30]), u0, u0.copy())
+    np.testing.assert_array_equal(u, u0)
+    assert not vs.shaking()
+    vs.sigma[:] = np.radians(0.02)
+    assert vs.shaking()
+    assert np.any(vs.correct(np.array([3, 30]), u0, u0.copy())[2])
 
 
 def test_still_camera_detections_are_not_moved():
@@ -316,3 +332,18 @@ def test_bad_settings_name_the_key(tmp_path):
     bad.write_text(text.replace("shake_rms_deg = 0.05", "shake_rms_deg = 5.0", 1))
     with pytest.raises(ConfigError, match="shake_rms_deg"):
         load_scenario(bad)
+
+
+def test_exposure_step_is_not_a_turn():
+    """An auto-exposure step (+8 %) of a still camera measures no turn."""
+    import cv2
+
+    cam = _camera()
+    base = _scene(cam)
+    st = Stabilizer(cam, None, fps=30.0)
+    got = []
+    for k in range(40):
+        Y = base if k < 20 else cv2.convertScaleAbs(base, alpha=1.08)
+        r = st.update(Y)
+        got.append(r[0])
+    assert np.degrees(np.abs(np.array(got[20:]))).max() < 0.005

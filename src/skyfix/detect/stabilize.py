@@ -108,11 +108,17 @@ class Stabilizer:
             _, el = self.camera.pixel_to_az_el_deg(uu, vv)
             d = self.camera.lens.pixel_to_ray(uu, vv)
         theta = np.degrees(np.arctan2(np.hypot(d[..., 0], d[..., 1]), d[..., 2]))
-        ok = (el < self.cfg.max_elevation_deg) & (theta < self.camera.lens.max_theta_deg - 1.0)
-        m = cv2.resize(np.where(ok, 255, 0).astype(np.uint8), (W, H),
-                       interpolation=cv2.INTER_NEAREST)
+        inside = cv2.resize(np.where(theta <= self.camera.lens.max_theta_deg, 255, 0
+                                     ).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
         if self.mask is not None:
-            m &= self.mask
+            inside &= self.mask
+        # no window may reach the lens circle's edge: it stays put on the sensor
+        k = 2 * (self.r + 2) + 1
+        inside = cv2.erode(inside, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)),
+                           borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        low = cv2.resize(np.where(el < self.cfg.max_elevation_deg, 255, 0).astype(np.uint8),
+                         (W, H), interpolation=cv2.INTER_NEAREST)
+        m = inside & low
         m[:self.r + 1] = 0
         m[-self.r - 1:] = 0
         m[:, :self.r + 1] = 0
@@ -217,10 +223,10 @@ class Stabilizer:
         self.n_frames += 1
         if self.active is None:
             self._start(gray)
-            return (np.zeros(3), np.full(3, np.inf)) if self.active else None
+            return (np.zeros(3), np.zeros(3)) if self.active else None  # the reference pose
         if not self.active:
             return None
-        cur = self._gather(gray)
+        cur = self._match_exposure(self._gather(gray))
         ref8 = cv2.convertScaleAbs(self.ref)
         # the running mean is one frame behind; it learns fast at first, then slowly
         a = max(self.alpha, 1.0 / self.n_frames)
@@ -243,6 +249,21 @@ class Stabilizer:
         return pose, res[1]
 
     VAR0_PX2 = 0.02 ** 2  # a still corner's residual floor, px^2
+
+    def _match_exposure(self, cur: np.ndarray) -> np.ndarray:
+        """The mosaic scaled to the reference's exposure (an auto-exposure step of a few per
+        cent biases Lucas-Kanade; the median ratio of the patch means, so that a walker or
+        a cloud in a few patches does not set it)."""
+        P = 2 * self.r + 1
+        h, w = cur.shape
+        n = len(self.centre)
+        cm = cur.reshape(h // P, P, w // P, P).mean(axis=(1, 3)).ravel()[:n]
+        rm = self.ref.reshape(h // P, P, w // P, P).mean(axis=(1, 3)).ravel()[:n]
+        ok = cm > 8.0
+        if not ok.any():
+            return cur
+        g = float(np.median(rm[ok] / cm[ok]))
+        return cur if abs(g - 1.0) < 0.003 else cv2.convertScaleAbs(cur, alpha=g)
 
     def _fit(self, flow: np.ndarray, ok: np.ndarray):
         """Weighted least squares of flow = A delta over the corners marked ``ok``: each
@@ -306,6 +327,7 @@ class VideoStabilization:
     """
 
     DECIDE_S = 0.5
+    SIGNIFICANCE = 3.0  # a shake's RMS turn over its fits' median sigma
     STILL_EVERY = 10  # a still camera is measured every 10th frame only (watching for wind)
     ONSET_SAMPLES = 30  # ... and counts as shaking when its last 30 measures do, by twice
     # min_px (a clear-sky camera's sparse measures reached 1 x min_px once, still)
@@ -316,6 +338,7 @@ class VideoStabilization:
         self.resample = resample
         self.camera = camera
         self.shake = np.full((n_frames, 3), np.nan)
+        self.sigma = np.full((n_frames, 3), np.nan)  # the fit's 1-sigma of each turn
         self.warped = np.zeros(n_frames, bool)
         self.warp_on: bool | None = None
         self.moving = False  # a camera still at first that began to shake
@@ -329,14 +352,25 @@ class VideoStabilization:
         """Whether the turns measured (up to frame ``upto``; the last ``recent`` of them)
         tilt the view by ``factor`` x ``min_px`` RMS or more at the image centre (the x and
         y axes)."""
-        d = self.shake if upto is None else self.shake[:upto + 1]
-        d = d[np.all(np.isfinite(d), axis=1)]
+        n = len(self.shake) if upto is None else upto + 1
+        ok = np.all(np.isfinite(self.shake[:n]), axis=1)
+        d, sg = self.shake[:n][ok], self.sigma[:n][ok]
         if recent is not None:
-            d = d[-recent:]
+            d, sg = d[-recent:], sg[-recent:]
+        return self._shakes(d, sg, factor)
+
+    def _shakes(self, d: np.ndarray, sg: np.ndarray, factor: float = 1.0) -> bool:
+        """Turns ``d`` (m, 3) with fit sigmas ``sg`` tilt the view by ``factor`` x
+        ``min_px`` RMS or more, and by more than ``SIGNIFICANCE`` x their median sigma (the
+        corners of a textureless sky are noise, and so are their turns)."""
         if len(d) < 2:
             return False
         s = d[:, :2].std(axis=0)
-        return math.hypot(float(s[0]), float(s[1])) * self.px_per_rad >= factor * self.min_px
+        rms = math.hypot(float(s[0]), float(s[1]))
+        med = np.median(sg[:, :2], axis=0)
+        noise = math.hypot(float(med[0]), float(med[1]))
+        return (rms * self.px_per_rad >= factor * self.min_px
+                and rms > self.SIGNIFICANCE * noise)
 
     def push(self, index: int, frame, gray: np.ndarray) -> list:
         """Measure frame ``index``; returns ``[(index, frame, gray_for_detector), ...]`` of
@@ -345,7 +379,7 @@ class VideoStabilization:
         if not still or index % self.STILL_EVERY == 0:
             est = self.stab.update(gray)
             if est is not None:
-                self.shake[index] = est[0]
+                self.shake[index], self.sigma[index] = est
             if still and self.stab.active and self.shaking(recent=self.ONSET_SAMPLES,
                                                            factor=2.0):
                 self.moving = True  # the wind got up: every frame measured from now on
@@ -396,7 +430,11 @@ class VideoStabilization:
             J = pixel_rotation_jacobian(self.camera.lens, u_px[ok], v_px[ok])
             rel = np.einsum("ni,nic->nc", d[ok] - mean, J)  # image -> mean pose
             du[ok], dv[ok] = rel[:, 0], rel[:, 1]
-            if not warped.any() and math.sqrt(float(np.mean(du ** 2 + dv ** 2))) < self.min_px:
+            span = slice(int(fi.min()), int(fi.max()) + 1)  # the chunk's frames
+            fin = np.all(np.isfinite(self.shake[span]), axis=1)
+            if not warped.any() and (
+                    math.sqrt(float(np.mean(du ** 2 + dv ** 2))) < self.min_px
+                    or not self._shakes(self.shake[span][fin], self.sigma[span][fin])):
                 return u_px, v_px, np.zeros(n), np.zeros(n)
             # a warped frame's detection is in the first frame's pose: only the mean is left
             base = np.where(warped[ok, None], -np.einsum("i,nic->nc", mean, J), rel)
@@ -412,10 +450,12 @@ class VideoStabilization:
         st = self.stab
         out = {"stabilize_points": len(st.centre) if st.active else 0,
                "stabilized_frames": int(st.n_estimated),
-               "warped_frames": int(self.warped.sum()),
+               "warped_frames": int(self.warped.sum()), "shake_noise_deg": None,
                "shaking": bool(self.warp_on or self.moving),
                "shake_rms_deg": None}
         if st.n_estimated:
             out["shake_rms_deg"] = [round(float(x), 5)
                                     for x in np.degrees(np.nanstd(self.shake, axis=0))]
+            out["shake_noise_deg"] = [round(float(x), 5)
+                                      for x in np.degrees(np.nanmedian(self.sigma, axis=0))]
         return out

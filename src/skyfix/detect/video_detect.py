@@ -72,7 +72,8 @@ class VideoStatus:
     stabilized_frames: int = 0  # frames whose turn was measured
     warped_frames: int = 0  # frames resampled into the first frame's pose before detection
     shaking: bool = False  # the camera was seen to shake: its detections were moved
-    shake_rms_deg: float | None = None  # RMS of the measured turn, per axis (x, y, z)
+    shake_rms_deg: list | None = None  # RMS of the measured turn, per axis (x, y, z), deg
+    shake_noise_deg: list | None = None  # median 1-sigma of a frame's measured turn, deg
     n_detections: int = 0
     complete: bool = False
     error: str | None = None
