@@ -213,24 +213,32 @@ def test_warp_undoes_the_simulated_shake():
     assert after < 0.35 * before
 
 
-@pytest.mark.slow
-def test_shaking_tiny_survey_detections_at_the_mean_pose(tmp_path):
-    """End to end on the simulator: a camera rocking 0.3 deg RMS; the stabilized angles of
-    the aircraft are closer to the truth than the image's, and done.json reports the shake."""
+@pytest.fixture(scope="module")
+def shaken_tiny(tmp_path_factory):
+    """The tiny survey with both cameras rocking 0.3 deg RMS about each axis."""
     import dataclasses
-    import json
 
     import pandas as pd
 
     from skyfix import simulate
-    from skyfix.detect import detect_survey
-    from skyfix.detect.config import DetectConfig
 
     scen = simulate.load_scenario("tiny")
     scen = dataclasses.replace(scen, sites=tuple(
         dataclasses.replace(s, shake_rms_deg=0.3, shake_tau_s=0.3) for s in scen.sites))
-    res = simulate.simulate(scen, tmp_path / "sim", seed=1, workers=1)
-    truth_shake = pd.read_csv(res.truth_dir / "A" / "shake.csv")
+    res = simulate.simulate(scen, tmp_path_factory.mktemp("shaken") / "sim", seed=1, workers=1)
+    return res, pd.read_csv(res.truth_dir / "A" / "shake.csv")
+
+
+@pytest.mark.slow
+def test_shaking_tiny_survey_detections_at_the_mean_pose(shaken_tiny, tmp_path):
+    """End to end on the simulator: the stabilized angles of the aircraft are closer to the
+    truth than the image's, in both modes, and done.json reports the shake."""
+    import json
+
+    from skyfix.detect import detect_survey
+    from skyfix.detect.config import DetectConfig
+
+    res, truth_shake = shaken_tiny
     assert abs(truth_shake["rot_x_deg"].mean()) < 1e-9  # zero mean: the written pose
     for resample in (False, True):
         out = tmp_path / f"out{int(resample)}"
@@ -268,6 +276,17 @@ def _check_mean_pose(res, out, truth_shake):
     img_v = det.v_px.to_numpy() - det.shake_dv_px.to_numpy()
     err_img = np.hypot(img_u - qu, img_v - qv)
     assert np.median(err_stab) < 0.6 * np.median(err_img)
+
+
+@pytest.mark.slow
+def test_locate_summary_names_the_shaking_cameras(shaken_tiny, tmp_path):
+    from skyfix.pipeline import locate
+
+    res, _ = shaken_tiny
+    locate(res.survey_path, tmp_path / "run", workers=1, progress=False)
+    text = (tmp_path / "run" / "summary.txt").read_text()
+    notes = [ln for ln in text.splitlines() if ln.startswith("NOTE: site")]
+    assert len(notes) == 2 and all("the camera shakes" in ln for ln in notes), text[:600]
 
 
 def test_still_camera_measured_sparsely_until_the_wind_gets_up():

@@ -176,6 +176,9 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     traj = fuse_run(out, survey, config=fuse_config)
     timings["fuse"] = time.perf_counter() - t0
     n_tracks = traj["track_id"].nunique() if len(traj) else 0
+    shake = _shake_notes(getattr(det, "statuses", []) or [])
+    if shake:
+        _prepend_summary(out / "summary.txt", shake)
     if time_warnings:
         _prepend_summary(out / "summary.txt", [f"WARNING: {w}" for w in time_warnings])
     if failed:
@@ -183,6 +186,21 @@ def locate(survey_path: str | Path, out_dir: str | Path, *, sites=None, workers:
     _say(progress, f"done: {n_tracks} located track(s), {len(traj)} epochs -> "
                    f"{out / 'trajectory.csv'} (summary: {out / 'summary.txt'})")
     return LocateResult(out, traj, timings, reused, failed)
+
+
+def _shake_notes(statuses: list[dict]) -> list[str]:
+    """A line per site whose camera was seen to shake (detect's done.json)."""
+    lines = []
+    for site in dict.fromkeys(s.get("site") for s in statuses):
+        st = [s for s in statuses if s.get("site") == site and s.get("shaking")
+              and s.get("shake_rms_deg")]
+        if st:
+            x = max(s["shake_rms_deg"][0] for s in st)
+            y = max(s["shake_rms_deg"][1] for s in st)
+            lines.append(f"NOTE: site {site}: the camera shakes (up to {x:.3f} / {y:.3f} deg RMS "
+                         f"about x / y in {len(st)} video(s)); its detections were moved to the "
+                         "camera's mean pose (docs/detect.md, 'Mount shake')")
+    return lines
 
 
 def _mark_incomplete(summary: Path, failed: list) -> None:
