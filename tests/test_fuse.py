@@ -691,3 +691,34 @@ def test_summary_names_matched_tracks_that_do_not_triangulate(tmp_path, caplog):
     assert "matched across sites but not located (2)" in text and "A 0, B 0" in text
     # warned once, not once per fuse pass (the aspect correction's second pass)
     assert sum("triangulates at" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_association_keeps_the_long_track_of_a_split_over_a_short_one():
+    """Site A's tracker split the approach: a 2 s track of its start, and a track that began
+    on a still blob at the horizon and then followed the aircraft to the end (the two
+    overlap in time, so only one can join B's single track). The long one must: greedy
+    cheapest-pair-first took the 2 s pair and left the pass unlocated (a shaking atsugi
+    survey, BENCHMARKS.md "Mount shake")."""
+    spec = SceneSpec(ATSUGI_SITES, [APPROACH], duration_s=24)
+    tables, truth, cams = make_scene(spec, seed=3)
+    a = tables["A"]
+    air = a[a.object_id == 0]
+    a.loc[air.index[air.t_unix_s < T0_UNIX_S + 2.0], "track_id"] = 11
+    a.loc[air.index[air.t_unix_s >= T0_UNIX_S + 2.0], "track_id"] = 16
+    # the horizon blob that started track 16: a still ray 20 deg away, 0.5-2 s
+    still = air[(air.t_unix_s >= T0_UNIX_S + 0.5) & (air.t_unix_s < T0_UNIX_S + 2.0)].copy()
+    ray = az_el_to_unit_enu(np.radians(330.0), np.radians(0.6))
+    still[["ray_e", "ray_n", "ray_u"]] = ray
+    still["track_id"] = 16
+    still["det_id"] += 100000
+    tables["A"] = pd.concat([a, still]).sort_values(["track_id", "t_unix_s"],
+                                                     ignore_index=True)
+    cfg = FuseConfig(sigma_size_fraction=0.0)
+    tracks = []
+    for s, df in tables.items():
+        tracks += tracks_from_table(df, s, cams[s], cfg)
+    names = list(ATSUGI_SITES)
+    res = fuse_tracks(tracks, names, np.array([ATSUGI_SITES[n] for n in names], float), cfg)
+    a_tracks = set(res.association[res.association.site == "A"].site_track_id)
+    assert 16 in a_tracks and 11 not in a_tracks
+    assert len(res.tracks) == 1 and res.tracks[0].t_s[-1] - res.tracks[0].t_s[0] > 15.0

@@ -8,8 +8,9 @@ angular rate). A pair is consistent when, over at least ``assoc_min_fraction`` o
 overlap, the normalized miss is within ``assoc_gate_sigma``, both ranges are positive and
 below ``max_range_m`` and the point is above ground.
 
-Groups are then built greedily, cheapest consistent pair first (cost: median normalized
-miss squared): two groups merge only if no site would hold two tracks overlapping in time
+Groups are then built greedily, the consistent pair with the most evidence first (its
+common samples times how far its median normalized miss squared lies inside the gate, so
+that a long agreement outranks a short one; ties: the cheaper): two groups merge only if no site would hold two tracks overlapping in time
 (fragments of one track at one site, disjoint in time, may join) and every pair of
 time-overlapping tracks from different sites in the merged group is itself consistent.
 This handles N sites, several simultaneous aircraft, broken tracks and one-site false tracks.
@@ -104,6 +105,8 @@ def associate(tracks: list[RayTrack], sites_enu: dict[str, np.ndarray],
     """
     rows = []
     good: dict[tuple[int, int], float] = {}
+    evidence: dict[tuple[int, int], float] = {}
+    gate2 = config.assoc_gate_sigma ** 2
     for i, a in enumerate(tracks):
         for j in range(i + 1, len(tracks)):
             b = tracks[j]
@@ -118,6 +121,7 @@ def associate(tracks: list[RayTrack], sites_enu: dict[str, np.ndarray],
                          "median_chi2": sc.median_chi2, "accepted": sc.accepted})
             if sc.accepted:
                 good[(i, j)] = sc.median_chi2
+                evidence[(i, j)] = sc.n_common * (gate2 - min(sc.median_chi2, gate2))
     pairs = pd.DataFrame(rows, columns=["site_a", "track_a", "site_b", "track_b", "n_common",
                                         "fraction_consistent", "median_chi2", "accepted"])
     group_of = {i: i for i in range(len(tracks))}
@@ -136,7 +140,9 @@ def associate(tracks: list[RayTrack], sites_enu: dict[str, np.ndarray],
                     return False
         return True
 
-    for (i, j), _cost in sorted(good.items(), key=lambda kv: kv[1]):
+    # most evidence first: common samples times how far inside the gate they are (a pair
+    # that agrees over 2 s must not keep the 15 s track of a split at the other site out)
+    for (i, j) in sorted(good, key=lambda ij: (-evidence[ij], good[ij])):
         gi, gj = group_of[i], group_of[j]
         if gi == gj or not compatible(members[gi], members[gj]):
             continue
