@@ -82,6 +82,9 @@ class Stabilizer:
     trustworthy estimate. The mean pose is the mean of these over the frames so far.
     """
 
+    VAR0_PX2 = 0.02 ** 2  # a still corner's residual floor, px^2
+    WARP_STEP_PX = 8  # the displacement field is smooth: sampled every 8 px, upsampled
+
     def __init__(self, camera: Camera, mask: np.ndarray | None, fps: float,
                  px_scale: float = 1.0, config: StabilizerConfig | None = None):
         self.cfg = cfg = config or StabilizerConfig()
@@ -105,8 +108,8 @@ class Stabilizer:
         step = 4  # the elevation test on a coarse grid, then nearest-neighbour upsampling
         uu, vv = np.meshgrid(np.arange(0, W, step, dtype=float), np.arange(0, H, step, dtype=float))
         with np.errstate(invalid="ignore"):
-            _, el = self.camera.pixel_to_az_el_deg(uu, vv)
             d = self.camera.lens.pixel_to_ray(uu, vv)
+            el = np.degrees(np.arcsin(np.clip((d @ self.camera.R_enu_cam.T)[..., 2], -1, 1)))
         theta = np.degrees(np.arctan2(np.hypot(d[..., 0], d[..., 1]), d[..., 2]))
         inside = cv2.resize(np.where(theta <= self.camera.lens.max_theta_deg, 255, 0
                                      ).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
@@ -135,7 +138,8 @@ class Stabilizer:
         if pts is None or len(pts) < cfg.min_points:
             self.active = False
             return
-        pts = pts.reshape(-1, 2).astype(float)
+        # the patch centre is the rounded corner: the Jacobian there
+        pts = np.round(pts.reshape(-1, 2)).astype(float)
         with np.errstate(invalid="ignore"):
             J = pixel_rotation_jacobian(self.camera.lens, pts[:, 0], pts[:, 1])
         keep = np.all(np.isfinite(J), axis=(1, 2))
@@ -151,7 +155,7 @@ class Stabilizer:
         ix = np.zeros((rows * P, cols * P), np.intp)
         off = np.arange(-self.r, self.r + 1)
         centre = np.zeros((n, 2), np.float32)
-        for j, (u, v) in enumerate(np.round(pts).astype(int)):
+        for j, (u, v) in enumerate(pts.astype(int)):
             a, b = divmod(j, cols)
             iy[a * P:(a + 1) * P, b * P:(b + 1) * P] = (v + off)[:, None]
             ix[a * P:(a + 1) * P, b * P:(b + 1) * P] = (u + off)[None, :]
@@ -159,11 +163,7 @@ class Stabilizer:
         self.iy, self.ix = iy, ix
         self._flat = {}  # row stride -> flat indices of the mosaic
         self.centre = centre
-        # the patch centre is the rounded corner: the Jacobian there
-        with np.errstate(invalid="ignore"):
-            pc = np.round(pts)
-            self.J = pixel_rotation_jacobian(self.camera.lens, pc[:, 0], pc[:, 1])
-        self.A = -np.moveaxis(self.J, 1, 2).reshape(2 * n, 3)  # flow = A @ delta
+        self.A = -np.moveaxis(J, 1, 2).reshape(2 * n, 3)  # flow = A @ delta
         A3 = self.A.reshape(n, 2, 3)
         self.M = np.einsum("jci,jck->jik", A3, A3).reshape(n, 9)  # per-corner normal matrix
         self.ref = gray[iy, ix].astype(np.float32)
@@ -172,8 +172,6 @@ class Stabilizer:
         self.active = True
 
     # the whole frame into the first frame's pose ----------------------------------------
-    WARP_STEP_PX = 8  # the displacement field is smooth: sampled every 8 px, upsampled
-
     def _warp_fields(self) -> None:
         H, W = self.shape
         st = self.WARP_STEP_PX
@@ -247,8 +245,6 @@ class Stabilizer:
         pose = res[0] + self.rho
         self.rho = self.rho + a * res[0]
         return pose, res[1]
-
-    VAR0_PX2 = 0.02 ** 2  # a still corner's residual floor, px^2
 
     def _match_exposure(self, cur: np.ndarray) -> np.ndarray:
         """The mosaic scaled to the reference's exposure (an auto-exposure step of a few per
@@ -346,6 +342,11 @@ class VideoStabilization:
         self.decide_frames = max(2, int(round(self.DECIDE_S * fps)))
         self.px_per_rad = float(camera.lens.radial_scale_px_per_rad(0.0))
         self.min_px = float(min_px)
+
+    @property
+    def is_shaking(self) -> bool:
+        """The camera was judged to shake (in the first ``DECIDE_S`` or since the wind got up)."""
+        return bool(self.warp_on or self.moving)
 
     def shaking(self, upto: int | None = None, recent: int | None = None,
                 factor: float = 1.0) -> bool:
@@ -451,7 +452,7 @@ class VideoStabilization:
         out = {"stabilize_points": len(st.centre) if st.active else 0,
                "stabilized_frames": int(st.n_estimated),
                "warped_frames": int(self.warped.sum()), "shake_noise_deg": None,
-               "shaking": bool(self.warp_on or self.moving),
+               "shaking": self.is_shaking,
                "shake_rms_deg": None}
         if st.n_estimated:
             out["shake_rms_deg"] = [round(float(x), 5)

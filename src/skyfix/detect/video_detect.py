@@ -89,14 +89,20 @@ def lens_px_per_deg(camera: Camera) -> float:
     return float(camera.lens.radial_scale_px_per_rad(0.0)) * math.pi / 180.0
 
 
+def _inside_circle(shape: tuple[int, int], circle: LensCircle, margin_px: float) -> np.ndarray:
+    """(H, W) bool: within the found lens circle shrunk by ``margin_px``."""
+    H, W = shape
+    v, u = np.ogrid[0:H, 0:W]
+    rr = circle.radius_px - margin_px
+    return (u - circle.cx_px) ** 2 + (v - circle.cy_px) ** 2 <= rr * rr
+
+
 def _lens_mask(camera: Camera, circle: LensCircle | None) -> np.ndarray | None:
     """255 inside the found lens circle (less 4 px), None when no circle was found."""
     if circle is None:
         return None
-    m = np.zeros((camera.height_px, camera.width_px), np.uint8)
-    cv2.circle(m, (int(round(circle.cx_px)), int(round(circle.cy_px))),
-               max(1, int(circle.radius_px - 4)), 255, -1)
-    return m
+    inside = _inside_circle((camera.height_px, camera.width_px), circle, 4.0)
+    return np.where(inside, 255, 0).astype(np.uint8)
 
 
 def build_mask(camera: Camera, config: DetectConfig, site: str,
@@ -119,10 +125,7 @@ def build_mask(camera: Camera, config: DetectConfig, site: str,
     small = np.where(ok, 255, 0).astype(np.uint8)
     mask = cv2.resize(small, (W, H), interpolation=cv2.INTER_NEAREST)
     if circle is not None:
-        v, u = np.ogrid[0:H, 0:W]
-        rr = circle.radius_px - config.lens_margin_px
-        inside = (u - circle.cx_px) ** 2 + (v - circle.cy_px) ** 2 <= rr * rr
-        mask[~inside] = 0
+        mask[~_inside_circle((H, W), circle, config.lens_margin_px)] = 0
     elif config.lens_margin_px > 0:
         k = int(math.ceil(config.lens_margin_px))
         mask = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)),
@@ -336,8 +339,8 @@ def iter_video_detections(segment: VideoSegment, camera: Camera, site: str,
                 # a shaking camera's mean pose is the mean over the frames so far: rows wait
                 # for STABILIZE_MEAN_S of them (a 10 s mean is ~0.01 deg off at 0.05 deg)
                 if (frames_in_chunk >= config.chunk_frames and not det.backfill_pending
-                        and not (stab is not None and index + 1 < STABILIZE_MEAN_S / dt_frame
-                                 and stab.shaking(index))):
+                        and not (stab is not None and stab.is_shaking
+                                 and index + 1 < STABILIZE_MEAN_S / dt_frame)):
                     if len(rows):
                         if len(rows) + next_id % DET_ID_STRIDE >= DET_ID_STRIDE:
                             raise DataError(segment.video, f"more than {DET_ID_STRIDE - 1} "
