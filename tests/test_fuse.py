@@ -33,12 +33,16 @@ def run(spec: SceneSpec, seed=0, config=None):
     # has no size term and no aspect term then
     cfg = config or FuseConfig(sigma_size_fraction=spec.centroid_wander_fraction,
                                clock_aspect_fraction=0.02 if spec.extended_body else 0.0)
+    return _fuse_tables(tables, cams, spec.sites_enu, cfg), tables, truth, cams
+
+
+def _fuse_tables(tables, cams, sites_enu, cfg):
+    """fuse_tracks on every site table's ray tracks."""
     tracks = []
     for s, df in tables.items():
         tracks += tracks_from_table(df, s, cams[s], cfg)
-    names = list(spec.sites_enu)
-    res = fuse_tracks(tracks, names, np.array([spec.sites_enu[n] for n in names], float), cfg)
-    return res, tables, truth, cams
+    names = list(sites_enu)
+    return fuse_tracks(tracks, names, np.array([sites_enu[n] for n in names], float), cfg)
 
 
 def truth_at(truth, object_id, t_true):
@@ -400,12 +404,7 @@ def test_association_three_aircraft_three_sites_false_tracks_and_fragments():
     c = tables["C"]
     m = (c.object_id == 1) & (c.t_unix_s > T0_UNIX_S + 12.0)
     c.loc[m, "track_id"] = 99
-    cfg = FuseConfig(sigma_size_fraction=0.0)
-    tracks = []
-    for s, df in tables.items():
-        tracks += tracks_from_table(df, s, cams[s], cfg)
-    names = list(sites)
-    res = fuse_tracks(tracks, names, np.array([sites[n] for n in names], float), cfg)
+    res = _fuse_tables(tables, cams, sites, FuseConfig(sigma_size_fraction=0.0))
     # map every site track to its object through the tables
     obj = {(s, int(t)): int(df[df.track_id == t].object_id.iloc[0])
            for s, df in tables.items() for t in df.track_id.unique()}
@@ -713,12 +712,7 @@ def test_association_keeps_the_long_track_of_a_split_over_a_short_one():
     still["det_id"] += 100000
     tables["A"] = pd.concat([a, still]).sort_values(["track_id", "t_unix_s"],
                                                      ignore_index=True)
-    cfg = FuseConfig(sigma_size_fraction=0.0)
-    tracks = []
-    for s, df in tables.items():
-        tracks += tracks_from_table(df, s, cams[s], cfg)
-    names = list(ATSUGI_SITES)
-    res = fuse_tracks(tracks, names, np.array([ATSUGI_SITES[n] for n in names], float), cfg)
+    res = _fuse_tables(tables, cams, ATSUGI_SITES, FuseConfig(sigma_size_fraction=0.0))
     a_tracks = set(res.association[res.association.site == "A"].site_track_id)
     assert 16 in a_tracks and 11 not in a_tracks
     assert len(res.tracks) == 1 and res.tracks[0].t_s[-1] - res.tracks[0].t_s[0] > 15.0

@@ -10,9 +10,10 @@ below ``max_range_m`` and the point is above ground.
 
 Groups are then built greedily, the consistent pair with the most evidence first (its
 common samples times how far its median normalized miss squared lies inside the gate, so
-that a long agreement outranks a short one; ties: the cheaper): two groups merge only if no site would hold two tracks overlapping in time
-(fragments of one track at one site, disjoint in time, may join) and every pair of
-time-overlapping tracks from different sites in the merged group is itself consistent.
+that a long agreement outranks a short one; ties: the cheaper): two groups merge only if
+no site would hold two tracks overlapping in time (fragments of one track at one site,
+disjoint in time, may join) and every pair of time-overlapping tracks from different sites
+in the merged group is itself consistent.
 This handles N sites, several simultaneous aircraft, broken tracks and one-site false tracks.
 """
 
